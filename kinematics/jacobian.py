@@ -34,7 +34,7 @@ def leg_jacobian(geometry: Geometry, pose: ArrayLike) -> NDArray[np.float64]:
 
 def characteristic_length(geometry: Geometry) -> float:
     """The platform joint radius in mm: the column scaling that makes rotation columns comparable to mm."""
-    return float(np.mean(np.linalg.norm(geometry.platform[:, :2], axis=1)))
+    return max(float(np.mean(np.linalg.norm(geometry.platform[:, :2], axis=1))), 1.0)
 
 
 def scaled_condition(geometry: Geometry, pose: ArrayLike) -> float:
