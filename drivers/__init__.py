@@ -1,1 +1,24 @@
-"""drivers package."""
+"""Hardware protocols only: the CANopen leg network (encoders, servo drives) and the CMM serial line.
+
+Imports nothing else of the project. Frame codecs and constants live in `drivers.can_protocol` and
+`drivers.cmm_protocol` (shared with the sim backend); the driver classes are `LegNetwork` and `CMM`.
+"""
+
+from drivers.cmm import CMM, CMMMeasurement
+from drivers.errors import (
+    CMMError,
+    CMMTimeout,
+    DriverError,
+    HeartbeatLost,
+    NodeFault,
+    NodeStateError,
+    ProtocolError,
+    StaleReadingError,
+)
+from drivers.legs import LegNetwork, LegReadings, NetworkHealth, NodeHealth
+
+__all__ = [
+    "CMM", "CMMError", "CMMMeasurement", "CMMTimeout", "DriverError", "HeartbeatLost", "LegNetwork",
+    "LegReadings", "NetworkHealth", "NodeFault", "NodeHealth", "NodeStateError", "ProtocolError",
+    "StaleReadingError",
+]

@@ -1,0 +1,46 @@
+"""Typed errors of the drivers; each message says what to check or do."""
+
+from __future__ import annotations
+
+
+class DriverError(Exception):
+    """Base of all driver errors."""
+
+
+class ProtocolError(DriverError):
+    """A device answered something the protocol does not allow (bad length, unknown state, bad SDO)."""
+
+
+class StaleReadingError(DriverError):
+    """Some legs have no fresh encoder reading; `legs` are 1-based, `ages_s` their reading ages."""
+
+    def __init__(self, legs: tuple[int, ...], ages_s: tuple[float, ...], detail: str = "") -> None:
+        self.legs = legs
+        self.ages_s = ages_s
+        ages = ", ".join(f"leg {leg}: {age * 1e3:.1f} ms" for leg, age in zip(legs, ages_s, strict=True))
+        super().__init__(f"no fresh encoder reading from {ages}{'; ' + detail if detail else ''}; "
+                         "check the encoder's heartbeat and NMT state (is it OPERATIONAL?) and the CAN wiring")
+
+
+class NodeFault(DriverError):
+    """A node reported a fault (EMCY, drive in FAULT) or stopped answering; `node_id` names it."""
+
+    def __init__(self, node_id: int, message: str) -> None:
+        self.node_id = node_id
+        super().__init__(message)
+
+
+class HeartbeatLost(NodeFault):
+    """A node's heartbeat is older than the allowed age."""
+
+
+class NodeStateError(DriverError):
+    """Nodes did not reach the requested NMT or drive state in time."""
+
+
+class CMMError(DriverError):
+    """The CMM reported an error or its answer could not be used."""
+
+
+class CMMTimeout(CMMError):
+    """The CMM did not finish a measurement in time."""
