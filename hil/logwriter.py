@@ -1,0 +1,163 @@
+"""The MCAP writer: a bounded queue drained by one writer thread, so logging never blocks the control loop.
+
+Like mcap's protobuf writer: a topic -> channel cache, `time.time_ns()` log times by default, a context manager
+and an idempotent `finish()`. Chunks are closed and the file fsynced at least every `flush_interval_s`
+(default 0.5 s), so a killed process loses at most about that much. When the queue is full, messages are dropped
+and counted, and the count is logged as an event once the writer catches up: never silently.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import threading
+import time
+from collections.abc import Mapping
+from typing import IO, Any
+
+from mcap.writer import CompressionType, Writer
+
+from hil import logformat as fmt
+
+logger = logging.getLogger(__name__)
+_STOP = object()
+
+
+class LogWriter:
+    """Writes JSON messages to an MCAP file or stream off the caller's thread."""
+
+    def __init__(self, output: str | os.PathLike[str] | IO[bytes], *, queue_size: int = 200_000,
+                 flush_interval_s: float = 0.5, chunk_size: int = 256 * 1024,
+                 metadata: Mapping[str, Mapping[str, str]] | None = None) -> None:
+        self._owns_stream = isinstance(output, str | os.PathLike)
+        self._stream: IO[bytes] = open(output, "wb") if isinstance(output, str | os.PathLike) else output  # noqa: SIM115
+        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile=fmt.PROFILE, library=f"stewart-hil/{_version()}")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
+        self._flush_interval_s = flush_interval_s
+        self._lock = threading.Lock()
+        self._finished = False
+        self.dropped = 0
+        self._dropped_reported = 0
+        self.written = 0
+        self.error: BaseException | None = None
+        for name, record in (metadata or {}).items():
+            self._writer.add_metadata(name, dict(record))
+        self._thread = threading.Thread(target=self._run, name="stewart-log-writer", daemon=True)
+        self._thread.start()
+
+    def __enter__(self) -> LogWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.finish()
+
+    def log(self, topic: str, payload: Mapping[str, Any], log_time_ns: int | None = None) -> bool:
+        """Queue one message (never blocks); returns False and counts it when the queue is full or closed."""
+        if self._finished:
+            self.dropped += 1
+            return False
+        try:
+            self._queue.put_nowait((topic, time.time_ns() if log_time_ns is None else log_time_ns, payload))
+        except queue.Full:
+            self.dropped += 1
+            return False
+        return True
+
+    def event(self, message: str, level: int = fmt.LOG_INFO, time_ns: int | None = None) -> bool:
+        """Queue a foxglove.Log event."""
+        now = time.time_ns() if time_ns is None else time_ns
+        return self.log(fmt.TOPIC_EVENTS, fmt.log_event(message, now, level), now)
+
+    def metadata(self, name: str, record: Mapping[str, str]) -> None:
+        """Queue a metadata record (strings only)."""
+        self._queue.put(("__metadata__", 0, (name, {str(k): str(v) for k, v in record.items()})))
+
+    @property
+    def pending(self) -> int:
+        """Messages queued but not yet written."""
+        return self._queue.qsize()
+
+    def finish(self) -> None:
+        """Write everything queued, the summary and the footer, and close the file; safe to call twice."""
+        with self._lock:
+            if self._finished:
+                return
+            self._finished = True
+        self._queue.put(_STOP)
+        self._thread.join()
+        try:
+            self._report_drops(force=True)
+            self._writer.finish()
+            self._stream.flush()
+            if self._owns_stream:
+                os.fsync(self._stream.fileno())
+        finally:
+            if self._owns_stream:
+                self._stream.close()
+
+    def _channel(self, topic: str) -> int:
+        channel = self._channels.get(topic)
+        if channel is None:
+            schema_name = fmt.TOPIC_SCHEMAS.get(topic, "")
+            schema_id = self._schemas.get(schema_name, 0)
+            if schema_name and not schema_id:
+                schema_id = self._writer.register_schema(schema_name, "jsonschema",
+                                                         fmt.encode(fmt.SCHEMAS[schema_name]))
+                self._schemas[schema_name] = schema_id
+            channel = self._writer.register_channel(topic, "json", schema_id)
+            self._channels[topic] = channel
+        return channel
+
+    def _write(self, item: Any) -> None:
+        topic, log_time, payload = item
+        if topic == "__metadata__":
+            self._writer.add_metadata(*payload)
+            return
+        self._writer.add_message(self._channel(topic), log_time, fmt.encode(payload), log_time)
+        self.written += 1
+
+    def _report_drops(self, force: bool = False) -> None:
+        dropped = self.dropped
+        if dropped > self._dropped_reported and (force or self._queue.qsize() < self._queue.maxsize // 2):
+            now = time.time_ns()
+            text = f"log writer dropped {dropped - self._dropped_reported} messages under back-pressure ({dropped} in all)"
+            self._write((fmt.TOPIC_EVENTS, now, fmt.log_event(text, now, fmt.LOG_WARNING)))
+            logger.warning(text)
+            self._dropped_reported = dropped
+
+    def _run(self) -> None:
+        next_flush = time.monotonic() + self._flush_interval_s
+        try:
+            while True:
+                timeout = max(0.0, next_flush - time.monotonic())
+                try:
+                    item = self._queue.get(timeout=timeout)
+                except queue.Empty:
+                    item = None
+                if item is _STOP:
+                    return
+                if item is not None:
+                    self._write(item)
+                if time.monotonic() >= next_flush:
+                    self._report_drops()
+                    self._writer.flush()
+                    if self._owns_stream:
+                        os.fsync(self._stream.fileno())
+                    next_flush = time.monotonic() + self._flush_interval_s
+        except BaseException as error:  # keep the error for the owner; never die silently
+            self.error = error
+            logger.exception("MCAP log writer failed; further messages are dropped")
+            self._finished = True
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("stewart-hil")
+    except PackageNotFoundError:
+        return "0+unknown"

@@ -1,0 +1,82 @@
+"""The MCAP writer: round trip through BytesIO and a file, idempotent finish, time flushes, back-pressure."""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from pathlib import Path
+
+from mcap.reader import make_reader
+
+from hil import logformat as fmt
+from hil.logwriter import LogWriter
+
+
+def test_round_trip_through_bytesio_with_schemas_and_metadata() -> None:
+    buffer = io.BytesIO()
+    with LogWriter(buffer, metadata={fmt.META_SOFTWARE: {"name": "stewart-hil"}}) as writer:
+        for i in range(1000):
+            writer.log(fmt.TOPIC_READINGS, {"t_ns": i, "readings_mm": [float(i)] * 6, "age_ns": [0] * 6})
+        writer.event("hello")
+        writer.metadata(fmt.META_CONFIG, {"rate_hz": 500})
+    writer.finish()  # idempotent
+    buffer.seek(0)
+    reader = make_reader(buffer)
+    summary = reader.get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count == 1001
+    messages = list(reader.iter_messages(topics=[fmt.TOPIC_READINGS]))
+    assert [json.loads(m[2].data)["t_ns"] for m in messages] == list(range(1000))
+    schema, channel, _ = messages[0]
+    assert schema is not None and schema.name == "stewart.LegReadings" and schema.encoding == "jsonschema"
+    assert channel.message_encoding == "json"
+    metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert metadata[fmt.META_SOFTWARE] == {"name": "stewart-hil"} and metadata[fmt.META_CONFIG] == {"rate_hz": "500"}
+
+
+def test_time_flush_makes_messages_readable_before_finish(tmp_path: Path) -> None:
+    path = tmp_path / "live.mcap"
+    writer = LogWriter(path, flush_interval_s=0.05)
+    try:
+        writer.log(fmt.TOPIC_READINGS, {"t_ns": 1, "readings_mm": [0.0] * 6, "age_ns": [0] * 6})
+        deadline = time.monotonic() + 5.0
+        seen = 0
+        while time.monotonic() < deadline and not seen:
+            time.sleep(0.05)
+            contents = fmt.read_log(path)
+            seen = len(contents.topic(fmt.TOPIC_READINGS))
+        assert seen == 1 and not contents.complete  # recovered from an unfinished file
+    finally:
+        writer.finish()
+    assert fmt.read_log(path).complete
+
+
+class StalledStream(io.BytesIO):
+    """A stream whose writes block until released: a stalled disk."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.release = False
+
+    def write(self, data) -> int:  # type: ignore[no-untyped-def,override]
+        while not self.release:
+            time.sleep(0.001)
+        return super().write(data)
+
+
+def test_stalled_writer_never_blocks_and_drops_are_counted_and_logged() -> None:
+    stream = StalledStream()
+    stream.release = True
+    writer = LogWriter(stream, queue_size=100, flush_interval_s=0.01, chunk_size=64)
+    stream.release = False
+    start = time.perf_counter()
+    accepted = sum(writer.log(fmt.TOPIC_SETPOINTS, {"t_ns": i, "setpoints_mm": [0.0] * 6}) for i in range(5000))
+    elapsed = time.perf_counter() - start
+    assert elapsed < 2.0  # 5000 non-blocking calls; a blocking writer would hang here forever
+    assert writer.dropped == 5000 - accepted and writer.dropped > 4000
+    stream.release = True
+    writer.finish()
+    stream.seek(0)
+    events = [json.loads(m[2].data)["message"] for m in make_reader(stream).iter_messages(topics=[fmt.TOPIC_EVENTS])]
+    assert any(f"({writer.dropped} in all)" in e for e in events)
