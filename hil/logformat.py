@@ -201,7 +201,7 @@ def read_log(path: str | os.PathLike[str], topics: Sequence[str] | None = None) 
     channels: dict[int, str] = {}
     wanted = set(topics) if topics is not None else None
     try:
-        handle = open(source, "rb")
+        handle = open(source, "rb")  # noqa: SIM115 - closed by the with-block below
     except OSError as error:
         raise LogFormatError(f"{source}: cannot open the log: {error.strerror}. Fix: give an existing .mcap file") from None
     records = 0
