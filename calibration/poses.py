@@ -1,0 +1,150 @@
+"""Calibration pose sets inside the workspace box and the stroke limits (mm, rad).
+
+- `factorial_poses`: the 2^6 = 64 corners of the workspace box (a corner outside the stroke is pulled
+  toward home until it fits);
+- `random_poses`: uniform in the box, rejecting poses outside the stroke;
+- `coordinate_exchange`: starts from random poses and, pose by pose and coordinate by coordinate, moves
+  each coordinate to the level (of `levels` across the box) that most improves the chosen index of the
+  whole set (see `calibration.observability`), until a full pass changes nothing.
+Every pose keeps `margin_mm` between each reading and its stroke ends, so a geometry that deviates from
+nominal by its tolerance still reaches it.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from calibration.errors import CalibrationError
+from calibration.model import ModelSpec, model_mask
+from calibration.observability import INDEX_KINDS, contributions, index_from_eigenvalues, information
+from kinematics import Geometry, readings_from_poses
+
+Poses = NDArray[np.float64]  # (N, 6) mm, rad
+DEFAULT_MARGIN_MM = 10.0
+METHODS = ("factorial", "random", "coordinate-exchange")
+
+
+def within_stroke(geometry: Geometry, poses: ArrayLike, margin_mm: float = DEFAULT_MARGIN_MM) -> NDArray[np.bool_]:
+    """True (N,) where every reading is at least `margin_mm` inside its stroke."""
+    readings = readings_from_poses(geometry, poses)
+    ok: NDArray[np.bool_] = np.all((readings >= geometry.stroke[:, 0] + margin_mm)
+                                   & (readings <= geometry.stroke[:, 1] - margin_mm), axis=1)
+    return ok
+
+
+def factorial_poses(geometry: Geometry, margin_mm: float = DEFAULT_MARGIN_MM) -> Poses:
+    """The 64 corners of the workspace box (mm, rad); corners outside the stroke are pulled toward home."""
+    lo, hi = geometry.workspace_min, geometry.workspace_max
+    corners = np.array([[hi[j] if bit else lo[j] for j, bit in enumerate(bits)]
+                        for bits in itertools.product((0, 1), repeat=6)])
+    ok = within_stroke(geometry, corners, margin_mm)
+    for i in np.flatnonzero(~ok):
+        low, high = 0.0, 1.0  # fraction of the way from home to the corner
+        for _ in range(40):
+            mid = 0.5 * (low + high)
+            if within_stroke(geometry, geometry.home + mid * (corners[i] - geometry.home), margin_mm)[0]:
+                low = mid
+            else:
+                high = mid
+        corners[i] = geometry.home + low * (corners[i] - geometry.home)
+    if not within_stroke(geometry, corners, margin_mm).all():
+        raise CalibrationError("home itself is not inside the stroke margin. Fix: check workspace.home")
+    return corners
+
+
+def random_poses(geometry: Geometry, count: int, rng: np.random.Generator,
+                 margin_mm: float = DEFAULT_MARGIN_MM) -> Poses:
+    """`count` poses uniform in the workspace box (mm, rad), all inside the stroke margin."""
+    if count < 1:
+        raise CalibrationError(f"pose count must be at least 1, got {count}")
+    lo, hi = geometry.workspace_min, geometry.workspace_max
+    found: list[Poses] = []
+    total, tries = 0, 0
+    while total < count:
+        batch = lo + (hi - lo) * rng.random((max(2 * (count - total), 16), 6))
+        batch = batch[within_stroke(geometry, batch, margin_mm)]
+        found.append(batch)
+        total += len(batch)
+        tries += 1
+        if tries > 1000:
+            raise CalibrationError("almost no pose of the workspace box lies inside the stroke. "
+                                   "Fix: check the geometry's workspace and stroke")
+    return np.concatenate(found)[:count]
+
+
+class ExchangeResult(NamedTuple):
+    """Poses (N, 6) mm/rad, the index after each pass, and the number of passes."""
+
+    poses: Poses
+    history: list[float]
+    passes: int
+
+
+def coordinate_exchange(geometry: Geometry, count: int, rng: np.random.Generator, index: str = "nai",
+                        model: ModelSpec = "48", levels: int = 9, max_passes: int = 30,
+                        margin_mm: float = DEFAULT_MARGIN_MM, start: ArrayLike | None = None,
+                        progress: Callable[[int, float], None] | None = None) -> ExchangeResult:
+    """Maximise the index ("nai", "dopt", "condition") of `count` poses by coordinate exchange (mm, rad)."""
+    if index not in INDEX_KINDS:
+        raise CalibrationError(f"unknown index {index!r}. Fix: use one of {', '.join(INDEX_KINDS)}")
+    mask = model_mask(model)
+    poses = random_poses(geometry, count, rng, margin_mm) if start is None else np.array(start, dtype=np.float64)
+    if len(poses) * 6 < mask.sum():
+        raise CalibrationError(f"{len(poses)} poses cannot identify {int(mask.sum())} parameters; "
+                               f"give at least {-(-int(mask.sum()) // 6)}")
+    blocks = contributions(geometry, poses, mask)
+    info = information(blocks)
+    current = float(index_from_eigenvalues(np.linalg.eigvalsh(info), index))
+    grid = np.linspace(geometry.workspace_min, geometry.workspace_max, levels)  # (levels, 6)
+    history = [current]
+    passes = 0
+    for passes in range(1, max_passes + 1):
+        changed = 0
+        for k in rng.permutation(len(poses)):
+            for j in rng.permutation(6):
+                candidates = np.repeat(poses[k][None], levels, axis=0)
+                candidates[:, j] = grid[:, j]
+                ok = within_stroke(geometry, candidates, margin_mm)
+                if not ok.any():
+                    continue
+                candidates = candidates[ok]
+                new = contributions(geometry, candidates, mask)
+                trial = (info - blocks[k].T @ blocks[k])[None] + np.einsum("cij,cik->cjk", new, new)
+                values = index_from_eigenvalues(np.linalg.eigvalsh(trial), index)
+                best = int(np.argmax(values))
+                if values[best] > current * (1 + 1e-9) + 1e-300 * (current == 0):
+                    poses[k] = candidates[best]
+                    blocks[k] = new[best]
+                    info = trial[best]
+                    current = float(values[best])
+                    changed += 1
+        info = information(blocks)  # refresh against drift of the rank-6 updates
+        current = float(index_from_eigenvalues(np.linalg.eigvalsh(info), index))
+        history.append(current)
+        if progress is not None:
+            progress(passes, current)
+        if changed == 0:
+            break
+    return ExchangeResult(poses, history, passes)
+
+
+def generate_poses(method: str, geometry: Geometry, count: int | None, rng: np.random.Generator,
+                   index: str = "nai", model: ModelSpec = "48", margin_mm: float = DEFAULT_MARGIN_MM) -> Poses:
+    """Poses by method name: "factorial" (64, count must be None or 64), "random", "coordinate-exchange"."""
+    if method == "factorial":
+        if count not in (None, 64):
+            raise CalibrationError(f"factorial always gives the 64 corners of the workspace box, not {count}. "
+                                   "Fix: leave out -n or use --method random/coordinate-exchange")
+        return factorial_poses(geometry, margin_mm)
+    if count is None:
+        count = 100
+    if method == "random":
+        return random_poses(geometry, count, rng, margin_mm)
+    if method == "coordinate-exchange":
+        return coordinate_exchange(geometry, count, rng, index, model, margin_mm=margin_mm).poses
+    raise CalibrationError(f"unknown method {method!r}. Fix: use one of {', '.join(METHODS)}")
