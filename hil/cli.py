@@ -11,6 +11,7 @@ from collections.abc import Sequence
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "ik": ("kinematics.cli", "inverse kinematics: pose -> six sensor readings"),
     "fk": ("kinematics.cli", "forward kinematics: six sensor readings -> pose"),
+    "sim": ("sim_backend.cli", "simulated hexapod (CAN legs, CMM on a pty) as its own process"),
 }
 
 
