@@ -1,0 +1,44 @@
+"""`FastSlcanBus`: python-can's slcan interface with a chunked reader, for 500 Hz over a serial CAN adapter.
+
+python-can's `slcanBus` reads the serial port one byte per `read(1)` call: about 3 µs per byte, ~0.3 ms for
+the six encoder TPDOs of one SYNC. This subclass changes only `_read`: it takes everything the port holds in
+one call and hands out one line at a time (~25 µs for the same six frames; benchmarks/bench_can.py).
+Wire protocol, constructor arguments and behaviour are python-can's. Registered as the python-can interface
+`stewart_slcan` (entry point), so `can.Bus(interface="stewart_slcan", channel=PORT, bitrate=...)` works.
+"""
+
+from __future__ import annotations
+
+import serial
+from can.interfaces.slcan import slcanBus
+
+class FastSlcanBus(slcanBus):
+    """python-can's slcan bus with a chunked serial reader; same arguments as `can.interfaces.slcan.slcanBus`."""
+
+    def _pop_line(self) -> str | None:
+        buf = self._buffer
+        cr, bel = buf.find(b"\r"), buf.find(b"\a")
+        end = cr if bel < 0 or 0 <= cr < bel else bel
+        if end < 0:
+            return None
+        line = buf[:end + 1].decode("ascii", "replace")
+        del buf[:end + 1]
+        return line
+
+    def _read(self, timeout: float | None) -> str | None:
+        """The next line from the adapter (terminator included), or None after `timeout` s."""
+        line = self._pop_line()
+        if line is not None:
+            return line
+        port = self.serialPortOrig
+        deadline = serial.Timeout(timeout)
+        while True:
+            waiting = port.in_waiting
+            chunk = port.read(waiting if waiting else 1)
+            if chunk:
+                self._buffer.extend(chunk)
+                line = self._pop_line()
+                if line is not None:
+                    return line
+            elif deadline.expired():
+                return None

@@ -1,0 +1,79 @@
+"""`stewart sim`: run the simulated hexapod as its own process until SIGINT/SIGTERM.
+
+Writes the endpoints JSON (can_interface, can_channel, can_bitrate, cmm_port, ...) once everything
+listens, prints it on stdout, and the truth file if asked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from types import FrameType
+
+from drivers import can_protocol as cp
+from sim_backend.plant import PlantConfig
+from sim_backend.simulator import TRANSPORTS, SimConfig, SimError, Simulator
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The parser of `stewart sim`."""
+    parser = argparse.ArgumentParser(
+        prog="stewart sim",
+        description="Simulated hexapod (legs, encoders, drives on CAN; CMM on a pty) for the controller to drive.",
+        epilog="The controller connects with the endpoints file: e.g. "
+               "can.Bus(interface=ep['can_interface'], channel=ep['can_channel'], bitrate=ep['can_bitrate']).")
+    parser.add_argument("--transport", choices=TRANSPORTS, default="slcan",
+                        help="slcan: serial CAN adapter on a pty (default); virtual: python-can virtual bus "
+                             "(same process only); socketcan: a vcan interface")
+    parser.add_argument("--channel", default=None,
+                        help="virtual channel name or socketcan interface (default stewart-sim / vcan0)")
+    parser.add_argument("--bitrate", type=int, default=cp.BITRATE, help="CAN bit rate in bit/s (default 1000000)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the true geometry, CMM frame and noises")
+    parser.add_argument("--geometry", default=None, help="nominal geometry TOML (default configs/default.toml)")
+    parser.add_argument("--truth", default=None, help="write the TRUE geometry here (evaluation only)")
+    parser.add_argument("--endpoints", default=None, help="write the endpoints JSON here")
+    parser.add_argument("--slcan-ports", type=int, default=1, help="number of slcan adapters on the bus")
+    parser.add_argument("--cmm-time", type=float, default=0.3, help="CMM measuring time in s (default 0.3)")
+    parser.add_argument("--cmm-noise", type=float, default=0.005, help="CMM noise per coordinate, mm (1 sigma)")
+    parser.add_argument("--encoder-noise", type=float, default=0.0005, help="encoder noise, mm (1 sigma)")
+    parser.add_argument("--bandwidth", type=float, default=15.0, help="leg servo bandwidth in Hz")
+    parser.add_argument("--duration", type=float, default=None, help="stop after this many s (default: run until signalled)")
+    return parser
+
+
+def main(argv: Sequence[str]) -> int:
+    """Run `stewart sim`; argv[0] is the subcommand name. Returns the exit code."""
+    args = build_parser().parse_args(list(argv)[1:])
+    channel = args.channel or ("vcan0" if args.transport == "socketcan" else "stewart-sim")
+    plant = PlantConfig(bandwidth_hz=args.bandwidth, encoder_noise_mm=args.encoder_noise,
+                        cmm_noise_mm=args.cmm_noise, cmm_time_s=args.cmm_time)
+    config = SimConfig(transport=args.transport, channel=channel, bitrate=args.bitrate, seed=args.seed,
+                       geometry_path=args.geometry, truth_path=args.truth, plant=plant,
+                       slcan_ports=args.slcan_ports)
+    done = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        done.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        sim = Simulator(config)
+        sim.start()
+    except (SimError, OSError, ValueError) as exc:
+        print(f"stewart sim: {exc}", file=sys.stderr)
+        return 2
+    try:
+        if args.transport == "virtual":
+            print("stewart sim: note: a virtual bus is only reachable from this process", file=sys.stderr)
+        if args.endpoints:
+            sim.write_endpoints(args.endpoints)
+        print(json.dumps(sim.endpoints()), flush=True)
+        done.wait(args.duration)
+    finally:
+        sim.stop()
+    return 0

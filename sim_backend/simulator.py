@@ -1,0 +1,225 @@
+"""`Simulator`: the stand-in hardware (plant + twelve CANopen nodes + CMM), in-process or as `stewart sim`.
+
+    with Simulator(SimConfig(transport="virtual", channel="t1", seed=3)) as sim:
+        with can.Bus(interface="virtual", channel="t1") as bus, LegNetwork(bus) as legs:
+            ...                                    # the controller's code, unchanged
+        sim.drop_encoder(2)                        # fault injection, legs 1-based
+        sim.true_pose()                            # evaluation only
+
+Transports: "virtual" (python-can virtual bus, same process), "slcan" (pseudo-terminals emulating serial
+CAN adapters, for a sim in its own process), "socketcan" (a vcan interface). `endpoints()` says how a
+controller connects: can_interface, can_channel, can_bitrate, cmm_port (+ extra slcan ports).
+The true geometry goes to `truth_path` (geometry TOML) for evaluation only.
+Threads: sim-timer, one receive thread per link, sim-cmm; all joined by `stop()`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+import numpy as np
+from numpy.typing import NDArray
+
+import kinematics
+from drivers import can_protocol as cp
+from sim_backend.cmm_server import CMMServer
+from sim_backend.nodes import Frame, LegNodes
+from sim_backend.plant import Plant, PlantConfig
+from sim_backend.transports import BusLink, CallbackStation, Hub, SlcanPtyLink
+
+TRANSPORTS = ("virtual", "slcan", "socketcan")
+
+
+class SimError(RuntimeError):
+    """The simulator could not start (bad transport, no vcan, bad geometry)."""
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """How to run the simulator: transport, channel, bit rate, seed, geometry, truth file, plant settings."""
+
+    transport: str = "virtual"
+    channel: str = "stewart-sim"  # virtual channel name, or socketcan interface (e.g. vcan0)
+    bitrate: int = cp.BITRATE
+    seed: int = 0
+    geometry_path: str | None = None  # default: kinematics.default_geometry_path()
+    truth_path: str | None = None
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    slcan_ports: int = 1  # several adapters on the same bus (e.g. one for a logger)
+    tick_s: float = 0.005
+
+
+class Simulator:
+    """The simulated hexapod and its hardware; a context manager (see the module docstring)."""
+
+    def __init__(self, config: SimConfig | None = None, **overrides: Any) -> None:
+        self.config = dataclasses.replace(config or SimConfig(), **overrides)
+        if self.config.transport not in TRANSPORTS:
+            raise SimError(f"unknown transport {self.config.transport!r}; choose one of {', '.join(TRANSPORTS)}")
+        path = self.config.geometry_path or kinematics.default_geometry_path()
+        self.nominal = kinematics.load_geometry(path)
+        self.plant = Plant(self.nominal, self.config.seed, self.config.plant, time.monotonic_ns())
+        self.hub = Hub()
+        self.nodes = LegNodes(self.plant, self._from_nodes)
+        self._node_station = CallbackStation("nodes", self.nodes.deliver)
+        self.hub.attach(self._node_station)
+        self.cmm = CMMServer(self._measure_balls, self.config.plant.cmm_time_s, f"SIMCMM,{self.config.seed}")
+        self.bus: can.BusABC | None = None
+        self.links: list[BusLink | SlcanPtyLink] = []
+        self._stop = threading.Event()
+        self._timer: threading.Thread | None = None
+        self._started = False
+
+    # --- life cycle ---------------------------------------------------------------------------------
+
+    def start(self) -> Simulator:
+        """Open the transport, boot the nodes, start the CMM and the timer."""
+        if self._started:
+            return self
+        if self.config.truth_path:
+            kinematics.save_geometry(self.true_geometry, self.config.truth_path,
+                                     comment=f"TRUE geometry of the simulator (seed {self.config.seed}); "
+                                             "for evaluation only, never read by the controller")
+        kinematics.warm_up(self.true_geometry)
+        if self.config.transport == "slcan":
+            for k in range(max(1, self.config.slcan_ports)):
+                self.links.append(SlcanPtyLink(self.hub, self.config.bitrate, name=f"slcan{k}"))
+        else:
+            try:
+                if self.config.transport == "virtual":
+                    self.bus = can.Bus(interface="virtual", channel=self.config.channel)
+                else:
+                    self.bus = can.Bus(interface="socketcan", channel=self.config.channel)
+            except (OSError, can.CanError, ValueError) as exc:
+                raise SimError(f"cannot open {self.config.transport} channel {self.config.channel!r}: {exc}; "
+                               "for socketcan create it first: ip link add dev vcan0 type vcan && "
+                               "ip link set up vcan0") from exc
+            self.links.append(BusLink(self.hub, self.bus))
+        for link in self.links:
+            self.hub.attach(link)
+            link.start()
+        self.cmm.start()
+        self.nodes.boot()
+        self._stop.clear()
+        self._timer = threading.Thread(target=self._run_timer, name="sim-timer", daemon=True)
+        self._timer.start()
+        self._started = True
+        return self
+
+    def stop(self) -> None:
+        """Stop all threads, close the ptys and the sim's own bus (idempotent)."""
+        self._stop.set()
+        if self._timer is not None:
+            self._timer.join(timeout=5.0)
+            self._timer = None
+        for link in self.links:
+            self.hub.detach(link)
+            link.stop()
+        self.links = []
+        self.cmm.stop()
+        if self.bus is not None:
+            self.bus.shutdown()
+            self.bus = None
+        self._started = False
+
+    def __enter__(self) -> Simulator:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _run_timer(self) -> None:
+        while not self._stop.wait(self.config.tick_s):
+            self.nodes.tick()
+
+    def _from_nodes(self, frames: list[Frame]) -> None:
+        self.hub.transmit(self._node_station, frames)
+
+    def _measure_balls(self) -> dict[str, NDArray[np.float64]]:
+        with self.nodes.lock:
+            self.plant.advance(time.monotonic_ns())
+            return self.plant.ball_coordinates()
+
+    # --- what a controller needs to connect ------------------------------------------------------------
+
+    def endpoints(self) -> dict[str, Any]:
+        """How to reach the sim: can_interface, can_channel, can_bitrate, cmm_port, and extras."""
+        if self.config.transport == "slcan":
+            ports = [link.port for link in self.links if isinstance(link, SlcanPtyLink)]
+            channel = ports[0] if ports else ""
+        else:
+            ports, channel = [], self.config.channel
+        return {
+            "can_interface": self.config.transport, "can_channel": channel, "can_bitrate": self.config.bitrate,
+            "cmm_port": self.cmm.port, "can_channels": ports or [channel], "transport": self.config.transport,
+            "seed": self.config.seed, "pid": os.getpid(), "truth": self.config.truth_path,
+            "ball_ids": [f"P{k + 1}" for k in range(len(self.nominal.balls_platform))]
+            + [f"B{k + 1}" for k in range(len(self.nominal.balls_base))],
+        }
+
+    def write_endpoints(self, path: str | os.PathLike[str]) -> None:
+        """Write `endpoints()` as JSON, atomically."""
+        kinematics.atomic_write_text(path, json.dumps(self.endpoints(), indent=2) + "\n")
+
+    # --- truth (evaluation only) ---------------------------------------------------------------------
+
+    @property
+    def true_geometry(self) -> kinematics.Geometry:
+        """The hidden true geometry."""
+        return self.plant.true_geometry
+
+    def true_pose(self) -> NDArray[np.float64]:
+        """The platform's true pose now (6,) mm, rad."""
+        with self.nodes.lock:
+            self.plant.advance(time.monotonic_ns())
+            return self.plant.true_pose()
+
+    def true_readings(self) -> NDArray[np.float64]:
+        """The true (noise-free) sensor readings now (6,) mm."""
+        with self.nodes.lock:
+            self.plant.advance(time.monotonic_ns())
+            return self.plant.true_readings()
+
+    # --- fault injection (legs 1-based) ------------------------------------------------------------------
+
+    def drop_encoder(self, leg: int, on: bool = True) -> None:
+        """The encoder of `leg` stops answering SYNC."""
+        self.nodes.set_encoder_fault(_leg(leg), dropped=on)
+
+    def freeze_encoder(self, leg: int, on: bool = True) -> None:
+        """The encoder of `leg` repeats its last TPDO (value and measurement counter frozen)."""
+        self.nodes.set_encoder_fault(_leg(leg), frozen=on)
+
+    def encoder_alarm(self, leg: int, on: bool = True) -> None:
+        """The encoder of `leg` sets its alarm bit and sends EMCY 0x7305 (reset EMCY when cleared)."""
+        self.nodes.set_encoder_fault(_leg(leg), alarm=on)
+
+    def stop_heartbeat(self, node_id: int, on: bool = True) -> None:
+        """Node `node_id` stops (on=False: resumes) sending heartbeats."""
+        self.nodes.set_heartbeat_silent(node_id, on)
+
+    def send_emcy(self, node_id: int, code: int = cp.EMCY_GENERIC, register: int = 0x01,
+                  fault: bool = True) -> None:
+        """Node `node_id` sends an EMCY; a drive with `fault` also goes to FAULT."""
+        self.nodes.send_emcy(node_id, code, register, fault=fault)
+
+    def stick_leg(self, leg: int, on: bool = True) -> None:
+        """Leg `leg` sticks: it stops moving and its drive faults with a following error."""
+        self.nodes.set_leg_stuck(_leg(leg), on)
+
+    def cmm_fault(self, **faults: float) -> None:
+        """Spoil the next CMM answers: corrupt=N, truncate=N, garbage=N, overlong=N, notfound=N, delay_s=S."""
+        self.cmm.inject(**faults)
+
+
+def _leg(leg: int) -> int:
+    if not 1 <= leg <= cp.LEGS:
+        raise ValueError(f"leg must be 1..{cp.LEGS}, got {leg}")
+    return leg - 1
