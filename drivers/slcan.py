@@ -12,6 +12,7 @@ from __future__ import annotations
 import serial
 from can.interfaces.slcan import slcanBus
 
+
 class FastSlcanBus(slcanBus):
     """python-can's slcan bus with a chunked serial reader; same arguments as `can.interfaces.slcan.slcanBus`."""
 
@@ -31,7 +32,7 @@ class FastSlcanBus(slcanBus):
         if line is not None:
             return line
         port = self.serialPortOrig
-        deadline = serial.Timeout(timeout)
+        deadline = serial.Timeout(timeout)  # type: ignore[arg-type]  # None: wait forever
         while True:
             waiting = port.in_waiting
             chunk = port.read(waiting if waiting else 1)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -16,7 +17,19 @@ from types import FrameType
 
 from drivers import can_protocol as cp
 from sim_backend.plant import PlantConfig
-from sim_backend.simulator import TRANSPORTS, SimConfig, SimError, Simulator
+from sim_backend.simulator import TRANSPORTS, SimConfig, SimError, Simulator, control_call
+
+
+def _serve_control(sim: Simulator, done: threading.Event) -> None:
+    """Answer one JSON request per stdin line; stdin closing stops the sim."""
+    for line in sys.stdin:
+        try:
+            request = json.loads(line)
+            reply = control_call(sim, request) if isinstance(request, dict) else {"ok": False, "error": "not an object"}
+        except json.JSONDecodeError as exc:
+            reply = {"ok": False, "error": f"bad JSON: {exc}"}
+        print(json.dumps(reply), flush=True)
+    done.set()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,6 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--cmm-noise", type=float, default=0.005, help="CMM noise per coordinate, mm (1 sigma)")
     parser.add_argument("--encoder-noise", type=float, default=0.0005, help="encoder noise, mm (1 sigma)")
     parser.add_argument("--bandwidth", type=float, default=15.0, help="leg servo bandwidth in Hz")
+    parser.add_argument("--control-stdin", action="store_true",
+                        help="test hook: read JSON fault-injection requests on stdin, answer on stdout; exit at EOF")
+    parser.add_argument("--realtime", type=int, default=0, metavar="PRIO",
+                        help="run with SCHED_FIFO priority PRIO (1-99; needs the right to), like a HIL rig")
     parser.add_argument("--duration", type=float, default=None, help="stop after this many s (default: run until signalled)")
     return parser
 
@@ -61,6 +78,12 @@ def main(argv: Sequence[str]) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    if args.realtime:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.realtime))  # threads inherit it
+        except (OSError, AttributeError) as exc:
+            print(f"stewart sim: cannot get SCHED_FIFO {args.realtime}: {exc}; running at normal priority",
+                  file=sys.stderr)
     try:
         sim = Simulator(config)
         sim.start()
@@ -73,6 +96,8 @@ def main(argv: Sequence[str]) -> int:
         if args.endpoints:
             sim.write_endpoints(args.endpoints)
         print(json.dumps(sim.endpoints()), flush=True)
+        if args.control_stdin:
+            threading.Thread(target=_serve_control, args=(sim, done), name="sim-control", daemon=True).start()
         done.wait(args.duration)
     finally:
         sim.stop()

@@ -12,7 +12,9 @@ monitor and sends due heartbeats. Thread safe: one lock around all node state an
 
 from __future__ import annotations
 
+import functools
 import logging
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -127,8 +129,6 @@ class LegNodes:
 
     def __init__(self, plant: Plant, send: SendFn, clock: Callable[[], int] = time.monotonic_ns,
                  drive_status_every: int = cp.DRIVE_STATUS_EVERY) -> None:
-        import threading
-
         self.plant = plant
         self._send = send
         self._clock = clock
@@ -150,16 +150,22 @@ class LegNodes:
             drv_node = self._make_node(drv_id, "drive")
             self.encoders.append(_Encoder(leg, enc_node, cp.TPDO1_BASE + enc_id))
             self.drives.append(_Drive(leg, drv_node, cp.TPDO1_BASE + drv_id))
-            self._handlers[cp.RPDO1_BASE + drv_id] = lambda d, leg=leg: self._on_setpoint(leg, d)
-            self._handlers[cp.RPDO2_BASE + drv_id] = lambda d, leg=leg: self._on_control(leg, d)
+            self._handlers[cp.RPDO1_BASE + drv_id] = functools.partial(self._on_setpoint, leg)
+            self._handlers[cp.RPDO2_BASE + drv_id] = functools.partial(self._on_control, leg)
         self.network.subscribe(cp.NMT_ID, self._after_nmt)
 
     def _make_node(self, node_id: int, role: str) -> canopen.LocalNode:
         od = canopen.import_od(str(cp.eds_path(role)), node_id=node_id)
         node = canopen.LocalNode(node_id, od)
         node.associate_network(self.network)  # type: ignore[arg-type]
-        node.add_read_callback(lambda index, subindex, od: self._sdo_read(node_id, index))
-        node.add_write_callback(lambda index, subindex, od, data: self._sdo_write(node_id, index, data))
+        def read(index: int, subindex: int, od: object) -> int | None:
+            return self._sdo_read(node_id, index)
+
+        def write(index: int, subindex: int, od: object, data: bytes) -> None:
+            self._sdo_write(node_id, index, data)
+
+        node.add_read_callback(read)
+        node.add_write_callback(write)
         self.nodes[node_id] = node
         return node
 

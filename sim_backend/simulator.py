@@ -187,6 +187,12 @@ class Simulator:
             self.plant.advance(time.monotonic_ns())
             return self.plant.true_readings()
 
+    def true_balls(self) -> dict[str, NDArray[np.float64]]:
+        """The tooling balls now, noise-free, in the CMM frame (mm)."""
+        with self.nodes.lock:
+            self.plant.advance(time.monotonic_ns())
+            return self.plant.ball_coordinates(noise=False)
+
     # --- fault injection (legs 1-based) ------------------------------------------------------------------
 
     def drop_encoder(self, leg: int, on: bool = True) -> None:
@@ -214,9 +220,44 @@ class Simulator:
         """Leg `leg` sticks: it stops moving and its drive faults with a following error."""
         self.nodes.set_leg_stuck(_leg(leg), on)
 
+    def clear_faults(self) -> None:
+        """Undo every injected fault (drive faults stay latched until the host resets them)."""
+        for leg in range(1, cp.LEGS + 1):
+            self.nodes.set_encoder_fault(leg - 1, dropped=False, frozen=False, alarm=False)
+            self.nodes.set_leg_stuck(leg - 1, False)
+        for node_id in cp.all_node_ids():
+            self.nodes.set_heartbeat_silent(node_id, False)
+        self.cmm.inject(corrupt=0, truncate=0, garbage=0, overlong=0, notfound=0, delay_s=0.0)
+
     def cmm_fault(self, **faults: float) -> None:
         """Spoil the next CMM answers: corrupt=N, truncate=N, garbage=N, overlong=N, notfound=N, delay_s=S."""
         self.cmm.inject(**faults)
+
+
+CONTROL_CALLS = frozenset({
+    "drop_encoder", "freeze_encoder", "encoder_alarm", "stop_heartbeat", "send_emcy", "stick_leg", "cmm_fault",
+    "clear_faults", "true_pose", "true_readings", "true_balls", "endpoints",
+})
+
+
+def control_call(sim: Simulator, request: dict[str, Any]) -> dict[str, Any]:
+    """Run one control request {"call": NAME, "args": [...], "kwargs": {...}} (fault hooks, truth for tests)."""
+    name = request.get("call")
+    if name not in CONTROL_CALLS:
+        return {"ok": False, "error": f"unknown call {name!r}; allowed: {', '.join(sorted(CONTROL_CALLS))}"}
+    try:
+        result = getattr(sim, str(name))(*request.get("args", []), **request.get("kwargs", {}))
+    except (TypeError, ValueError, KeyError) as exc:
+        return {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+    return {"ok": True, "result": _jsonable(result)}
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    return value
 
 
 def _leg(leg: int) -> int:
