@@ -24,7 +24,13 @@ from kinematics.geometry import (
     load_geometry,
     save_geometry,
 )
-from kinematics.ik import IKResult, inverse_kinematics, lengths_from_readings, readings_from_poses
+from kinematics.ik import (
+    IKResult,
+    inverse_kinematics,
+    lengths_from_readings,
+    readings_for_pose,
+    readings_from_poses,
+)
 from kinematics.jacobian import (
     characteristic_length,
     error_jacobian,
@@ -62,6 +68,6 @@ __all__ = [
     "geometry_from_dict", "geometry_from_vector", "geometry_to_toml", "inverse_kinematics", "leg_jacobian",
     "leg_jacobians", "lengths_from_readings", "load_geometry", "parameter_sigmas", "parameter_vector",
     "plausibility_envelope", "pose_from_display", "pose_to_display", "quaternion_from_euler",
-    "raise_for_batch", "readings_from_poses", "rotation_matrices", "rotation_matrix", "save_geometry",
+    "raise_for_batch", "readings_for_pose", "readings_from_poses", "rotation_matrices", "rotation_matrix", "save_geometry",
     "scaled_condition", "select_parameters", "transform_points", "warm_up",
 ]

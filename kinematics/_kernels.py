@@ -176,3 +176,22 @@ def leg_jacobians(base: np.ndarray, platform: np.ndarray, poses: np.ndarray,
     for n in nb.prange(poses.shape[0]):
         rot = np.empty((3, 3))
         lengths_and_jacobian(base, platform, poses[n], lengths[n], jacobians[n], rot)
+
+
+@_jit
+def ik_one(base: np.ndarray, platform: np.ndarray, offset: np.ndarray, scale: np.ndarray, stroke: np.ndarray,
+           pose: np.ndarray, out: np.ndarray) -> bool:
+    """Sensor readings (6,) of one pose into `out`; returns True when all lie within the stroke."""
+    rot = np.empty((3, 3))
+    rotation_into(pose[3], pose[4], pose[5], rot)
+    inside = True
+    for i in range(6):
+        ax, ay, az = platform[i, 0], platform[i, 1], platform[i, 2]
+        lx = rot[0, 0] * ax + rot[0, 1] * ay + rot[0, 2] * az + pose[0] - base[i, 0]
+        ly = rot[1, 0] * ax + rot[1, 1] * ay + rot[1, 2] * az + pose[1] - base[i, 1]
+        lz = rot[2, 0] * ax + rot[2, 1] * ay + rot[2, 2] * az + pose[2] - base[i, 2]
+        reading = (np.sqrt(lx * lx + ly * ly + lz * lz) - offset[i]) / (1.0 + scale[i])
+        out[i] = reading
+        if not (stroke[i, 0] <= reading <= stroke[i, 1]):
+            inside = False
+    return inside

@@ -7,6 +7,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from kinematics import _kernels as k
 from kinematics.geometry import Geometry
 from kinematics.pose import Poses, rotation_matrices
 
@@ -39,3 +40,11 @@ def readings_from_poses(geometry: Geometry, poses: ArrayLike) -> NDArray[np.floa
 def lengths_from_readings(geometry: Geometry, readings: ArrayLike) -> NDArray[np.float64]:
     """Leg lengths in mm from sensor readings in mm: offset + (1 + scale)·reading."""
     return geometry.offset + (1.0 + geometry.scale) * np.asarray(readings, dtype=np.float64)
+
+
+def readings_for_pose(geometry: Geometry, pose: ArrayLike) -> tuple[NDArray[np.float64], bool]:
+    """Readings (6,) mm of one pose (mm, rad) and whether all lie within the stroke; compiled, for the loop."""
+    out = np.empty(6)
+    inside = k.ik_one(geometry.base, geometry.platform, geometry.offset, geometry.scale, geometry.stroke,
+                      np.asarray(pose, dtype=np.float64), out)
+    return out, bool(inside)

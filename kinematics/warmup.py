@@ -6,7 +6,7 @@ import numpy as np
 
 from kinematics.fk import forward_kinematics, forward_kinematics_batch
 from kinematics.geometry import Geometry
-from kinematics.ik import readings_from_poses
+from kinematics.ik import readings_for_pose, readings_from_poses
 from kinematics.jacobian import error_jacobian
 
 
@@ -15,5 +15,6 @@ def warm_up(geometry: Geometry) -> None:
     home = np.asarray(geometry.home)
     readings = readings_from_poses(geometry, home)[0]
     forward_kinematics(geometry, readings, home)
+    readings_for_pose(geometry, home)
     forward_kinematics_batch(geometry, readings[None], home)
     error_jacobian(geometry, home[None], readings[None])

@@ -6,7 +6,13 @@ import itertools
 
 import numpy as np
 
-from kinematics import inverse_kinematics, lengths_from_readings, load_geometry, rotation_matrix
+from kinematics import (
+    inverse_kinematics,
+    lengths_from_readings,
+    load_geometry,
+    readings_for_pose,
+    rotation_matrix,
+)
 from tests.conftest import DEFAULT_GEOMETRY
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
@@ -35,3 +41,12 @@ def test_every_workspace_corner_lies_within_stroke() -> None:
 def test_unreachable_pose_is_flagged_per_leg() -> None:
     result = inverse_kinematics(GEOMETRY, [0, 0, 3000.0, 0, 0, 0])
     assert not result.within_stroke.any()
+
+
+def test_compiled_single_pose_ik_matches_the_vectorised_one() -> None:
+    rng = np.random.default_rng(2)
+    for pose in rng.uniform(GEOMETRY.workspace_min, GEOMETRY.workspace_max, (20, 6)):
+        readings, inside = readings_for_pose(GEOMETRY, pose)
+        np.testing.assert_allclose(readings, inverse_kinematics(GEOMETRY, pose).readings[0], atol=1e-9)
+        assert inside
+    assert not readings_for_pose(GEOMETRY, [0, 0, 3000.0, 0, 0, 0])[1]
