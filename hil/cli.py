@@ -12,6 +12,9 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "ik": ("kinematics.cli", "inverse kinematics: pose -> six sensor readings"),
     "fk": ("kinematics.cli", "forward kinematics: six sensor readings -> pose"),
     "sim": ("sim_backend.cli", "simulated hexapod (CAN legs, CMM on a pty) as its own process"),
+    "calibrate": ("calibration.cli", "identify kinematic parameters from samples, write a calibrated geometry"),
+    "poses": ("calibration.cli", "generate calibration poses (factorial, random, coordinate exchange)"),
+    "study": ("calibration.cli", "the paper's §5.1 calibration simulation study (Tables 1-3)"),
 }
 
 
