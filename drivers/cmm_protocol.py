@@ -34,7 +34,7 @@ class LineError(ValueError):
         super().__init__(message)
 
 
-REJECT_REASONS = ("garbage", "checksum", "too_long", "malformed", "stale", "unexpected")
+REJECT_REASONS = ("garbage", "partial", "checksum", "too_long", "malformed", "stale", "unexpected")
 
 
 def crc16(body: bytes) -> int:
@@ -63,6 +63,8 @@ def parse_line(line: bytes) -> list[str]:
         text = raw.decode("ascii")
     except UnicodeDecodeError:
         raise LineError("garbage", f"non-ASCII bytes in {raw[:40]!r}") from None
+    if text.startswith("$") and "*" not in text and text.count("$") == 1:
+        raise LineError("partial", f"line without checksum (truncated?): {text[:40]!r}")
     if not text.startswith("$") or text.count("*") != 1 or text.count("$") != 1:
         raise LineError("garbage", f"not a protocol line: {text[:40]!r}")
     body, _, check = text[1:].partition("*")

@@ -418,29 +418,39 @@ class LegNetwork:
     def drive_states(self) -> list[cp.DriveState | None]:
         """The last reported state of each of the six drives (None before its first status TPDO)."""
         with self._cond:
-            return [None if self._nodes[n].status_word is None else cp.status_state(self._nodes[n].status_word or 0)
-                    for n in self.drive_ids]
+            return [self._drive_state_locked(leg) for leg in range(1, cp.LEGS + 1)]
 
-    def wait_drive_state(self, state: cp.DriveState, timeout_s: float) -> None:
-        """Wait until all six drives report `state`; NodeFault if one is in FAULT, NodeStateError on timeout."""
+    def wait_drive_state(self, state: cp.DriveState, timeout_s: float, legs: Sequence[int] | None = None) -> None:
+        """Wait until the drives of `legs` (1-based, default all) report `state`.
+
+        NodeFault if one of them is in FAULT (unless FAULT is awaited), NodeStateError on timeout.
+        """
+        chosen = list(legs or range(1, cp.LEGS + 1))
+        start_ns = time.monotonic_ns()
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while True:
-                states = [None if self._nodes[n].status_word is None
-                          else cp.status_state(self._nodes[n].status_word or 0) for n in self.drive_ids]
-                if all(s == state for s in states):
+                states = {leg: self._drive_state_locked(leg) for leg in chosen}
+                if all(s == state for s in states.values()):
                     return
-                if state != cp.DriveState.FAULT and cp.DriveState.FAULT in states:
-                    leg = states.index(cp.DriveState.FAULT) + 1
+                remaining = deadline - time.monotonic()
+                # a FAULT reported during the wait ends it at once; an older one may still be reset
+                faulted = [leg for leg, s in states.items() if s == cp.DriveState.FAULT and (
+                    remaining <= 0 or self._nodes[self.drive_ids[leg - 1]].status_ns >= start_ns)]
+                if state != cp.DriveState.FAULT and faulted:
+                    leg = faulted[0]
                     raise NodeFault(self.drive_ids[leg - 1], f"drive of leg {leg} is in FAULT; read health() "
                                     "for its EMCY, fix the cause and call reset_faults()")
-                remaining = deadline - time.monotonic()
                 if remaining <= 0:
-                    names = ", ".join(f"leg {i + 1}: {s.name if s is not None else 'no status yet'}"
-                                      for i, s in enumerate(states) if s != state)
+                    names = ", ".join(f"leg {leg}: {s.name if s is not None else 'no status yet'}"
+                                      for leg, s in states.items() if s != state)
                     raise NodeStateError(f"drives did not reach {state.name} within {timeout_s} s ({names}); "
                                          "are they OPERATIONAL (start_nodes())?")
                 self._cond.wait(remaining)
+
+    def _drive_state_locked(self, leg: int) -> cp.DriveState | None:
+        word = self._nodes[self.drive_ids[leg - 1]].status_word
+        return None if word is None else cp.status_state(word)
 
     # --- NMT, SDO, health ------------------------------------------------------------------------------
 

@@ -1,0 +1,223 @@
+"""Hardware tests, written once and run on every transport: virtual bus, slcan over a pty to a separate sim
+process, socketcan/vcan (skipped without vcan). The drivers talk to the simulated legs and CMM exactly as
+they would to the real ones."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+
+import can
+import numpy as np
+import pytest
+
+from drivers import CMM, HeartbeatLost, LegNetwork, NodeFault, StaleReadingError
+from drivers import can_protocol as cp
+from tests.transports import RIGS, Rig
+
+
+@pytest.fixture(scope="module", params=list(RIGS))
+def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
+    """One running simulator per transport, shared by this module's tests."""
+    r = RIGS[request.param]()
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+@pytest.fixture
+def legs(rig: Rig) -> Iterator[LegNetwork]:
+    """A LegNetwork on a fresh bus, nodes reset, faults cleared, all OPERATIONAL."""
+    rig.call("clear_faults")
+    with rig.open_bus() as bus, LegNetwork(bus) as net:
+        net.reset_nodes()
+        net.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, 2.0)
+        net.start_nodes()
+        net.wait_nmt_state(cp.NMTState.OPERATIONAL, 2.0)
+        yield net
+        net.disable()
+    rig.call("clear_faults")
+
+
+def run_cycles(legs: LegNetwork, setpoints: np.ndarray, seconds: float, hz: float = 500.0) -> np.ndarray:
+    """Drive the loop: SYNC, six fresh readings, set-points; returns the readings (N, 6)."""
+    out = []
+    next_t = time.monotonic()
+    end = next_t + seconds
+    while next_t < end:
+        out.append(legs.wait_fresh(legs.send_sync(), timeout_s=0.05).readings_mm)
+        legs.send_setpoints(setpoints)
+        next_t += 1.0 / hz
+        time.sleep(max(0.0, next_t - time.monotonic()))
+    return np.array(out)
+
+
+def test_sdo_nmt_and_readings_match_the_true_legs(rig: Rig, legs: LegNetwork) -> None:
+    assert "linear encoder" in legs.device_name(cp.ENCODER_NODE_IDS[0])
+    assert "servo-valve drive" in legs.device_name(cp.DRIVE_NODE_IDS[5])
+    legs.set_heartbeat_time(50)
+    legs.set_heartbeat_time(cp.HEARTBEAT_MS)
+    readings = legs.sync_and_wait(timeout_s=0.05)
+    truth = np.array(rig.call("true_readings"))
+    np.testing.assert_allclose(readings.readings_mm, truth, atol=0.005)  # encoder noise 0.5 µm
+    assert np.all(readings.age_s < 0.05)
+    assert legs.health().problems(0.35) == []
+
+
+def test_enable_setpoints_and_encoders_follow_the_leg_dynamics(rig: Rig, legs: LegNetwork) -> None:
+    start = legs.sync_and_wait(timeout_s=0.05).readings_mm
+    legs.enable()
+    legs.wait_drive_state(cp.DriveState.ACTIVE, 1.0)
+    step = np.array([10.0, -10.0, 5.0, -5.0, 8.0, -8.0])
+    trace = run_cycles(legs, start + step, seconds=0.5)
+    moved = (trace - start) / step  # fraction of the step done, per cycle and leg
+    # a 15 Hz servo: no jump on the first cycles, most of the way after ~40 ms, settled at the end
+    assert np.all(moved[1] < 0.2), moved[1]
+    assert np.all(moved[int(0.05 * 500)] > 0.5), moved[25]
+    np.testing.assert_allclose(trace[-1], start + step, atol=0.005)
+    legs.hold()
+    legs.wait_drive_state(cp.DriveState.HOLD, 1.0)
+    held = run_cycles(legs, start, seconds=0.1)  # set-points are ignored in HOLD
+    np.testing.assert_allclose(held[-1], start + step, atol=0.005)
+
+
+def test_dropped_and_frozen_encoders_are_stale(rig: Rig, legs: LegNetwork) -> None:
+    legs.sync_and_wait(timeout_s=0.05)
+    rig.call("drop_encoder", 3)
+    with pytest.raises(StaleReadingError) as err:
+        legs.sync_and_wait(timeout_s=0.02)
+    assert err.value.legs == (3,)
+    rig.call("drop_encoder", 3, False)
+    rig.call("freeze_encoder", 2)
+    with pytest.raises(StaleReadingError, match="counter frozen") as err:
+        legs.sync_and_wait(timeout_s=0.02)
+    assert err.value.legs == (2,)
+    rig.call("freeze_encoder", 2, False)
+    time.sleep(0.03)
+    with pytest.raises(StaleReadingError):
+        legs.latest_readings(max_age_s=0.02)
+    assert np.all(legs.sync_and_wait(timeout_s=0.05).age_s < 0.05)
+
+
+def test_heartbeat_loss_is_reported(rig: Rig, legs: LegNetwork) -> None:
+    legs.check_health(max_heartbeat_age_s=0.35)
+    rig.call("stop_heartbeat", 0x14)
+    time.sleep(0.4)
+    with pytest.raises(HeartbeatLost) as err:
+        legs.check_health(max_heartbeat_age_s=0.35)
+    assert err.value.node_id == 0x14
+    rig.call("stop_heartbeat", 0x14, False)
+    time.sleep(0.15)
+    legs.check_health(max_heartbeat_age_s=0.35)
+
+
+def test_emcy_faults_a_drive_until_reset(rig: Rig, legs: LegNetwork) -> None:
+    legs.enable()
+    legs.wait_drive_state(cp.DriveState.ACTIVE, 1.0)
+    rig.call("send_emcy", 0x12, 0x5000, 0x01)
+    legs.wait_drive_state(cp.DriveState.FAULT, 1.0, legs=[2])
+    with pytest.raises(NodeFault, match="leg 2"):
+        legs.wait_drive_state(cp.DriveState.ACTIVE, 0.1)
+    time.sleep(0.01)  # the EMCY follows the status TPDO
+    health = {n.node_id: n for n in legs.health().nodes}
+    assert health[0x12].last_emcy is not None and health[0x12].last_emcy.code == 0x5000
+    assert health[0x12].drive_state == cp.DriveState.FAULT
+    with pytest.raises(NodeFault):
+        legs.check_health()
+    legs.reset_faults()
+    legs.wait_drive_state(cp.DriveState.DISABLED, 1.0)
+    time.sleep(0.02)
+    legs.check_health()  # the reset EMCY (code 0) cleared it
+
+
+def test_encoder_alarm_sends_emcy_and_is_not_fresh(rig: Rig, legs: LegNetwork) -> None:
+    rig.call("encoder_alarm", 6)
+    with pytest.raises(StaleReadingError, match="alarm") as err:
+        legs.sync_and_wait(timeout_s=0.02)
+    assert err.value.legs == (6,)
+    health = {n.node_id: n for n in legs.health().nodes}
+    assert health[6].emcy_active and health[6].last_emcy is not None
+    assert health[6].last_emcy.code == cp.EMCY_POSITION_SENSOR
+
+
+def test_stuck_leg_trips_a_following_error(rig: Rig, legs: LegNetwork) -> None:
+    start = legs.sync_and_wait(timeout_s=0.05).readings_mm
+    legs.enable()
+    legs.wait_drive_state(cp.DriveState.ACTIVE, 1.0)
+    rig.call("stick_leg", 4)
+    run_cycles(legs, start + 20.0, seconds=0.3)
+    states = legs.drive_states()
+    assert states[3] == cp.DriveState.FAULT and states.count(cp.DriveState.ACTIVE) == 5
+    health = {n.node_id: n for n in legs.health().nodes}
+    assert health[0x14].last_emcy is not None and health[0x14].last_emcy.code == cp.EMCY_FOLLOWING_ERROR
+    legs.reset_faults()
+
+
+def _fit_rigid(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R, t with dst ≈ R·src + t (Kabsch)."""
+    cs, cd = src.mean(0), dst.mean(0)
+    u, _, vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    rot = vt.T @ np.diag([1, 1, d]) @ u.T
+    return rot, cd - rot @ cs
+
+
+def test_cmm_balls_match_the_true_pose_within_noise(rig: Rig) -> None:
+    from kinematics import default_geometry_path, load_geometry, rotation_matrix
+
+    nominal = load_geometry(default_geometry_path())
+    with CMM(rig.endpoints["cmm_port"], timeout_s=2.0) as cmm:
+        assert cmm.identify().startswith("SIMCMM")
+        m = cmm.measure()
+    truth = rig.call("true_balls")
+    pose = np.array(rig.call("true_pose"))
+    assert sorted(m.balls) == sorted(truth) == sorted(rig.endpoints["ball_ids"])
+    for ball, xyz in m.balls.items():
+        np.testing.assert_allclose(xyz, truth[ball], atol=5 * 0.005)  # 5 sigma of the CMM noise
+    assert m.duration_s >= 0.09
+    # the controller's way: register the CMM frame on the base balls, fit the platform on its balls
+    ids_b = sorted(m.base_balls())
+    r_cb, t_cb = _fit_rigid(nominal.balls_base, np.array([m.balls[k] for k in ids_b]))
+    ids_p = sorted(m.platform_balls())
+    platform_in_base = (np.array([m.balls[k] for k in ids_p]) - t_cb) @ r_cb
+    r_p, t_p = _fit_rigid(nominal.balls_platform, platform_in_base)
+    np.testing.assert_allclose(t_p, pose[:3], atol=0.05)
+    np.testing.assert_allclose(r_p, rotation_matrix(pose[3:]), atol=5e-5)
+
+
+def test_cmm_rejects_spoiled_lines_and_recovers(rig: Rig) -> None:
+    with CMM(rig.endpoints["cmm_port"], timeout_s=2.0, retries=1) as cmm:
+        rig.call("cmm_fault", corrupt=1, truncate=1, garbage=1, overlong=1)
+        m = cmm.measure()  # first answer loses two ball lines, the retry is clean
+        assert len(m.balls) == len(rig.endpoints["ball_ids"])
+        for reason in ("checksum", "partial", "garbage", "too_long"):
+            assert cmm.rejected[reason] >= 1, cmm.rejected
+        rig.call("cmm_fault", delay_s=0.5)
+        from drivers import CMMTimeout
+        with pytest.raises(CMMTimeout):
+            cmm.measure(timeout_s=0.3)
+        rig.call("cmm_fault", delay_s=0.0)
+        time.sleep(0.4)  # the late answer of the timed-out measurement arrives meanwhile
+        m = cmm.measure()
+        assert len(m.balls) == len(rig.endpoints["ball_ids"])
+        assert cmm.rejected["stale"] >= 1
+
+
+def test_plain_python_can_client_gets_six_tpdos_after_sync(rig: Rig) -> None:
+    """No project code on the host side: NMT start and SYNC by hand, six encoder TPDOs come back."""
+    with rig.open_bus() as bus:
+        bus.send(can.Message(arbitration_id=0, data=[0x01, 0x00], is_extended_id=False))
+        time.sleep(0.05)
+        while bus.recv(timeout=0.0) is not None:
+            pass
+        bus.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
+        seen: dict[int, bytes] = {}
+        deadline = time.monotonic() + 0.5
+        while len(seen) < 6 and time.monotonic() < deadline:
+            msg = bus.recv(timeout=0.05)
+            if msg is not None and 0x181 <= msg.arbitration_id <= 0x186:
+                seen[msg.arbitration_id] = bytes(msg.data)
+        bus.send(can.Message(arbitration_id=0, data=[0x80, 0x00], is_extended_id=False))
+    assert sorted(seen) == [0x181, 0x182, 0x183, 0x184, 0x185, 0x186]
+    assert all(len(d) == 5 for d in seen.values())

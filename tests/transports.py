@@ -1,0 +1,156 @@
+"""Transports for the hardware tests: the same tests run on every rig (python-can back2back_test style).
+
+- `VirtualRig`: the Simulator in this process, python-can `virtual` bus.
+- `SlcanProcessRig`: `python -m hil.cli sim --transport slcan` in its own process; the host connects over a
+  pty with python-can's slcan protocol (FastSlcanBus, the `stewart_slcan` interface); faults through the
+  sim's `--control-stdin` JSON channel.
+- `SocketcanRig`: the Simulator on vcan0; skipped where the kernel has no vcan.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import can
+import pytest
+
+from drivers.slcan import FastSlcanBus
+from sim_backend.plant import PlantConfig
+from sim_backend.simulator import SimConfig, Simulator, control_call
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+CMM_TIME_S = 0.1
+
+
+class Rig:
+    """A running simulator and how to reach it."""
+
+    name = "rig"
+    endpoints: dict[str, Any]
+
+    def open_bus(self) -> can.BusABC:
+        """A fresh host-side bus to the sim (the caller shuts it)."""
+        raise NotImplementedError
+
+    def call(self, name: str, *args: Any, **kwargs: Any) -> Any:
+        """Run a fault hook / truth query on the sim."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Stop the sim."""
+
+
+class InProcessRig(Rig):
+    """The Simulator in this process."""
+
+    def __init__(self, config: SimConfig) -> None:
+        self.sim = Simulator(config).start()
+        self.endpoints = self.sim.endpoints()
+
+    def open_bus(self) -> can.BusABC:
+        """A bus on the sim's channel."""
+        return can.Bus(interface=self.endpoints["can_interface"], channel=self.endpoints["can_channel"])
+
+    def call(self, name: str, *args: Any, **kwargs: Any) -> Any:
+        """Through the same control function as the separate process uses."""
+        reply = control_call(self.sim, {"call": name, "args": list(args), "kwargs": kwargs})
+        assert reply["ok"], reply
+        return reply["result"]
+
+    def close(self) -> None:
+        """Stop the sim."""
+        self.sim.stop()
+
+
+class VirtualRig(InProcessRig):
+    """python-can virtual bus, sim in this process."""
+
+    name = "virtual"
+
+    def __init__(self, channel: str = "stewart-test") -> None:
+        super().__init__(SimConfig(transport="virtual", channel=channel, seed=7,
+                                   plant=PlantConfig(cmm_time_s=CMM_TIME_S)))
+
+
+class SocketcanRig(InProcessRig):
+    """socketcan on vcan0, sim in this process."""
+
+    name = "socketcan"
+
+    def __init__(self) -> None:
+        try:
+            can.Bus(interface="socketcan", channel="vcan0").shutdown()
+        except (OSError, can.CanError, ImportError) as exc:
+            pytest.skip(f"socketcan/vcan0 not available on this kernel ({exc}); "
+                        "create it with: ip link add dev vcan0 type vcan && ip link set up vcan0")
+        super().__init__(SimConfig(transport="socketcan", channel="vcan0", seed=7,
+                                   plant=PlantConfig(cmm_time_s=CMM_TIME_S)))
+
+
+def start_sim_process(*extra: str) -> tuple[subprocess.Popen[str], dict[str, Any]]:
+    """`stewart sim` in its own process with the control channel; returns it and its endpoints."""
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    with tempfile.TemporaryFile("w+") as errors:  # a file, not a pipe: the sim never blocks on its log
+        proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "sim", "--control-stdin", *extra],
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=errors, text=True,
+                                cwd=REPO_ROOT, env=env)
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        if not line:
+            proc.kill()
+            proc.wait()
+            errors.seek(0)
+            raise RuntimeError(f"stewart sim did not start: {errors.read()}")
+    return proc, json.loads(line)
+
+
+def stop_sim_process(proc: subprocess.Popen[str]) -> int:
+    """Close its stdin (the sim stops) and reap it; returns the exit code."""
+    assert proc.stdin is not None
+    proc.stdin.close()
+    try:
+        return proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        raise
+    finally:
+        if proc.stdout is not None:
+            proc.stdout.close()
+
+
+class SlcanProcessRig(Rig):
+    """`stewart sim --transport slcan` in its own process, host over a pty with the slcan protocol."""
+
+    name = "slcan-process"
+
+    def __init__(self) -> None:
+        self.proc, self.endpoints = start_sim_process("--transport", "slcan", "--seed", "7",
+                                                      "--cmm-time", str(CMM_TIME_S), "--slcan-ports", "2")
+
+    def open_bus(self) -> can.BusABC:
+        """FastSlcanBus on the first pty (python-can's slcan protocol, no 2 s settle time)."""
+        return FastSlcanBus(channel=self.endpoints["can_channel"], bitrate=self.endpoints["can_bitrate"],
+                            sleep_after_open=0)
+
+    def call(self, name: str, *args: Any, **kwargs: Any) -> Any:
+        """One JSON request over the sim's stdin."""
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write(json.dumps({"call": name, "args": list(args), "kwargs": kwargs}) + "\n")
+        self.proc.stdin.flush()
+        reply = json.loads(self.proc.stdout.readline())
+        assert reply["ok"], reply
+        return reply["result"]
+
+    def close(self) -> None:
+        """Stop the sim process."""
+        assert stop_sim_process(self.proc) == 0
+
+
+RIGS = {"virtual": VirtualRig, "slcan-process": SlcanProcessRig, "socketcan": SocketcanRig}
