@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import threading
 import time
+import weakref
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
+import can
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -27,3 +30,26 @@ def no_leaked_threads() -> Iterator[None]:
             break
         time.sleep(0.02)
     assert not leaked, f"test left threads running: {[t.name for t in leaked]}"
+
+
+_BUSES: weakref.WeakSet[can.BusABC] = weakref.WeakSet()
+_bus_init = can.BusABC.__init__
+
+
+def _registering_init(self: can.BusABC, *args: Any, **kwargs: Any) -> None:
+    _bus_init(self, *args, **kwargs)
+    _BUSES.add(self)
+
+
+can.BusABC.__init__ = _registering_init  # type: ignore[method-assign]  # records every real bus opened
+
+
+@pytest.fixture(autouse=True)
+def no_leaked_buses() -> Iterator[None]:
+    """Fail a test that leaves a CAN bus open (every python-can bus registers itself above)."""
+    before = {id(b) for b in _BUSES if not b._is_shutdown}
+    yield
+    leaked = [b for b in list(_BUSES) if not b._is_shutdown and id(b) not in before]
+    for bus in leaked:
+        bus.shutdown()
+    assert not leaked, f"test left CAN buses open: {[f'{type(b).__name__}({b.channel_info})' for b in leaked]}"
