@@ -4,8 +4,10 @@
 CAN id (`subscribe(can_id, cb)` / `notify(can_id, data, timestamp)`, canopen `Network` style, so a test can
 push frames without threads) and is also a network object for canopen's `RemoteNode`: NMT commands and SDO go
 through the canopen library, with the object dictionaries of drivers/eds/. The cyclic PDOs (SYNC, encoder
-TPDOs, set-point RPDOs) use the thin codecs of `drivers.can_protocol` straight over python-can: they cost a
-few µs per frame where canopen's PDO maps cost tens (benchmarks/bench_can.py, `pdo_decode`).
+TPDOs, set-point RPDOs) use the thin codecs of `drivers.can_protocol` straight over python-can: ~1.3 µs per
+received TPDO including the freshness bookkeeping, against ~8.5 µs through canopen's PDO maps
+(benchmarks/bench_can.py, `pdo_decode`). Both would hold 500 Hz; the thin layer keeps the hot path short and
+its freshness logic under one lock, and the cost that matters is the serial adapter (see drivers/slcan.py).
 
 Typical loop (the HIL controller)::
 

@@ -1,0 +1,151 @@
+"""CAN figures: SYNC -> six fresh encoder readings over slcan-pty to a separate sim process, and PDO decoding.
+
+`can_sync_roundtrip`: 500 Hz for 30 s with FastSlcanBus (`stewart_slcan`) and SCHED_FIFO when allowed (as a
+HIL rig runs), then 10 s each at normal priority and with python-can's stock `slcan` as baselines.
+`pdo_decode`: µs per encoder TPDO, thin codec (LegNetwork) vs canopen's PDO map (RemoteNode.tpdo).
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import can
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def _try_realtime(prio: int) -> bool:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
+def _sync_run(interface: str, seconds: float, realtime: bool, hz: float = 500.0) -> dict[str, float]:
+    """One run against a fresh `stewart sim --transport slcan` process; figures of that run."""
+    from drivers import LegNetwork, StaleReadingError
+    from drivers import can_protocol as cp
+    from tests.transports import start_sim_process, stop_sim_process
+
+    policy = os.sched_getscheduler(0)
+    param = os.sched_getparam(0)
+    rt = realtime and _try_realtime(20)
+    extra = ["--realtime", "20"] if rt else []
+    proc, ep = start_sim_process("--transport", "slcan", "--seed", "1", *extra)
+    ids = [cp.TPDO1_BASE + n for n in cp.all_node_ids()] + [cp.HEARTBEAT_BASE + n for n in cp.all_node_ids()]
+    received_bits = [0]  # frames seen, at their length without stuffing
+
+    def count(can_id: int, data: bytearray, timestamp: float) -> None:
+        received_bits[0] += cp.frame_bits(len(data), worst_case_stuffing=False)
+
+    try:
+        with can.Bus(interface=interface, channel=ep["can_channel"], bitrate=ep["can_bitrate"],
+                     sleep_after_open=0) as bus, LegNetwork(bus) as legs:
+            for can_id in ids:
+                legs.subscribe(can_id, count)
+            legs.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, 2.0)
+            legs.start_nodes()
+            legs.wait_nmt_state(cp.NMTState.OPERATIONAL, 2.0)
+            legs.enable()
+            legs.wait_drive_state(cp.DriveState.ACTIVE, 2.0)
+            home = legs.sync_and_wait(0.05).readings_mm
+            latencies: list[int] = []
+            stale = 0
+            period = 1.0 / hz
+            start = time.monotonic()
+            bits0 = received_bits[0]
+            next_t = start
+            cycles = 0
+            while next_t < start + seconds:
+                t = legs.send_sync()
+                try:
+                    legs.wait_fresh(t, timeout_s=0.8 * period)
+                    latencies.append(time.monotonic_ns() - t)
+                except StaleReadingError:
+                    stale += 1
+                    latencies.append(2**62)  # counts as "slower than the timeout" in the percentiles
+                phase = 2 * np.pi * 0.5 * cycles * period
+                legs.send_setpoints(home + 5.0 * np.sin(phase))
+                cycles += 1
+                next_t += period
+                time.sleep(max(0.0, next_t - time.monotonic()))
+            elapsed = time.monotonic() - start
+            sent_bits = cycles * (cp.frame_bits(0, False) + cp.LEGS * cp.frame_bits(4, False))
+            load = (received_bits[0] - bits0 + sent_bits) / elapsed / ep["can_bitrate"]
+            legs.disable()
+    finally:
+        stop_sim_process(proc)
+        if rt:
+            os.sched_setscheduler(0, policy, param)
+    lat = np.array(latencies, dtype=np.float64) / 1e3
+    answered = lat[lat < 2**61 / 1e3]
+    return {"p50_us": float(np.percentile(lat, 50)), "p99_us": float(np.percentile(lat, 99)),
+            "max_answered_us": float(answered.max()), "rate_hz": cycles / elapsed,
+            "cycles": float(cycles), "stale_cycles": float(stale),
+            "bus_load_measured_nominal_percent": 100 * load, "realtime": float(rt)}
+
+
+def can_sync_roundtrip() -> dict[str, float]:
+    """SYNC to six fresh readings over slcan-pty to `stewart sim`, 500 Hz: p50/p99 latency, bus load."""
+    from drivers import can_protocol as cp
+
+    sys.path.insert(0, str(REPO_ROOT))
+    main = _sync_run("stewart_slcan", 30.0, realtime=True)
+    normal = _sync_run("stewart_slcan", 10.0, realtime=False)
+    stock = _sync_run("slcan", 10.0, realtime=False)
+    out = {f"can_sync_roundtrip.{k}": v for k, v in main.items()}
+    out.update({f"can_sync_roundtrip.normal_priority.{k}": v for k, v in normal.items() if k != "realtime"})
+    out.update({f"can_sync_roundtrip.stock_slcan.{k}": v for k, v in stock.items() if k != "realtime"})
+    out["can_sync_roundtrip.stock_over_fast_p50_ratio"] = stock["p50_us"] / normal["p50_us"]
+    out["can_sync_roundtrip.bus_load_worst_case_percent"] = 100 * cp.bus_load()
+    out["can_sync_roundtrip.bus_load_nominal_percent"] = 100 * cp.bus_load(worst_case_stuffing=False)
+    return out
+
+
+def _per_call_us(fn: Callable[[], None], n: int = 20000, repeats: int = 5) -> float:
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        runs.append((time.perf_counter() - t0) / n * 1e6)
+    return statistics.median(runs)
+
+
+def pdo_decode() -> dict[str, float]:
+    """µs per received encoder TPDO: LegNetwork's thin codec vs canopen's PDO map (median of 5 runs)."""
+    import canopen
+
+    from drivers import LegNetwork
+    from drivers import can_protocol as cp
+
+    data = bytearray(cp.encode_encoder_tpdo(565.4321, 3))
+    with can.Bus(interface="virtual", channel="bench-pdo") as bus:
+        legs = LegNetwork(bus, use_canopen_nodes=False)
+        thin = _per_call_us(lambda: legs.notify(0x181, data, 0.0))
+        network = canopen.Network(bus)  # never connect(): the bus is ours
+        node = canopen.RemoteNode(1, str(cp.eds_path("encoder")))
+        network.add_node(node)
+        node.tpdo.read(from_od=True)
+        sink: list[int] = []
+        # a consumer needs the values: read both mapped variables, as LegNetwork does
+        node.tpdo[1].add_callback(lambda pdo: sink.extend((pdo[0].raw, pdo[1].raw)))
+        node.tpdo.subscribe()
+        via_canopen = _per_call_us(lambda: network.notify(0x181, data, 0.0))
+        value = node.tpdo[1]["Position value (counts of 0.1 um)"].raw
+        assert value == cp.mm_to_counts(565.4321), value
+    return {"pdo_decode.thin_us": thin, "pdo_decode.canopen_us": via_canopen,
+            "pdo_decode.canopen_over_thin_ratio": via_canopen / thin}
+
+
+BENCHMARKS: dict[str, Callable[[], dict[str, float]]] = {
+    "can_sync_roundtrip": can_sync_roundtrip,
+    "pdo_decode": pdo_decode,
+}

@@ -1,0 +1,147 @@
+"""LegNetwork without threads (frames pushed into notify) and on real python-can buses."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import time
+import tty
+
+import can
+import numpy as np
+import pytest
+
+from drivers import LegNetwork, StaleReadingError
+from drivers import can_protocol as cp
+from drivers.slcan import FastSlcanBus
+
+
+@pytest.fixture
+def net() -> LegNetwork:
+    with can.Bus(interface="virtual", channel="legs-unit") as bus:
+        yield LegNetwork(bus, use_canopen_nodes=False)  # never started: no thread
+
+
+def push_readings(net: LegNetwork, values: list[float], counter: int, status: int = 0) -> None:
+    for leg, v in enumerate(values):
+        net.notify(cp.encoder_tpdo_id(leg), cp.encode_encoder_tpdo(v, counter | status), 0.0)
+
+
+def test_pushed_frames_become_fresh_readings(net: LegNetwork) -> None:
+    t0 = time.monotonic_ns()
+    push_readings(net, [100.0, 200.0, 300.0, 400.0, 500.0, 600.0], counter=1)
+    r = net.wait_fresh(t0, timeout_s=0.0)
+    np.testing.assert_allclose(r.readings_mm, [100, 200, 300, 400, 500, 600])
+    assert np.all(r.timestamps_ns >= t0) and np.all(r.age_s < 1.0)
+    assert r.status == (1,) * 6
+
+
+def test_repeated_counter_and_alarm_are_not_fresh(net: LegNetwork) -> None:
+    push_readings(net, [1.0] * 6, counter=1)
+    t1 = time.monotonic_ns()
+    push_readings(net, [1.0] * 6, counter=1)  # frozen: same measurement again
+    net.notify(cp.encoder_tpdo_id(0), cp.encode_encoder_tpdo(1.0, 2 | cp.ENC_ALARM), 0.0)
+    with pytest.raises(StaleReadingError, match="alarm bit set") as err:
+        net.wait_fresh(t1, timeout_s=0.01)
+    assert err.value.legs == (1, 2, 3, 4, 5, 6)
+    assert "counter frozen" in str(err.value)
+    with pytest.raises(StaleReadingError, match="allowed age"):
+        time.sleep(0.02)
+        net.latest_readings(max_age_s=0.01)
+
+
+def test_bad_frames_and_failing_callbacks_are_counted_not_raised(net: LegNetwork,
+                                                                caplog: pytest.LogCaptureFixture) -> None:
+    net.notify(cp.encoder_tpdo_id(2), b"\x00\x01", 0.0)
+    net.notify(cp.HEARTBEAT_BASE + 1, b"\x05\x05", 0.0)
+
+    def broken(can_id: int, data: bytearray, timestamp: float) -> None:
+        raise RuntimeError("boom")
+
+    net.subscribe(0x123, broken)
+    with caplog.at_level(logging.ERROR, logger="drivers.legs"):
+        net.notify(0x123, b"", 0.0)
+    health = net.health()
+    assert health.protocol_errors == 2 and health.callback_errors == 1
+    assert "boom" in caplog.text and "Traceback" in caplog.text  # logger.exception, not str(e)
+    net.unsubscribe(0x123, broken)
+    net.notify(0x123, b"", 0.0)
+    assert net.health().callback_errors == 1
+
+
+def test_heartbeat_and_emcy_make_the_health(net: LegNetwork) -> None:
+    net.notify(cp.HEARTBEAT_BASE + 0x15, bytes([cp.NMTState.OPERATIONAL]), 0.0)
+    net.notify(cp.EMCY_BASE + 0x15, cp.encode_emcy(cp.Emcy(0x8611, 0x21)), 0.0)
+    net.notify(cp.drive_status_id(4), cp.encode_drive_status(int(cp.DriveState.FAULT), 12.5), 0.0)
+    nodes = {n.node_id: n for n in net.health().nodes}
+    n = nodes[0x15]
+    assert n.nmt_state == cp.NMTState.OPERATIONAL and n.heartbeat_age_s < 1.0
+    assert n.emcy_active and n.last_emcy == cp.Emcy(0x8611, 0x21, b"\x00" * 5) and n.emcy_count == 1
+    assert n.drive_state == cp.DriveState.FAULT and n.role == "drive" and n.leg == 5
+    assert nodes[0x01].heartbeat_age_s == float("inf")
+    problems = net.health().problems(0.35)
+    assert any("leg 5" in p and "0x8611" in p for p in problems)
+    net.notify(cp.EMCY_BASE + 0x15, cp.encode_emcy(cp.Emcy(0, 0)), 0.0)
+    assert not {n.node_id: n for n in net.health().nodes}[0x15].emcy_active
+
+
+def test_setpoints_and_control_words_on_the_wire() -> None:
+    with can.Bus(interface="virtual", channel="legs-wire") as host, \
+            can.Bus(interface="virtual", channel="legs-wire") as device:
+        net = LegNetwork(host, use_canopen_nodes=False)
+        net.send_setpoints([1.0, 2.0, 3.0, 4.0, 5.0, 600.1234])
+        net.enable()
+        got = [device.recv(1.0) for _ in range(12)]
+        with pytest.raises(ValueError, match="six finite"):
+            net.send_setpoints([1.0, float("nan"), 3.0, 4.0, 5.0, 6.0])
+        with pytest.raises(ValueError, match="six finite"):
+            net.send_setpoints([1.0, 2.0])
+        assert device.recv(0.05) is None  # nothing half-sent
+    assert all(m is not None for m in got)
+    setpoints = {m.arbitration_id: cp.decode_setpoint(m.data) for m in got[:6] if m is not None}
+    assert setpoints[cp.drive_setpoint_id(5)] == pytest.approx(600.1234, abs=1e-9)
+    controls = {m.arbitration_id: cp.decode_control(m.data) for m in got[6:] if m is not None}
+    assert controls == {cp.drive_control_id(i): cp.CONTROL_ACTIVE for i in range(6)}
+
+
+def test_receive_thread_survives_a_dead_serial_port_and_leaves_the_bus_to_its_owner() -> None:
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    bus = FastSlcanBus(channel=os.ttyname(slave), bitrate=1_000_000, sleep_after_open=0)
+    try:
+        net = LegNetwork(bus, use_canopen_nodes=False, poll_s=0.01).start()
+        os.write(master, cp.encode_encoder_tpdo(1.5, 1).hex().upper().join([b"t1815".decode(), "\r"]).encode())
+        deadline = time.monotonic() + 1.0
+        while net.latest_readings().readings_mm[0] != 1.5 and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert net.latest_readings().readings_mm[0] == 1.5
+        os.close(master)  # the adapter is unplugged
+        os.close(slave)
+        deadline = time.monotonic() + 1.0
+        while net.health().receive_errors == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert net.health().receive_errors >= 1 and net._thread is not None and net._thread.is_alive()
+        net.close()
+        assert not bus._is_shutdown  # LegNetwork never shuts the caller's bus
+    finally:
+        with contextlib.suppress(can.CanError, OSError):
+            bus.shutdown()
+        bus._is_shutdown = True
+
+
+def test_fast_slcan_reads_what_stock_slcan_reads() -> None:
+    lines = b"t18150011223344\rt701105\r\rt0800\rT123456782ABCD\r"
+    out = {}
+    for cls in (FastSlcanBus, can.interfaces.slcan.slcanBus):
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        with cls(channel=os.ttyname(slave), bitrate=1_000_000, sleep_after_open=0) as bus:
+            os.write(master, lines)
+            msgs = [bus.recv(0.5) for _ in range(4)]
+        os.close(master)
+        os.close(slave)
+        out[cls] = [(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in msgs if m is not None]
+    assert out[FastSlcanBus] == out[can.interfaces.slcan.slcanBus]
+    assert out[FastSlcanBus][0] == (0x181, bytes.fromhex("0011223344"), False)
+    assert len(out[FastSlcanBus]) == 4
