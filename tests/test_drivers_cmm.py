@@ -80,7 +80,7 @@ def test_lost_ball_lines_and_silence_raise_typed_errors(pty: tuple[int, str]) ->
         os.write(master, answer(1, BALLS, count=4))
         with pytest.raises(CMMError, match="4 ball lines, 3 usable"):
             cmm.measure()
-        with pytest.raises(CMMTimeout, match="not finished within 0.2 s"):
+        with pytest.raises(CMMTimeout, match=r"not finished within 0\.2 s"):
             cmm.measure()
         os.write(master, proto.format_line(["ERR", "3", "BUSY", "try later"]))
         with pytest.raises(CMMError, match="BUSY"):
