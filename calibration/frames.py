@@ -62,7 +62,7 @@ def _check_model(model: NDArray[np.float64]) -> None:
 def pose_covariances(model_points: ArrayLike, poses: ArrayLike, point_sigma_mm: float) -> NDArray[np.float64]:
     """Covariances (N, 6, 6) of poses fitted to M balls with isotropic noise σ (mm): σ²(JᵀJ)⁻¹."""
     covariances = np.asarray(np.linalg.inv(pose_informations(model_points, poses, point_sigma_mm)), dtype=np.float64)
-    return covariances
+    return 0.5 * (covariances + np.swapaxes(covariances, 1, 2))
 
 
 def pose_informations(model_points: ArrayLike, poses: ArrayLike, point_sigma_mm: float) -> NDArray[np.float64]:

@@ -266,9 +266,12 @@ class CalibrationResult:
         for combo in obs.least_observable:
             lines.append(f"  weakly observable (σ_s {combo.singular_value:.3g}): {combo.describe()}")
         down = [o for o in self.outliers if o.weight < 1.0]
-        for o in self.outliers:
+        worst = sorted(self.outliers, key=lambda o: -o.residual_sigma)
+        for o in worst[:10]:
             state = f"down-weighted to {o.weight:.2f}" if o.weight < 1.0 else "not down-weighted"
             lines.append(f"  outlier: {o.label}: residual {o.residual_sigma:.2f} σ, {state}")
+        if len(worst) > 10:
+            lines.append(f"  ... and {len(worst) - 10} more samples beyond 4.74 σ (see the JSON report)")
         if not self.outliers:
             lines.append("outliers: none")
         elif down:

@@ -98,7 +98,7 @@ class StudyRow(NamedTuple):
     def beats_paper(self) -> bool:
         """True when both the position and the orientation reduction are ≥ the paper's figure."""
         paper = paper_row(self.parameter_set, self.pose_set, self.noise_variance)
-        return (100 * self.position_reduction >= paper[3]) and (100 * self.orientation_reduction >= paper[5])
+        return bool(100 * self.position_reduction >= paper[3]) and bool(100 * self.orientation_reduction >= paper[5])
 
 
 @dataclass
