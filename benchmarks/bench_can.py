@@ -70,7 +70,7 @@ def _sync_run(interface: str, seconds: float, realtime: bool, hz: float = 500.0)
                     latencies.append(time.monotonic_ns() - t)
                 except StaleReadingError:
                     stale += 1
-                    latencies.append(2**62)  # counts as "slower than the timeout" in the percentiles
+                    latencies.append(int(0.8 * period * 1e9))  # censored at the timeout: "at least this slow"
                 phase = 2 * np.pi * 0.5 * cycles * period
                 legs.send_setpoints(home + 5.0 * np.sin(phase))
                 cycles += 1
@@ -85,9 +85,9 @@ def _sync_run(interface: str, seconds: float, realtime: bool, hz: float = 500.0)
         if rt:
             os.sched_setscheduler(0, policy, param)
     lat = np.array(latencies, dtype=np.float64) / 1e3
-    answered = lat[lat < 2**61 / 1e3]
+    # stale cycles sit at the timeout (0.8 period): a p99 equal to it means "p99 >= timeout"
     return {"p50_us": float(np.percentile(lat, 50)), "p99_us": float(np.percentile(lat, 99)),
-            "max_answered_us": float(answered.max()), "rate_hz": cycles / elapsed,
+            "timeout_us": 0.8 * period * 1e6, "rate_hz": cycles / elapsed,
             "cycles": float(cycles), "stale_cycles": float(stale),
             "bus_load_measured_nominal_percent": 100 * load, "realtime": float(rt)}
 
