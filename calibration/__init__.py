@@ -1,1 +1,60 @@
-"""calibration package."""
+"""Kinematic calibration: samples, frame fitting, identification (42 / 48 / any subset), uncertainty,
+observability and pose selection, validation and the paper's §5.1 study. See docs/calibration.md.
+
+Uses `kinematics` only. Units: mm and rad in code, mm and degrees in files and CLI output.
+"""
+
+from calibration.errors import CalibrationError, ConvergenceError, IdentifiabilityError, SampleFormatError
+from calibration.frames import (
+    FrameFit,
+    FrameFits,
+    cmm_to_base,
+    fit_pose,
+    fit_poses,
+    measure_platform,
+    pose_covariances,
+    register_base,
+)
+from calibration.identify import (
+    CalibrationResult,
+    Combination,
+    Observability,
+    Outlier,
+    estimation_error,
+    forward_jacobian,
+    forward_residual,
+    identify,
+    inverse_identify,
+    inverse_residual,
+)
+from calibration.model import ParameterModel, model_mask, parameter_units
+from calibration.observability import PoseSetFigures, pose_set_figures
+from calibration.poses import (
+    coordinate_exchange,
+    factorial_poses,
+    generate_poses,
+    random_poses,
+    within_stroke,
+)
+from calibration.samples import (
+    SAMPLE_READERS,
+    SampleSet,
+    load_samples,
+    read_poses_csv,
+    read_samples_csv,
+    write_poses_csv,
+    write_samples_csv,
+)
+from calibration.simulate import perturbed_geometry, simulate_samples
+from calibration.validate import CramerRao, ValidationReport, cramer_rao, cross_validate, pose_errors
+
+__all__ = [
+    "SAMPLE_READERS", "CalibrationError", "CalibrationResult", "Combination", "ConvergenceError", "CramerRao",
+    "FrameFit", "FrameFits", "IdentifiabilityError", "Observability", "Outlier", "ParameterModel",
+    "PoseSetFigures", "SampleFormatError", "SampleSet", "ValidationReport", "cmm_to_base", "coordinate_exchange",
+    "cramer_rao", "cross_validate", "estimation_error", "factorial_poses", "fit_pose", "fit_poses",
+    "forward_jacobian", "forward_residual", "generate_poses", "identify", "inverse_identify", "inverse_residual",
+    "load_samples", "measure_platform", "model_mask", "parameter_units", "perturbed_geometry", "pose_covariances",
+    "pose_errors", "pose_set_figures", "random_poses", "read_poses_csv", "read_samples_csv", "register_base",
+    "simulate_samples", "within_stroke", "write_poses_csv", "write_samples_csv",
+]
