@@ -201,7 +201,7 @@ def observability_of(jacobian: FloatArray, names: tuple[str, ...], units: FloatA
     """Rank, condition and the `count` least observable combinations of a whitened (m, n) Jacobian."""
     scaled = jacobian / units  # columns per mm-equivalent
     if scaled.shape[0] > scaled.shape[1]:
-        scaled = np.linalg.qr(scaled, mode="r")  # same singular values and right vectors, far cheaper
+        scaled = np.asarray(np.linalg.qr(scaled, mode="r"), dtype=np.float64)  # same σ and right vectors, cheaper
     _, s, vt = np.linalg.svd(scaled, full_matrices=False)
     rank = int(np.sum(s > RANK_TOLERANCE * s[0])) if s.size and s[0] > 0 else 0
     condition = float(s[0] / s[-1]) if s[-1] > 0 else math.inf
