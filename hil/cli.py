@@ -15,6 +15,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("calibration.cli", "identify kinematic parameters from samples, write a calibrated geometry"),
     "poses": ("calibration.cli", "generate calibration poses (factorial, random, coordinate exchange)"),
     "study": ("calibration.cli", "the paper's §5.1 calibration simulation study (Tables 1-3)"),
+    "demo": ("hil.demo", "end-to-end simulated calibration: campaign, identification, validation, report"),
+    "run": ("hil.run", "drive the platform through a calibration campaign and log it to MCAP"),
 }
 
 

@@ -7,6 +7,7 @@ listens, prints it on stdout, and the truth file if asked.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import signal
@@ -87,6 +88,10 @@ def main(argv: Sequence[str]) -> int:
     try:
         sim = Simulator(config)
         sim.start()
+        if args.realtime:  # a full collection of the heap would stall the nodes for 10-20 ms
+            gc.collect()
+            gc.freeze()
+            gc.set_threshold(50_000, 50, 100)
     except (SimError, OSError, ValueError) as exc:
         print(f"stewart sim: {exc}", file=sys.stderr)
         return 2

@@ -34,7 +34,7 @@ class PlantConfig:
 
     bandwidth_hz: float = 15.0
     damping: float = 0.8
-    max_speed_mm_s: float = 250.0
+    max_speed_mm_s: float = 600.0  # hydraulic legs of this size move 0.5–1 m/s
     step_s: float = 0.0005
     encoder_noise_mm: float = 0.0005
     cmm_noise_mm: float = 0.005

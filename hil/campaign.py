@@ -1,0 +1,227 @@
+"""The calibration campaign: register the CMM, then move, settle, average, measure and record at every pose.
+
+`run_campaign` drives a running `Controller` and a `drivers.cmm.CMM`; every sample goes to the MCAP log as a
+`stewart.CalibrationSample` (see hil.logformat) the moment it is taken, so a killed run keeps it. A failed CMM
+measurement is retried, then the pose is skipped with the reason logged; an unreachable pose is refused and
+skipped. `resume_log` prepares `--resume`: it keeps the samples already taken and says which poses are left.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calibration.frames import FrameFit, cmm_to_base, fit_pose
+from drivers.cmm import CMM, CMMMeasurement
+from drivers.errors import CMMError
+from hil import logformat as fmt
+from hil.controller import Controller, ControllerError, State
+from hil.logwriter import LogWriter
+from kinematics import Geometry, LimitError
+from kinematics.pose import Pose, Poses, pose_to_display
+
+Progress = Callable[[int, str], None]  # (poses done so far, status text)
+
+
+class CampaignError(Exception):
+    """The campaign cannot start or go on (no CMM registration, controller fault); says what to do."""
+
+
+@dataclass(frozen=True)
+class CampaignConfig:
+    """Sampling settings: fewest readings averaged per pose, settle timeout (s), CMM tries, ball sigma (mm)."""
+
+    min_average_cycles: int = 10  # readings averaged while the CMM measures: at least this many cycles
+    settle_timeout_s: float = 15.0
+    cmm_tries: int = 3
+    ball_sigma_mm: float = 0.005  # the CMM's 1-sigma per coordinate, for the pose covariances
+    registration_measurements: int = 3
+    reset_pause_s: float = 0.5
+    fault_resets: int = 0  # faults the campaign may reset on its own (then it retries the pose); 0 on a real rig
+
+
+@dataclass
+class CampaignResult:
+    """What a campaign did: samples taken (pose ids), poses skipped with reasons, whether it was interrupted."""
+
+    taken: list[int] = field(default_factory=list)
+    skipped: dict[int, str] = field(default_factory=dict)
+    interrupted: str = ""
+    measured: dict[int, Pose] = field(default_factory=dict)  # pose id -> CMM-fitted pose (mm, rad)
+
+
+def ball_array(measured: dict[str, NDArray[np.float64]], prefix: str, count: int) -> tuple[NDArray[np.float64],
+                                                                                           NDArray[np.bool_]]:
+    """Balls `prefix`1..count as (count, 3) mm with a mask of which were measured."""
+    points = np.full((count, 3), np.nan)
+    found = np.zeros(count, dtype=bool)
+    for k in range(count):
+        point = measured.get(f"{prefix}{k + 1}")
+        if point is not None:
+            points[k] = point
+            found[k] = True
+    return points, found
+
+
+def register_cmm(cmm: CMM, geometry: Geometry, config: CampaignConfig, log: LogWriter | None = None) -> FrameFit:
+    """The base frame in the CMM frame, from the base tooling balls averaged over a few measurements."""
+    count = len(geometry.balls_base)
+    samples = []
+    for _ in range(config.registration_measurements):
+        measurement = cmm.measure()
+        points, found = ball_array(measurement.base_balls(), "B", count)
+        if found.sum() < 3:
+            raise CampaignError(f"the CMM saw only {int(found.sum())} of {count} base tooling balls; at least 3 are "
+                                "needed to register the CMM frame. Fix: clear the line of sight to the base balls")
+        samples.append(np.where(found[:, None], points, np.nan))
+    mean = np.nanmean(np.array(samples), axis=0)
+    seen = ~np.isnan(mean[:, 0])
+    sigma = config.ball_sigma_mm / np.sqrt(config.registration_measurements)
+    fit = fit_pose(geometry.balls_base[seen], mean[seen], sigma)
+    if log is not None:
+        log.event(f"CMM registered from {int(seen.sum())} base balls: base frame in CMM frame "
+                  f"{pose_to_display(fit.pose).round(4).tolist()} (mm, deg), fit rms {fit.rms * 1e3:.1f} µm")
+    return fit
+
+
+def fit_platform(geometry: Geometry, measurement: CMMMeasurement, registration: FrameFit,
+                 sigma_mm: float) -> tuple[FrameFit, NDArray[np.float64]]:
+    """Platform pose in the base frame from the measured platform balls; also the balls in the base frame."""
+    count = len(geometry.balls_platform)
+    points, found = ball_array(measurement.platform_balls(), "P", count)
+    if found.sum() < 3:
+        raise CMMError(f"only {int(found.sum())} of {count} platform balls measured; 3 or more are needed")
+    in_base = np.full_like(points, np.nan)
+    in_base[found] = cmm_to_base(registration, points[found])
+    return fit_pose(geometry.balls_platform[found], in_base[found], sigma_mm), in_base
+
+
+def measure_pose(controller: Controller, cmm: CMM, registration: FrameFit, config: CampaignConfig,
+                 log: LogWriter | None, pose_id: int) -> tuple[FrameFit, NDArray[np.float64], CMMMeasurement]:
+    """One CMM measurement of the platform, retried up to `cmm_tries`; logs balls and the fitted pose."""
+    error: Exception | None = None
+    for attempt in range(1, config.cmm_tries + 1):
+        try:
+            measurement = cmm.measure()
+            fit, balls = fit_platform(controller.geometry, measurement, registration, config.ball_sigma_mm)
+        except CMMError as exc:
+            error = exc
+            if log is not None:
+                log.event(f"pose {pose_id}: CMM measurement {attempt} of {config.cmm_tries} failed: {exc}",
+                          fmt.LOG_WARNING)
+            continue
+        if log is not None:
+            now = time.time_ns()
+            log.log(fmt.TOPIC_CMM_BALLS, {"t_ns": time.monotonic_ns(), "pose_id": pose_id, "frame": "cmm",
+                                          "balls_mm": {k: v.tolist() for k, v in measurement.balls.items()}}, now)
+            log.log(fmt.TOPIC_CMM_POSE, fmt.pose_in_frame(fit.pose, now), now)
+        return fit, balls, measurement
+    raise CMMError(f"pose {pose_id}: {config.cmm_tries} CMM measurements failed; last: {error}")
+
+
+def run_campaign(controller: Controller, cmm: CMM, registration: FrameFit, poses: Poses, pose_ids: Sequence[int],
+                 log: LogWriter | None, config: CampaignConfig | None = None, progress: Progress | None = None,
+                 stop: threading.Event | None = None) -> CampaignResult:
+    """Visit every pose in order and record a calibration sample at each; the controller must be ENABLED."""
+    config = config or CampaignConfig()
+    result = CampaignResult()
+    resets = 0
+    for done, (pose_id, target) in enumerate(zip(pose_ids, poses, strict=True)):
+        while True:
+            if stop is not None and stop.is_set():
+                result.interrupted = "stop requested"
+                return result
+            try:
+                outcome = _visit(controller, cmm, registration, target, pose_id, log, config)
+                break
+            except ControllerError as exc:
+                controller.wait_stopped(1.0)
+                if controller.state != State.FAULT or resets >= config.fault_resets or (stop and stop.is_set()):
+                    result.interrupted = str(exc)
+                    if log is not None:
+                        log.event(f"campaign stopped at pose {pose_id}: {exc}", fmt.LOG_ERROR)
+                    return result
+                resets += 1
+                if log is not None:
+                    log.event(f"pose {pose_id}: fault reset {resets} of {config.fault_resets} after: "
+                              f"{controller.fault_reason}; retrying the pose", fmt.LOG_WARNING)
+                time.sleep(config.reset_pause_s)  # let a stalled device recover before re-enabling
+                controller.reset_fault()
+                controller.enable()
+        if isinstance(outcome, str):
+            result.skipped[pose_id] = outcome
+            if log is not None:
+                log.event(f"pose {pose_id} skipped: {outcome}", fmt.LOG_WARNING)
+            continue
+        fit, mean, balls = outcome
+        result.taken.append(pose_id)
+        result.measured[pose_id] = fit.pose
+        if log is not None:
+            log.log(fmt.TOPIC_SAMPLES, fmt.sample_message(pose_id, mean, fit.pose, fit.covariance, fit.rms, target,
+                                                          balls, time.monotonic_ns()))
+        if progress is not None:
+            progress(done + 1, f"pose {pose_id}: fit rms {fit.rms * 1e3:.1f} µm")
+    return result
+
+
+def _visit(controller: Controller, cmm: CMM, registration: FrameFit, target: Pose, pose_id: int,
+           log: LogWriter | None, config: CampaignConfig) -> tuple[FrameFit, NDArray[np.float64],
+                                                                   NDArray[np.float64]] | str:
+    """Move, settle, measure one pose: (fit, mean readings, balls), or the reason it was skipped."""
+    try:
+        controller.move_to(target)
+    except LimitError as exc:
+        return str(exc)
+    controller.wait_settled(config.settle_timeout_s)
+    controller.begin_average()  # the readings are averaged over the CMM's own measuring time
+    try:
+        fit, balls, _ = measure_pose(controller, cmm, registration, config, log, pose_id)
+    except CMMError as exc:
+        controller.end_average(0)
+        return str(exc)
+    mean, _, _ = controller.end_average(config.min_average_cycles)
+    return fit, mean, balls
+
+
+def order_for_travel(poses: Poses, start: Pose, speeds: NDArray[np.float64]) -> NDArray[np.int64]:
+    """A visiting order (greedy nearest neighbour in move time, |Δ|/speed per axis) that shortens the tour."""
+    left = list(range(len(poses)))
+    order = []
+    here = np.asarray(start, dtype=np.float64)
+    while left:
+        times = np.max(np.abs(poses[left] - here) / speeds, axis=1)
+        k = left.pop(int(np.argmin(times)))
+        order.append(k)
+        here = poses[k]
+    return np.array(order, dtype=np.int64)
+
+
+def resume_log(path: str | os.PathLike[str]) -> tuple[fmt.LogContents, Path]:
+    """Read an interrupted log and move it aside (RUN.interrupted-K.mcap); returns its contents and new path."""
+    source = Path(path)
+    contents = fmt.read_log(source)
+    k = 1
+    while (aside := source.with_name(f"{source.stem}.interrupted-{k}{source.suffix}")).exists():
+        k += 1
+    os.replace(source, aside)
+    return contents, aside
+
+
+def carry_over(contents: fmt.LogContents, log: LogWriter) -> set[int]:
+    """Copy the samples (and their CMM records) of an interrupted log into the new one; returns their pose ids."""
+    done: set[int] = set()
+    for message in contents.topic(fmt.TOPIC_SAMPLES):
+        pose_id = int(message.payload.get("pose_id", -1))
+        if pose_id in done or pose_id < 0:
+            continue
+        done.add(pose_id)
+        log.log(fmt.TOPIC_SAMPLES, message.payload, message.log_time_ns)
+    log.event(f"resumed: {len(done)} samples carried over from the interrupted log")
+    return done

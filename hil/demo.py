@@ -1,0 +1,236 @@
+"""`stewart demo`: the whole job on the embedded simulator, end to end.
+
+1. start the simulator (its own process, slcan over pseudo-terminals) with a random true geometry;
+2. run the calibration campaign over N poses (default: the shipped 120 coordinate-exchange poses) → run.mcap;
+3. identify the 42- and 48-parameter models from the log → calibrated-42.toml, calibrated-48.toml;
+4. drive fresh validation poses with the nominal and with each calibrated model, measure them with the CMM,
+   and report the pose error before and after in the paper's Table 4/5 layout → report.json, pose-errors.png.
+
+The sim's truth.toml is written for evaluation by people only; nothing here reads it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calibration.identify import identify, pose_difference
+from calibration.poses import coordinate_exchange, random_poses
+from calibration.validate import ErrorRow, error_row, improvement
+from hil import logformat as fmt
+from hil.campaign import CampaignConfig, order_for_travel
+from hil.realtime import DEFAULT_PRIORITY, enable_realtime
+from hil.run import DEFAULT_POSES, load_plan, run_session
+from hil.session import Endpoints, SessionError, SimProcess
+from hil.trajectory import MotionLimits
+from kinematics import Geometry, default_geometry_path, load_geometry, save_geometry
+from kinematics.pose import Poses
+
+MODELS = ("nominal", "42", "48")
+# The simulator shares two cores with the controller; a stall of its process reads as stale encoder data.
+# The demo resets such faults itself (logged as events) and retries the pose; a real rig would not.
+DEMO_CAMPAIGN = CampaignConfig(fault_resets=5)
+
+
+def calibration_poses(nominal: Geometry, count: int, seed: int) -> Poses:
+    """The shipped 120-pose plan for the default rig, else coordinate exchange for `count` poses, travel-ordered."""
+    if count == 120 and load_geometry(default_geometry_path()).same_as(nominal):
+        return load_plan(DEFAULT_POSES)[0]
+    poses = coordinate_exchange(nominal, count, np.random.default_rng(seed)).poses
+    return poses[order_for_travel(poses, nominal.home, MotionLimits().velocity)]
+
+
+def validation_poses(nominal: Geometry, count: int, seed: int) -> Poses:
+    """Fresh random poses, drawn apart from the calibration set, travel-ordered."""
+    poses = random_poses(nominal, count, np.random.default_rng(10_000 + seed))
+    return poses[order_for_travel(poses, nominal.home, MotionLimits().velocity)]
+
+
+@contextlib.contextmanager
+def embedded_sim(seed: int, truth: Path, realtime: int) -> Iterator[tuple[Endpoints, str]]:
+    """The simulator in its own process over slcan-pty; in-process on the virtual bus only where that fails."""
+    try:
+        with SimProcess(seed=seed, truth=truth, extra_args=("--realtime", str(realtime))) as endpoints:
+            yield endpoints, "slcan-pty, separate process"
+        return
+    except (SessionError, OSError) as error:
+        print(f"note: the simulator cannot run as its own process here ({error}); running it in-process on "
+              "python-can's virtual bus instead", file=sys.stderr)
+    from sim_backend.simulator import SimConfig, Simulator  # fallback only
+
+    with Simulator(SimConfig(transport="virtual", channel=f"stewart-demo-{seed}", seed=seed,
+                             truth_path=str(truth))) as sim:
+        yield Endpoints.from_json(sim.endpoints()), "virtual bus, in-process"
+
+
+def table_text(rows: Sequence[ErrorRow], title: str) -> str:
+    """Rows in the paper's Table 4/5 layout: RMS per axis and their sums, then the improvement in %."""
+    head = (f"{'':<24}{'RMS_p x':>9}{'y':>9}{'z':>9}{'ΣRMS_p':>10}   {'RMS_o roll':>10}{'pitch':>9}{'yaw':>9}"
+            f"{'ΣRMS_o':>10}")
+
+    def line(label: str, p: Sequence[float], ps: float, o: Sequence[float], os_: float, digits: int) -> str:
+        return (f"{label:<24}" + "".join(f"{v:>9.{digits}f}" for v in p) + f"{ps:>10.{digits}f}   "
+                + f"{o[0]:>10.{digits}f}" + "".join(f"{v:>9.{digits}f}" for v in o[1:]) + f"{os_:>10.{digits}f}")
+
+    nominal, calibrated = rows[0], rows[1]
+    return "\n".join([
+        title, head,
+        line("nominal parameters", list(nominal.position), nominal.position_sum, list(nominal.orientation),
+             nominal.orientation_sum, 4),
+        line(f"estimated ({calibrated.label})", list(calibrated.position), calibrated.position_sum,
+             list(calibrated.orientation), calibrated.orientation_sum, 4),
+        line("improvement %", [improvement(b, a) for b, a in zip(nominal.position, calibrated.position, strict=True)],
+             improvement(nominal.position_sum, calibrated.position_sum),
+             [improvement(b, a) for b, a in zip(nominal.orientation, calibrated.orientation, strict=True)],
+             improvement(nominal.orientation_sum, calibrated.orientation_sum), 2),
+    ])
+
+
+def plot_errors(path: Path, errors: dict[str, NDArray[np.float64]]) -> None:
+    """Pose errors per validation pose for each model, like the paper's Fig. 4 (mm and degrees)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    titles = {"nominal": "nominal parameters", "42": "42 identified parameters", "48": "48 identified parameters"}
+    fig, axes = plt.subplots(2, len(errors), figsize=(4.2 * len(errors), 6.0), sharex=True, squeeze=False)
+    position_limit = max(float(np.nanmax(np.abs(e[:, :3]))) for e in errors.values()) * 1.1
+    angle_limit = max(float(np.nanmax(np.abs(np.degrees(e[:, 3:])))) for e in errors.values()) * 1.1
+    for column, (name, e) in enumerate(errors.items()):
+        index = np.arange(1, len(e) + 1)
+        top, bottom = axes[0, column], axes[1, column]
+        for k, axis in enumerate("xyz"):
+            top.plot(index, e[:, k], marker="o", markersize=3, label=f"Δ{axis}")
+        for k, axis in enumerate(("roll", "pitch", "yaw")):
+            bottom.plot(index, np.degrees(e[:, 3 + k]), marker="o", markersize=3, label=f"Δ{axis}")
+        top.set_title(titles.get(name, name))
+        top.set_ylim(-position_limit, position_limit)
+        bottom.set_ylim(-angle_limit, angle_limit)
+        bottom.set_xlabel("validation pose")
+        for ax in (top, bottom):
+            ax.grid(True, alpha=0.3)
+            ax.axhline(0.0, color="black", linewidth=0.5)
+        if column == 0:
+            top.set_ylabel("position error, mm")
+            bottom.set_ylabel("orientation error, degrees")
+            top.legend(fontsize=8)
+            bottom.legend(fontsize=8)
+    fig.suptitle("CMM-measured pose error at the validation poses")
+    fig.tight_layout()
+    temporary = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(temporary, dpi=110)
+    plt.close(fig)
+    temporary.replace(path)
+
+
+def run_demo(out: Path, poses: int = 120, seed: int = 0, validation: int = 12, progress: bool = True,
+             realtime: int = DEFAULT_PRIORITY) -> dict[str, Any]:
+    """The end-to-end demo into folder `out`; returns the report (also written to out/report.json)."""
+    start = time.monotonic()
+    scheduling = enable_realtime(realtime)
+    out.mkdir(parents=True, exist_ok=True)
+    nominal = load_geometry(default_geometry_path())
+    plan = calibration_poses(nominal, poses, seed)
+    checks = validation_poses(nominal, validation, seed)
+    timings: dict[str, float] = {}
+    report: dict[str, Any] = {"seed": seed, "calibration_poses": len(plan), "validation_poses": len(checks)}
+    with embedded_sim(seed, out / "truth.toml", realtime) as (endpoints, transport):
+        report["transport"] = transport
+        report["scheduling"] = scheduling
+        t = time.monotonic()
+        calibration = run_session(endpoints, nominal, plan, list(range(len(plan))), out / "run.mcap",
+                                  campaign=DEMO_CAMPAIGN, progress=progress, geometry_source="configs/default.toml")
+        timings["campaign_s"] = time.monotonic() - t
+        if calibration.result.interrupted:
+            raise RuntimeError(f"the calibration campaign was interrupted: {calibration.result.interrupted}")
+        t = time.monotonic()
+        samples = fmt.read_samples(out / "run.mcap")
+        models: dict[str, Geometry] = {"nominal": nominal}
+        identification: dict[str, Any] = {}
+        for model in ("42", "48"):
+            result = identify(nominal, samples, model)
+            models[model] = result.geometry
+            save_geometry(result.geometry, out / f"calibrated-{model}.toml",
+                          comment=f"{model}-parameter model identified by 'stewart demo' from run.mcap "
+                                  f"({len(samples)} samples, seed {seed})")
+            identification[model] = {"parameters": len(result.names), "reduced_chi2": result.reduced_chi2,
+                                     "max_sigma_mm": float(np.max(result.sigma[~np.char.endswith(
+                                         np.array(result.names), ".scale")])),
+                                     "evaluations": result.evaluations}
+        timings["identification_s"] = time.monotonic() - t
+        errors: dict[str, NDArray[np.float64]] = {}
+        for name in MODELS:
+            t = time.monotonic()
+            run = run_session(endpoints, models[name], checks, list(range(len(checks))), out / f"validate-{name}.mcap",
+                              campaign=DEMO_CAMPAIGN, progress=progress, geometry_source=f"calibrated-{name}.toml" if name != "nominal"
+                              else "configs/default.toml")
+            timings[f"validate_{name}_s"] = time.monotonic() - t
+            taken = run.result.measured
+            errors[name] = np.array([pose_difference(taken[i], checks[i]) if i in taken else np.full(6, np.nan)
+                                     for i in range(len(checks))])
+    rows = {name: error_row(name, errors[name]) for name in MODELS}
+    tables = {model: table_text([rows["nominal"], rows[model]],
+                                f"CMM-measured pose error at {len(checks)} validation poses, {model}-parameter model "
+                                "(mm, degrees)") for model in ("48", "42")}
+    plot_errors(out / "pose-errors.png", errors)
+    timings["total_s"] = time.monotonic() - start
+    report.update({
+        "samples": len(samples), "skipped": calibration.result.skipped, "identification": identification,
+        "rows": {name: {"rms_position_mm": row.position.tolist(), "rms_orientation_deg": row.orientation.tolist(),
+                        "sum_position_mm": row.position_sum, "sum_orientation_deg": row.orientation_sum,
+                        "poses": row.samples} for name, row in rows.items()},
+        "position_rms_ratio_48": rows["48"].position_sum / rows["nominal"].position_sum,
+        "position_rms_ratio_42": rows["42"].position_sum / rows["nominal"].position_sum,
+        "tables": tables, "timings_s": timings, "loop": calibration.loop,
+    })
+    temporary = out / ".report.json.tmp"
+    temporary.write_text(json.dumps(report, indent=2) + "\n")
+    temporary.replace(out / "report.json")
+    return report
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Parser of `stewart demo`."""
+    parser = argparse.ArgumentParser(prog="stewart demo", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("command", help=argparse.SUPPRESS)
+    parser.add_argument("--poses", type=int, default=120, help="calibration poses (default 120)")
+    parser.add_argument("--validation", type=int, default=12, help="validation poses per model (default 12)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the simulator's true geometry (default 0)")
+    parser.add_argument("--out", default="demo-out", help="output folder (default ./demo-out)")
+    parser.add_argument("--realtime", type=int, default=DEFAULT_PRIORITY, metavar="PRIO",
+                        help=f"SCHED_FIFO priority of controller and sim (default {DEFAULT_PRIORITY}; 0 = off)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run `stewart demo ...`; prints the Table 4/5 reports."""
+    args = build_parser().parse_args(argv)
+    if args.poses < 8 or args.validation < 1:
+        print("error: --poses must be at least 8 (48 parameters) and --validation at least 1", file=sys.stderr)
+        return 2
+    try:
+        report = run_demo(Path(args.out), args.poses, args.seed, args.validation, not args.no_progress, args.realtime)
+    except (RuntimeError, SessionError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    print()
+    for model in ("48", "42"):
+        print(report["tables"][model])
+        print()
+    print(f"48-model position error after/before: {report['position_rms_ratio_48']:.4f} "
+          f"({1 / report['position_rms_ratio_48']:.1f}x better); total {report['timings_s']['total_s']:.0f} s")
+    print(f"files in {args.out}: run.mcap, truth.toml, calibrated-42.toml, calibrated-48.toml, report.json, "
+          "pose-errors.png, validate-*.mcap")
+    return 0

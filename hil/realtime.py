@@ -1,0 +1,38 @@
+"""Real-time scheduling for the controller process: SCHED_FIFO, inherited by every thread created afterwards."""
+
+from __future__ import annotations
+
+import gc
+import logging
+import os
+
+logger = logging.getLogger(__name__)
+DEFAULT_PRIORITY = 20  # below the kernel's own RT threads (50+); 0 turns it off
+
+
+def enable_realtime(priority: int = DEFAULT_PRIORITY) -> str:
+    """Put the calling thread (and threads it starts later) on SCHED_FIFO `priority`; returns what happened.
+
+    Also moves everything allocated so far out of the garbage collector's reach and makes full collections
+    rarer: a gen-2 collection of a large heap stalls every thread for 10–20 ms.
+    """
+    quiet_garbage_collector()
+    if priority <= 0:
+        return "normal scheduling (real-time priority off)"
+    if not hasattr(os, "sched_setscheduler"):
+        return "normal scheduling (this OS has no SCHED_FIFO)"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError) as error:
+        text = (f"normal scheduling: SCHED_FIFO {priority} refused ({error.strerror}); expect cycle jitter. "
+                "Fix: run as root, or grant CAP_SYS_NICE / an rtprio limit to this user")
+        logger.warning(text)
+        return text
+    return f"SCHED_FIFO priority {priority}"
+
+
+def quiet_garbage_collector() -> None:
+    """Freeze the objects allocated so far and raise the collection thresholds (cycles are still collected)."""
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(50_000, 50, 100)

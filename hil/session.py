@@ -1,0 +1,133 @@
+"""Connections of a run: the CAN bus and leg network, the CMM, and the embedded simulator process.
+
+Only the CLI layer opens buses (DESIGN.md): `open_hardware` is a context manager that opens the python-can bus
+in a `with` block, starts the leg nodes and opens the CMM; drivers receive what it opened. `SimProcess` runs
+`stewart sim` as a separate process over slcan on pseudo-terminals, exactly as a real USB adapter would be
+reached, and reports its endpoints.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+
+from drivers import can_protocol as cp
+from drivers.cmm import CMM
+from drivers.legs import LegNetwork
+
+FAST_INTERFACES = {"slcan": "stewart_slcan"}  # drivers.slcan.FastSlcanBus
+
+
+class SessionError(Exception):
+    """The hardware or the simulator could not be reached; says what to check."""
+
+
+@dataclass(frozen=True)
+class Endpoints:
+    """How to reach the platform: python-can interface, channel and bit rate, and the CMM port or URL."""
+
+    can_interface: str
+    can_channel: str
+    can_bitrate: int
+    cmm_port: str
+    bus_options: tuple[tuple[str, Any], ...] = ()  # extra python-can Bus keyword arguments
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> Endpoints:
+        """From the endpoints JSON written by `stewart sim` (a simulated adapter needs no settle time)."""
+        options = (("sleep_after_open", 0),) if data["can_interface"] == "slcan" else ()
+        return cls(str(data["can_interface"]), str(data["can_channel"]), int(data["can_bitrate"]),
+                   str(data["cmm_port"]), options)
+
+
+@contextlib.contextmanager
+def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0) -> Iterator[tuple[can.BusABC, LegNetwork, CMM]]:
+    """Open the bus, start the leg network (nodes OPERATIONAL) and open the CMM; closes all on exit."""
+    # Same wire protocol and arguments; python-can's own slcan reader costs ~0.3 ms of CPU per SYNC.
+    interface = FAST_INTERFACES.get(endpoints.can_interface, endpoints.can_interface)
+    try:
+        bus = can.Bus(interface=interface, channel=endpoints.can_channel, bitrate=endpoints.can_bitrate,
+                      **dict(endpoints.bus_options))
+    except (can.CanError, OSError, ValueError) as error:
+        raise SessionError(f"cannot open CAN interface {endpoints.can_interface!r} channel "
+                           f"{endpoints.can_channel!r}: {error}. Fix: check --can-interface/--can-channel, the "
+                           "adapter and its driver") from error
+    with bus, LegNetwork(bus) as legs, CMM(endpoints.cmm_port, timeout_s=cmm_timeout_s) as cmm:
+        legs.start_nodes()
+        legs.wait_nmt_state(cp.NMTState.OPERATIONAL, 3.0)
+        yield bus, legs, cmm
+
+
+class SimProcess:
+    """`stewart sim` in its own process over slcan-pty; a context manager that yields its Endpoints."""
+
+    def __init__(self, seed: int = 0, geometry: str | None = None, truth: str | os.PathLike[str] | None = None,
+                 transport: str = "slcan", extra_args: tuple[str, ...] = (), startup_timeout_s: float = 60.0) -> None:
+        self.seed = seed
+        self.geometry = geometry
+        self.truth = None if truth is None else os.fspath(truth)
+        self.transport = transport
+        self.extra_args = extra_args
+        self.startup_timeout_s = startup_timeout_s
+        self.process: subprocess.Popen[bytes] | None = None
+        self._folder: tempfile.TemporaryDirectory[str] | None = None
+        self.info: dict[str, Any] = {}
+
+    def start(self) -> Endpoints:
+        """Start the process and wait for its endpoints file."""
+        self._folder = tempfile.TemporaryDirectory(prefix="stewart-sim-")
+        endpoints = Path(self._folder.name) / "endpoints.json"
+        log = Path(self._folder.name) / "sim.log"
+        command = [sys.executable, "-m", "hil.cli", "sim", "--transport", self.transport, "--seed", str(self.seed),
+                   "--endpoints", str(endpoints), *self.extra_args]
+        if self.geometry:
+            command += ["--geometry", self.geometry]
+        if self.truth:
+            command += ["--truth", self.truth]
+        with open(log, "wb") as stderr:
+            self.process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                            stderr=stderr)
+        deadline = time.monotonic() + self.startup_timeout_s
+        while not endpoints.exists():
+            if self.process.poll() is not None:
+                text = log.read_text(errors="replace")[-2000:]
+                raise SessionError(f"the simulator exited with code {self.process.returncode} before it was "
+                                   f"ready:\n{text}")
+            if time.monotonic() > deadline:
+                self.stop()
+                raise SessionError(f"the simulator did not come up within {self.startup_timeout_s} s")
+            time.sleep(0.05)
+        self.info = json.loads(endpoints.read_text())
+        return Endpoints.from_json(self.info)
+
+    def stop(self) -> None:
+        """SIGTERM, then SIGKILL after 5 s; removes the temporary folder."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        self.process = None
+        if self._folder is not None:
+            self._folder.cleanup()
+            self._folder = None
+
+    def __enter__(self) -> Endpoints:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

@@ -1,0 +1,49 @@
+"""Fixed-rate cycle timing with absolute deadlines (no drift) and a hybrid sleep/spin wait."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+
+@dataclass
+class CycleTick:
+    """One cycle: its index, its deadline and how late it started (ns)."""
+
+    index: int
+    deadline_ns: int
+    lateness_ns: int
+
+
+class CycleTimer:
+    """Deadlines at start + k·period; sleeps until `spin_ns` before each, then spins, so jitter stays in µs.
+
+    A cycle that starts after the next deadline has already passed is an overrun: the schedule skips the missed
+    deadlines rather than bunching cycles together to catch up.
+    """
+
+    def __init__(self, rate_hz: float, spin_us: float = 300.0) -> None:
+        if not 1.0 <= rate_hz <= 2000.0:
+            raise ValueError(f"cycle rate {rate_hz} Hz is outside 1..2000 Hz")
+        self.period_ns = round(1e9 / rate_hz)
+        self.spin_ns = round(spin_us * 1e3)
+        self._start_ns = time.monotonic_ns()
+        self._index = 0
+        self.skipped = 0
+
+    def wait(self) -> CycleTick:
+        """Block until the next deadline; returns the tick with its lateness."""
+        self._index += 1
+        deadline = self._start_ns + self._index * self.period_ns
+        now = time.monotonic_ns()
+        if now >= deadline + self.period_ns:  # missed whole cycles: resynchronise to the grid
+            missed = (now - deadline) // self.period_ns
+            self.skipped += int(missed)
+            self._index += int(missed)
+            deadline = self._start_ns + self._index * self.period_ns
+        remaining = deadline - now
+        if remaining > self.spin_ns:
+            time.sleep((remaining - self.spin_ns) / 1e9)
+        while (now := time.monotonic_ns()) < deadline:
+            pass
+        return CycleTick(self._index, deadline, now - deadline)

@@ -1,0 +1,121 @@
+"""Point-to-point moves in pose space with per-axis and per-leg velocity and acceleration limits.
+
+A move is a straight line from the start pose to the target, timed by one trapezoidal profile of the path
+parameter s ∈ [0, 1], so all six axes start and arrive together. The profile is slowed until the legs, whose
+readings are checked by IK along the whole path, respect their own velocity and acceleration limits and stay
+inside the stroke. A target outside the workspace or a path outside the stroke raises LimitError before
+anything is sent.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from kinematics import Geometry, LimitError, inverse_kinematics
+from kinematics.pose import Pose, pose_to_display
+
+Vector6 = NDArray[np.float64]  # (6,)
+
+
+def _vector6(values: tuple[float, ...]) -> Vector6:
+    return np.array(values, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class MotionLimits:
+    """Per-axis limits (mm/s, rad/s; mm/s², rad/s²), per-leg limits (mm/s, mm/s²) and the stroke margin (mm)."""
+
+    velocity: Vector6 = field(default_factory=lambda: _vector6((600, 600, 600, *[math.radians(60)] * 3)))
+    acceleration: Vector6 = field(default_factory=lambda: _vector6((5000, 5000, 5000, *[math.radians(400)] * 3)))
+    leg_velocity: float = 450.0
+    leg_acceleration: float = 6000.0
+    stroke_margin: float = 2.0
+
+
+class PoseMove:
+    """A timed straight-line move; `pose_at(t)` gives the set-point pose t seconds after its start."""
+
+    def __init__(self, start: Pose, target: Pose, s_velocity: float, s_acceleration: float) -> None:
+        self.start = np.array(start, dtype=np.float64)
+        self.target = np.array(target, dtype=np.float64)
+        self.delta = self.target - self.start
+        self.v = s_velocity
+        self.a = s_acceleration
+        if not np.any(self.delta):
+            self.t_ramp = self.t_cruise = 0.0
+        else:
+            self.t_ramp = min(self.v / self.a, math.sqrt(1.0 / self.a))
+            self.v = self.a * self.t_ramp
+            self.t_cruise = max(0.0, (1.0 - self.a * self.t_ramp**2) / self.v)
+        self.duration = 2 * self.t_ramp + self.t_cruise
+
+    def progress(self, t: float) -> float:
+        """Path parameter s ∈ [0, 1] at t seconds."""
+        if t <= 0.0 or self.duration == 0.0:
+            return 0.0 if self.duration and t <= 0.0 else 1.0
+        if t >= self.duration:
+            return 1.0
+        if t < self.t_ramp:
+            return 0.5 * self.a * t * t
+        ramp = 0.5 * self.a * self.t_ramp**2
+        if t < self.t_ramp + self.t_cruise:
+            return ramp + self.v * (t - self.t_ramp)
+        left = self.duration - t
+        return 1.0 - 0.5 * self.a * left * left
+
+    def pose_at(self, t: float) -> Pose:
+        """Set-point pose (mm, rad) t seconds after the start of the move."""
+        return self.start + self.progress(t) * self.delta
+
+
+def check_target(geometry: Geometry, target: Pose) -> None:
+    """Raise LimitError unless the pose lies in the workspace box (the box is convex, so the path does too)."""
+    outside = [(axis, value) for axis, value, lo, hi in
+               zip(("x", "y", "z", "roll", "pitch", "yaw"), pose_to_display(target),
+                   pose_to_display(geometry.workspace_min), pose_to_display(geometry.workspace_max), strict=True)
+               if not lo - 1e-9 <= value <= hi + 1e-9]
+    if not np.all(np.isfinite(target)):
+        raise LimitError(f"target {target.tolist()} is not finite; refused, nothing sent")
+    if outside:
+        text = ", ".join(f"{axis} = {value:.3f}" for axis, value in outside)
+        raise LimitError(f"target outside the workspace of '{geometry.name}' ({text}); refused, nothing sent. "
+                         "Fix: keep targets within [workspace] min/max of the geometry file")
+
+
+def plan_move(geometry: Geometry, start: Pose, target: Pose, limits: MotionLimits, samples: int = 64) -> PoseMove:
+    """A move from start to target within every limit; LimitError if the target or path is unreachable."""
+    target = np.asarray(target, dtype=np.float64)
+    check_target(geometry, target)
+    delta = target - np.asarray(start, dtype=np.float64)
+    if not np.any(delta):
+        return PoseMove(start, target, 1.0, 1.0)
+    s = np.linspace(0.0, 1.0, samples + 1)
+    ik = inverse_kinematics(geometry, np.asarray(start) + s[:, None] * delta)
+    lo = geometry.stroke[:, 0] + limits.stroke_margin
+    hi = geometry.stroke[:, 1] - limits.stroke_margin
+    bad = (ik.readings < lo) | (ik.readings > hi)
+    if bad.any():
+        k, leg = np.argwhere(bad)[0]
+        raise LimitError(f"the move to {pose_to_display(target).round(3).tolist()} (mm, deg) takes leg {leg + 1} to "
+                         f"{ik.readings[k, leg]:.2f} mm, outside its stroke [{lo[leg]:g}, {hi[leg]:g}] (with margin); "
+                         "refused, nothing sent")
+    nonzero = np.abs(delta) > 0
+    v = float(np.min(limits.velocity[nonzero] / np.abs(delta[nonzero])))
+    a = float(np.min(limits.acceleration[nonzero] / np.abs(delta[nonzero])))
+    ds = 1.0 / samples
+    first = np.abs(np.diff(ik.readings, axis=0)).max() / ds  # max |dℓ/ds|
+    second = np.abs(np.diff(ik.readings, 2, axis=0)).max() / ds**2 if samples > 1 else 0.0
+    safety = 0.95
+    if first > 0:
+        v = min(v, safety * limits.leg_velocity / first)
+    # |ℓ''|·ṡ² + |ℓ'|·s̈ ≤ leg_acceleration, with ṡ ≤ v and s̈ ≤ a
+    while second * v * v + first * a > safety * limits.leg_acceleration:
+        if second * v * v > 0.5 * safety * limits.leg_acceleration:
+            v *= 0.9
+        else:
+            a *= 0.9
+    return PoseMove(start, target, v, a)
