@@ -46,6 +46,7 @@ class LogWriter:
         self.error: BaseException | None = None
         for name, record in (metadata or {}).items():
             self._writer.add_metadata(name, dict(record))
+        self._stream.flush()  # a valid (header-only) MCAP file from the start
         self._thread = threading.Thread(target=self._run, name="stewart-log-writer", daemon=True)
         self._thread.start()
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -60,6 +62,9 @@ def test_non_finite_target_is_refused() -> None:
 
 
 def test_path_through_the_stroke_end_is_refused() -> None:
-    tight = MotionLimits(stroke_margin=200.0)
+    corners = np.array([np.where(np.array(bits, bool), GEOMETRY.workspace_max, GEOMETRY.workspace_min)
+                        for bits in itertools.product((0, 1), repeat=6)])
+    closest = corners[np.argmin(readings_from_poses(GEOMETRY, corners).min(axis=1))]  # 50.7 mm from the end stop
+    plan_move(GEOMETRY, GEOMETRY.home, closest, LIMITS)  # reachable with the default 2 mm margin
     with pytest.raises(LimitError, match=r"takes leg \d to .* outside its stroke"):
-        plan_move(GEOMETRY, GEOMETRY.home, GEOMETRY.workspace_max, tight)
+        plan_move(GEOMETRY, GEOMETRY.home, closest, MotionLimits(stroke_margin=60.0))
