@@ -48,6 +48,7 @@ from drivers.errors import HeartbeatLost, NodeFault, NodeStateError, ProtocolErr
 logger = logging.getLogger(__name__)
 
 Callback = Callable[[int, bytearray, float], None]
+FrameTap = Callable[[str, int, bytes, int], None]  # (direction "rx"/"tx", CAN id, data, time.monotonic_ns())
 Readings = NDArray[np.float64]  # (6,) sensor readings, mm
 
 _ENC = struct.Struct("<iB")
@@ -136,6 +137,7 @@ class LegNetwork:
         self.drive_ids = tuple(drive_ids)
         self._poll_s = poll_s
         self._subscribers: dict[int, list[Callback]] = {}
+        self._taps: list[FrameTap] = []
         self._send_lock = threading.Lock()
         self._cond = threading.Condition()
         self._thread: threading.Thread | None = None
@@ -190,9 +192,25 @@ class LegNetwork:
         else:
             self._subscribers[can_id] = [c for c in self._subscribers.get(can_id, []) if c != callback]
 
+    def add_frame_tap(self, tap: FrameTap) -> None:
+        """Also hand every received and sent frame to `tap` (a logger); it must not block."""
+        self._taps = [*self._taps, tap]
+
+    def _tap(self, direction: str, can_id: int, data: bytes | bytearray) -> None:
+        now = time.monotonic_ns()
+        for tap in self._taps:
+            try:
+                tap(direction, can_id, bytes(data), now)
+            except Exception as exc:
+                self._callback_errors += 1
+                self._last_error = repr(exc)
+                logger.exception("frame tap %r failed", tap)
+
     def notify(self, can_id: int, data: bytes | bytearray, timestamp: float) -> None:
         """Feed one received frame to its subscribers; errors are logged and counted, never raised."""
         self._frames += 1
+        if self._taps:
+            self._tap("rx", can_id, data)
         callbacks = self._subscribers.get(can_id)
         if not callbacks:
             return
@@ -213,6 +231,8 @@ class LegNetwork:
         msg = can.Message(arbitration_id=can_id, data=bytes(data), is_extended_id=False, is_remote_frame=remote)
         with self._send_lock:
             self.bus.send(msg)
+        if self._taps:
+            self._tap("tx", can_id, msg.data)
 
     def send_periodic(self, can_id: int, data: bytes, period: float, remote: bool = False) -> can.CyclicSendTaskABC:
         """Let the bus send a frame every `period` s (canopen compatibility, e.g. node guarding)."""

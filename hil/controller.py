@@ -153,6 +153,9 @@ class Controller:
     def start(self) -> Controller:
         """Compile the kinematics, then start the loop thread (state IDLE: readings and FK, no set-points)."""
         warm_up(self.geometry)
+        add_tap = getattr(self.legs, "add_frame_tap", None)
+        if self.log is not None and add_tap is not None:
+            add_tap(self._log_frame)
         # The GIL is handed over every 5 ms by default: far too coarse for a 2 ms cycle next to a busy log writer.
         sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
         self._stop_thread.clear()
@@ -340,6 +343,12 @@ class Controller:
         if self._state in (State.ENABLED, State.HOLDING):
             self.legs.disable()
             self._set_state(State.IDLE, "disabled")
+
+    def _log_frame(self, direction: str, can_id: int, data: bytes, t_ns: int) -> None:
+        log = self.log
+        if log is not None:
+            log.log(fmt.TOPIC_CAN_RX if direction == "rx" else fmt.TOPIC_CAN_TX,
+                    {"t_ns": t_ns, "id": can_id, "extended": False, "data": data.hex()})
 
     # --- the cycle ------------------------------------------------------------------------------------
 

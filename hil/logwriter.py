@@ -19,6 +19,7 @@ from typing import IO, Any
 from mcap.writer import CompressionType, Writer
 
 from hil import logformat as fmt
+from hil.realtime import drop_realtime_for_this_thread
 
 logger = logging.getLogger(__name__)
 _STOP = object()
@@ -131,6 +132,7 @@ class LogWriter:
             self._dropped_reported = dropped
 
     def _run(self) -> None:
+        drop_realtime_for_this_thread()  # bulk JSON and compression must never hold a core at RT priority
         next_flush = time.monotonic() + self._flush_interval_s
         try:
             while True:

@@ -36,3 +36,16 @@ def quiet_garbage_collector() -> None:
     gc.collect()
     gc.freeze()
     gc.set_threshold(50_000, 50, 100)
+
+
+def drop_realtime_for_this_thread() -> None:
+    """Put the calling thread back on normal scheduling (Linux schedules threads one by one).
+
+    For bulk work such as the log writer: a SCHED_FIFO thread that never blocks keeps its core from every
+    normal thread and from equal-priority RT threads of other processes (the simulator, the CAN receiver).
+    """
+    if hasattr(os, "sched_setscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            logger.warning("could not return the thread to normal scheduling")
