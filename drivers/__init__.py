@@ -6,6 +6,7 @@ Imports nothing else of the project. Frame codecs and constants live in `drivers
 
 from drivers.cmm import CMM, CMMMeasurement
 from drivers.errors import (
+    BusError,
     CMMError,
     CMMTimeout,
     DriverError,
@@ -18,7 +19,7 @@ from drivers.errors import (
 from drivers.legs import LegNetwork, LegReadings, NetworkHealth, NodeHealth
 
 __all__ = [
-    "CMM", "CMMError", "CMMMeasurement", "CMMTimeout", "DriverError", "HeartbeatLost", "LegNetwork",
+    "CMM", "BusError", "CMMError", "CMMMeasurement", "CMMTimeout", "DriverError", "HeartbeatLost", "LegNetwork",
     "LegReadings", "NetworkHealth", "NodeFault", "NodeHealth", "NodeStateError", "ProtocolError",
     "StaleReadingError",
 ]

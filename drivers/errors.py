@@ -34,6 +34,10 @@ class HeartbeatLost(NodeFault):
     """A node's heartbeat is older than the allowed age."""
 
 
+class BusError(DriverError):
+    """The CAN link itself is in trouble: error frames, failing receives or handlers, no receive thread."""
+
+
 class NodeStateError(DriverError):
     """Nodes did not reach the requested NMT or drive state in time."""
 

@@ -24,7 +24,9 @@ Readings are mm (sensor readings, not leg lengths); timestamps are `time.monoton
 A reading is *fresh* when its measurement counter advanced and its alarm bit is clear, so a frozen encoder
 (same frame repeated) shows as a stale reading just like a silent one. Errors in callbacks are logged with
 `logger.exception` and counted; the receive thread logs and counts bus errors and never dies silently
-(`health().receive_errors`, `.callback_errors`).
+(`health().receive_errors`, `.callback_errors`, `.error_frames`, `.receiver_alive`). `check_health()` raises
+BusError for any new error frame, receive failure or handler failure since the previous check, and when the
+receive thread is not running: the controller, which calls it every few cycles, then stops the platform.
 """
 
 from __future__ import annotations
@@ -43,7 +45,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from drivers import can_protocol as cp
-from drivers.errors import HeartbeatLost, NodeFault, NodeStateError, ProtocolError, StaleReadingError
+from drivers.errors import (
+    BusError,
+    HeartbeatLost,
+    NodeFault,
+    NodeStateError,
+    ProtocolError,
+    StaleReadingError,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -91,10 +100,14 @@ class NetworkHealth:
     callback_errors: int
     protocol_errors: int
     last_error: str
+    error_frames: int = 0  # CAN error frames reported by the interface
+    receiver_alive: bool = True  # False once the receive thread has stopped after start()
 
     def problems(self, max_heartbeat_age_s: float) -> list[str]:
         """Readable list of everything wrong (lost heartbeats, active EMCY, drives in FAULT)."""
-        out = []
+        out = [] if self.receiver_alive else ["the CAN receive thread is not running"]
+        if self.error_frames:
+            out.append(f"{self.error_frames} CAN error frames")
         for n in self.nodes:
             name = f"{n.role} of leg {n.leg} (node 0x{n.node_id:02X})"
             if n.heartbeat_age_s > max_heartbeat_age_s:
@@ -147,6 +160,9 @@ class LegNetwork:
         self._callback_errors = 0
         self._protocol_errors = 0
         self._last_error = ""
+        self._error_frames = 0
+        self._receiver_died = ""
+        self._checked = (0, 0, 0)  # error frames, receive errors, callback errors at the last check_health
         # encoder state, plain lists: the hot path stays out of numpy
         self._values = [math.nan] * cp.LEGS
         self._status = [0] * cp.LEGS
@@ -250,6 +266,7 @@ class LegNetwork:
         """Start the receive thread (idempotent)."""
         if self._thread is None or not self._thread.is_alive():
             self._stop.clear()
+            self._receiver_died = ""
             self._thread = threading.Thread(target=self._run, name="can-legnetwork-rx", daemon=True)
             self._thread.start()
         return self
@@ -271,6 +288,13 @@ class LegNetwork:
         self.close()
 
     def _run(self) -> None:
+        try:
+            self._receive_loop()
+        except BaseException as exc:  # never die silently: check_health() reports it from now on
+            self._receiver_died = repr(exc)
+            logger.exception("the CAN receive thread died; check_health() reports it")
+
+    def _receive_loop(self) -> None:
         while not self._stop.is_set():
             try:
                 msg = self.bus.recv(timeout=self._poll_s)
@@ -280,9 +304,18 @@ class LegNetwork:
                 logger.exception("receiving from the CAN bus failed (%d errors so far)", self._receive_errors)
                 self._stop.wait(0.05)
                 continue
-            if msg is None or msg.is_error_frame or msg.is_remote_frame:
+            if msg is None or msg.is_remote_frame:
+                continue
+            if msg.is_error_frame:
+                self._on_error_frame(msg)
                 continue
             self.notify(msg.arbitration_id, msg.data, msg.timestamp)
+
+    def _on_error_frame(self, msg: can.Message) -> None:
+        self._error_frames += 1
+        self._last_error = f"CAN error frame (id 0x{msg.arbitration_id:X}, data {bytes(msg.data).hex() or '-'})"
+        if self._error_frames == 1 or self._error_frames % 1000 == 0:
+            logger.warning("%s; %d error frames so far", self._last_error, self._error_frames)
 
     # --- callbacks --------------------------------------------------------------------------------------
 
@@ -553,11 +586,32 @@ class LegNetwork:
                 drive_state=None if n.status_word is None else cp.status_state(n.status_word),
                 status_word=n.status_word) for n in self._nodes.values())
         return NetworkHealth(nodes, self._frames, self._receive_errors, self._callback_errors,
-                             self._protocol_errors, self._last_error)
+                             self._protocol_errors, self._last_error, self._error_frames, self._receiver_ok())
+
+    def _receiver_ok(self) -> bool:
+        thread = self._thread
+        return not self._receiver_died and (thread is None or thread.is_alive() or self._stop.is_set())
 
     def check_health(self, max_heartbeat_age_s: float = 0.35) -> None:
-        """Raise HeartbeatLost or NodeFault for the first node that lost its heartbeat or reports a fault."""
-        for n in self.health().nodes:
+        """Raise BusError (error frames, receive or handler failures since the last check, receive thread not
+        running), else HeartbeatLost or NodeFault for the first node that lost its heartbeat or reports a fault."""
+        health = self.health()
+        counts = (health.error_frames, health.receive_errors, health.callback_errors)
+        new = [now - before for now, before in zip(counts, self._checked, strict=True)]
+        self._checked = counts
+        if not health.receiver_alive:
+            raise BusError(f"the CAN receive thread is not running ({self._receiver_died or 'it stopped'}); "
+                           "no frame is read. Fix: close and reopen the connection (see the log for the traceback)")
+        if new[0]:
+            raise BusError(f"{new[0]} CAN error frames since the last check ({counts[0]} in all; last: "
+                           f"{health.last_error}). Fix: check the bus termination, wiring, bit rate and bus load")
+        if new[1]:
+            raise BusError(f"receiving from the CAN interface failed {new[1]} times since the last check "
+                           f"(last: {health.last_error}). Fix: check the adapter, its cable and its driver")
+        if new[2]:
+            raise BusError(f"{new[2]} frame handlers failed since the last check (last: {health.last_error}); "
+                           "the readings may be incomplete. Fix: see the log for the traceback")
+        for n in health.nodes:
             name = f"{n.role} of leg {n.leg} (node 0x{n.node_id:02X})"
             if n.heartbeat_age_s > max_heartbeat_age_s:
                 raise HeartbeatLost(n.node_id, f"{name}: no heartbeat for {n.heartbeat_age_s:.3f} s "
