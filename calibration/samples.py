@@ -40,7 +40,8 @@ _BALL_COLUMN = re.compile(r"^ball(\d+)_([xyz])$")
 _TO_RAD = np.array([1.0, 1.0, 1.0, math.pi / 180, math.pi / 180, math.pi / 180])
 
 # File suffix -> "module:function" returning a SampleSet; the log-format module adds ".mcap" here.
-SAMPLE_READERS: dict[str, str] = {".csv": "calibration.samples:read_samples_csv"}
+SAMPLE_READERS: dict[str, str] = {".csv": "calibration.samples:read_samples_csv",
+                                  ".mcap": "hil.logformat:read_samples"}  # the one module of the log format
 
 
 @dataclass(frozen=True, eq=False)

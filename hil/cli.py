@@ -16,6 +16,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "poses": ("calibration.cli", "generate calibration poses (factorial, random, coordinate exchange)"),
     "study": ("calibration.cli", "the paper's §5.1 calibration simulation study (Tables 1-3)"),
     "demo": ("hil.demo", "end-to-end simulated calibration: campaign, identification, validation, report"),
+    "export": ("hil.export", "write the calibration samples of a log as CSV"),
     "run": ("hil.run", "drive the platform through a calibration campaign and log it to MCAP"),
 }
 

@@ -9,6 +9,7 @@ reached, and reports its endpoints.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
 import os
 import signal
@@ -27,6 +28,7 @@ from drivers import can_protocol as cp
 from drivers.cmm import CMM
 from drivers.legs import LegNetwork
 
+PR_SET_PDEATHSIG = 1
 FAST_INTERFACES = {"slcan": "stewart_slcan"}  # drivers.slcan.FastSlcanBus
 
 
@@ -70,6 +72,15 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0) -> Iterator[
         yield bus, legs, cmm
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: ask Linux to SIGTERM it when the controller dies (even by SIGKILL)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass  # not Linux: the sim then outlives a killed controller until it is stopped by hand
+
+
 class SimProcess:
     """`stewart sim` in its own process over slcan-pty; a context manager that yields its Endpoints."""
 
@@ -98,7 +109,7 @@ class SimProcess:
             command += ["--truth", self.truth]
         with open(log, "wb") as stderr:
             self.process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                            stderr=stderr)
+                                            stderr=stderr, preexec_fn=_die_with_parent)
         deadline = time.monotonic() + self.startup_timeout_s
         while not endpoints.exists():
             if self.process.poll() is not None:

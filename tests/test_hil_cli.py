@@ -1,0 +1,111 @@
+"""`stewart run`, `export`, `calibrate RUN.mcap` and `demo` as a user runs them: subprocesses on the embedded sim."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hil import logformat as fmt
+from kinematics import load_geometry
+from tests.conftest import DEFAULT_GEOMETRY, REPO_ROOT
+
+NOMINAL = load_geometry(DEFAULT_GEOMETRY)
+
+
+def stewart(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True, timeout=timeout,
+                          cwd=REPO_ROOT)
+
+
+def write_poses(path: Path, rows: list[list[float]]) -> Path:
+    path.write_text("x,y,z,roll,pitch,yaw,pose_id\n" + "".join(
+        ",".join(str(v) for v in row) + f",{10 + i}\n" for i, row in enumerate(rows)))
+    return path
+
+
+FOUR = [[0, 0, 1800, 0, 0, 0], [100, -50, 1750, 3, -2, 5], [-120, 80, 1880, -4, 5, -3], [50, 150, 1700, 6, 2, -6]]
+
+
+def test_help_of_every_hil_command() -> None:
+    top = stewart("--help")
+    assert top.returncode == 0 and all(c in top.stdout for c in ("run", "demo", "export", "calibrate", "sim"))
+    for command in ("run", "demo", "export"):
+        result = stewart(command, "--help")
+        assert result.returncode == 0 and "usage: stewart " + command in result.stdout
+
+
+def test_run_export_and_calibrate_from_the_log(tmp_path: Path) -> None:
+    poses = write_poses(tmp_path / "poses.csv", [*FOUR, [0, 0, 2500, 0, 0, 0]])  # the last one is unreachable
+    log = tmp_path / "run.mcap"
+    run = stewart("run", "--sim", "--poses", str(poses), "-o", str(log), "--realtime", "0", "--no-progress",
+                  "--fault-resets", "3")
+    assert run.returncode == 0, run.stderr
+    assert "4 samples (0 carried over), 1 skipped" in run.stdout and "pose 14 skipped" in run.stdout
+    assert "outside the workspace" in run.stdout
+    assert fmt.read_log(log).complete
+    export = stewart("export", str(log), "--csv", str(tmp_path / "samples.csv"))
+    assert export.returncode == 0, export.stderr
+    with open(tmp_path / "samples.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [r["pose_id"] for r in rows] == ["10", "11", "12", "13"]
+    np.testing.assert_allclose([float(rows[1][k]) for k in ("x", "y", "z", "roll")], [100, -50, 1750, 3], atol=5.0)
+    calibrate = stewart("calibrate", str(log), "--model", "leg*.offset", "--folds", "0", "-o", str(tmp_path / "cal.toml"))
+    assert calibrate.returncode == 0, calibrate.stderr + calibrate.stdout
+    assert load_geometry(tmp_path / "cal.toml").offset.shape == (6,)
+
+
+def test_run_refuses_missing_targets_and_bad_poses(tmp_path: Path) -> None:
+    no_target = stewart("run", "-o", str(tmp_path / "x.mcap"))
+    assert no_target.returncode == 2 and "--sim" in no_target.stderr
+    bad = tmp_path / "bad.csv"
+    bad.write_text("x,y,z,roll,pitch\n1,2,3,4,5\n")
+    result = stewart("run", "--sim", "--poses", str(bad), "-o", str(tmp_path / "x.mcap"), "--realtime", "0")
+    assert result.returncode == 1 and str(bad) in result.stderr and "yaw" in result.stderr
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_sigint_stops_the_platform_and_closes_the_log(tmp_path: Path) -> None:
+    poses = write_poses(tmp_path / "poses.csv", FOUR * 3)
+    log = tmp_path / "run.mcap"
+    process = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--sim", "--poses", str(poses), "-o", str(log),
+                                "--realtime", "0", "--no-progress", "--fault-resets", "3"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO_ROOT)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if log.exists() and len(fmt.read_log(log, [fmt.TOPIC_SAMPLES]).topic(fmt.TOPIC_SAMPLES)) >= 1:
+            break
+        time.sleep(0.2)
+    process.send_signal(signal.SIGINT)
+    out, err = process.communicate(timeout=60)
+    assert process.returncode == 3, err
+    assert "interrupted" in err and "--resume" in err
+    contents = fmt.read_log(log)
+    assert contents.complete  # footer written: the log was closed cleanly
+    taken = len(contents.topic(fmt.TOPIC_SAMPLES))
+    assert 1 <= taken < 12
+    events = [m.payload["message"] for m in contents.topic(fmt.TOPIC_EVENTS)]
+    assert any("SIGINT received" in e for e in events)
+
+
+def test_demo_writes_every_promised_file(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    result = stewart("demo", "--poses", "10", "--validation", "3", "--out", str(out), "--no-progress",
+                     "--realtime", "0", timeout=400)
+    assert result.returncode == 0, result.stderr[-3000:]
+    for name in ("run.mcap", "truth.toml", "calibrated-42.toml", "calibrated-48.toml", "report.json",
+                 "pose-errors.png"):
+        assert (out / name).stat().st_size > 0, name
+    report = json.loads((out / "report.json").read_text())
+    assert report["samples"] == 10 and report["transport"] == "slcan-pty, separate process"
+    assert report["position_rms_ratio_48"] < 0.1
+    assert "improvement %" in result.stdout and (out / "pose-errors.png").read_bytes()[:4] == b"\x89PNG"
+    assert load_geometry(out / "calibrated-48.toml").name.endswith("calibrated")
+    assert os.path.getsize(out / "run.mcap") > 10_000
