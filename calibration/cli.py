@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from calibration.errors import CalibrationError
+from calibration.errors import CalibrationError, IdentifiabilityError
 from calibration.identify import DEFAULT_BALL_SIGMA_MM, ROBUST_LOSSES, identify
 from calibration.model import model_mask
 from calibration.observability import INDEX_KINDS, pose_set_figures
@@ -129,8 +129,11 @@ def _calibrate(args: argparse.Namespace, geometry: Geometry) -> int:
         models: list[Any] = ["42", "48"]
         if args.model not in models:
             models.append(model_mask(args.model))
-        report = cross_validate(geometry, samples, models, args.folds, prior, args.robust, args.seed,
-                                args.ball_sigma)
+        try:
+            report = cross_validate(geometry, samples, models, args.folds, prior, args.robust, args.seed,
+                                    args.ball_sigma)
+        except IdentifiabilityError as error:  # the fit itself succeeded; only the folds are too small
+            print(f"cross-validation skipped: {error}\n")
     comment = (f"calibrated by stewart calibrate from {Path(args.samples).name}: {len(samples)} samples, "
                f"model {args.model}, prior {'on' if prior else 'off'}, loss {args.robust or 'linear'}\n"
                f"chi2/dof {result.reduced_chi2:.4g}, rank {result.observability.rank}, "

@@ -28,6 +28,7 @@ from calibration.poses import coordinate_exchange, random_poses
 from calibration.validate import ErrorRow, error_row, improvement
 from hil import logformat as fmt
 from hil.campaign import CampaignConfig, order_for_travel
+from hil.controller import ControllerConfig
 from hil.realtime import DEFAULT_PRIORITY, enable_realtime
 from hil.run import DEFAULT_POSES, load_plan, run_session
 from hil.session import Endpoints, SessionError, SimProcess
@@ -36,9 +37,11 @@ from kinematics import Geometry, default_geometry_path, load_geometry, save_geom
 from kinematics.pose import Poses
 
 MODELS = ("nominal", "42", "48")
-# The simulator shares two cores with the controller; a stall of its process reads as stale encoder data.
-# The demo resets such faults itself (logged as events) and retries the pose; a real rig would not.
-DEMO_CAMPAIGN = CampaignConfig(fault_resets=5)
+# The simulator shares two cores with the controller and whatever else runs; a stall of its process reads as
+# stale encoder data. The demo widens the stale and overrun thresholds and resets such faults itself (each is
+# logged as an event) to retry the pose; a real rig keeps the defaults and no automatic resets.
+DEMO_CAMPAIGN = CampaignConfig(fault_resets=20)
+DEMO_CONTROLLER = ControllerConfig(stale_cycles=10, overrun_limit=25)
 
 
 def calibration_poses(nominal: Geometry, count: int, seed: int) -> Poses:
@@ -149,7 +152,7 @@ def run_demo(out: Path, poses: int = 120, seed: int = 0, validation: int = 12, p
         report["scheduling"] = scheduling
         t = time.monotonic()
         calibration = run_session(endpoints, nominal, plan, list(range(len(plan))), out / "run.mcap",
-                                  campaign=DEMO_CAMPAIGN, progress=progress, geometry_source="configs/default.toml")
+                                  campaign=DEMO_CAMPAIGN, controller_config=DEMO_CONTROLLER, progress=progress, geometry_source="configs/default.toml")
         timings["campaign_s"] = time.monotonic() - t
         if calibration.result.interrupted:
             raise RuntimeError(f"the calibration campaign was interrupted: {calibration.result.interrupted}")
@@ -172,7 +175,7 @@ def run_demo(out: Path, poses: int = 120, seed: int = 0, validation: int = 12, p
         for name in MODELS:
             t = time.monotonic()
             run = run_session(endpoints, models[name], checks, list(range(len(checks))), out / f"validate-{name}.mcap",
-                              campaign=DEMO_CAMPAIGN, progress=progress, geometry_source=f"calibrated-{name}.toml" if name != "nominal"
+                              campaign=DEMO_CAMPAIGN, controller_config=DEMO_CONTROLLER, progress=progress, geometry_source=f"calibrated-{name}.toml" if name != "nominal"
                               else "configs/default.toml")
             timings[f"validate_{name}_s"] = time.monotonic() - t
             taken = run.result.measured

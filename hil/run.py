@@ -183,6 +183,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--realtime", type=int, default=DEFAULT_PRIORITY, metavar="PRIO",
                         help=f"SCHED_FIFO priority of the controller (and of --sim) (default {DEFAULT_PRIORITY}; "
                              "0 = normal scheduling)")
+    limits = parser.add_argument_group("fault thresholds")
+    limits.add_argument("--stale-cycles", type=int, default=ControllerConfig.stale_cycles,
+                        help=f"stop after this many cycles without fresh readings (default {ControllerConfig.stale_cycles})")
+    limits.add_argument("--overrun-limit", type=int, default=ControllerConfig.overrun_limit,
+                        help=f"stop after this many overruns in a row (default {ControllerConfig.overrun_limit})")
+    limits.add_argument("--tracking-error", type=float, default=ControllerConfig.tracking_error_mm,
+                        help=f"stop when a leg lags its set-point by more, mm (default {ControllerConfig.tracking_error_mm:g})")
     parser.add_argument("--fault-resets", type=int, default=0,
                         help="faults the campaign may reset by itself, retrying the pose (default 0: a fault "
                              "stops the campaign; use --resume after fixing the cause)")
@@ -221,7 +228,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 endpoints = Endpoints(args.can_interface, args.can_channel, args.can_bitrate, args.cmm)
             start = time.monotonic()
             report = run_session(endpoints, geometry, poses, pose_ids, Path(output), resume,
-                                 CampaignConfig(ball_sigma_mm=args.ball_sigma, fault_resets=args.fault_resets), ControllerConfig(rate_hz=args.rate),
+                                 CampaignConfig(ball_sigma_mm=args.ball_sigma, fault_resets=args.fault_resets), ControllerConfig(rate_hz=args.rate, stale_cycles=args.stale_cycles,
+                                                  overrun_limit=args.overrun_limit,
+                                                  tracking_error_mm=args.tracking_error),
                                  progress=not args.no_progress, geometry_source=args.geometry)
     except (GeometryError, ValueError, SessionError, fmt.LogFormatError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)

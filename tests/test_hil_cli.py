@@ -31,6 +31,8 @@ def write_poses(path: Path, rows: list[list[float]]) -> Path:
     return path
 
 
+# The tests share two cores with whatever else runs: thresholds that a loaded machine cannot trip by accident.
+TOLERANT = ("--stale-cycles", "50", "--overrun-limit", "1000", "--fault-resets", "3")
 FOUR = [[0, 0, 1800, 0, 0, 0], [100, -50, 1750, 3, -2, 5], [-120, 80, 1880, -4, 5, -3], [50, 150, 1700, 6, 2, -6]]
 
 
@@ -45,8 +47,7 @@ def test_help_of_every_hil_command() -> None:
 def test_run_export_and_calibrate_from_the_log(tmp_path: Path) -> None:
     poses = write_poses(tmp_path / "poses.csv", [*FOUR, [0, 0, 2500, 0, 0, 0]])  # the last one is unreachable
     log = tmp_path / "run.mcap"
-    run = stewart("run", "--sim", "--poses", str(poses), "-o", str(log), "--realtime", "0", "--no-progress",
-                  "--fault-resets", "3")
+    run = stewart("run", "--sim", "--poses", str(poses), "-o", str(log), "--no-progress", *TOLERANT)
     assert run.returncode == 0, run.stderr
     assert "4 samples (0 carried over), 1 skipped" in run.stdout and "pose 14 skipped" in run.stdout
     assert "outside the workspace" in run.stdout
@@ -57,8 +58,9 @@ def test_run_export_and_calibrate_from_the_log(tmp_path: Path) -> None:
         rows = list(csv.DictReader(handle))
     assert [r["pose_id"] for r in rows] == ["10", "11", "12", "13"]
     np.testing.assert_allclose([float(rows[1][k]) for k in ("x", "y", "z", "roll")], [100, -50, 1750, 3], atol=5.0)
-    calibrate = stewart("calibrate", str(log), "--model", "leg*.offset", "--folds", "0", "-o", str(tmp_path / "cal.toml"))
+    calibrate = stewart("calibrate", str(log), "--model", "leg*.offset", "-o", str(tmp_path / "cal.toml"))
     assert calibrate.returncode == 0, calibrate.stderr + calibrate.stdout
+    assert "cross-validation skipped" in calibrate.stdout  # 4 samples: too few folds for the 42/48 tables
     assert load_geometry(tmp_path / "cal.toml").offset.shape == (6,)
 
 
@@ -76,7 +78,7 @@ def test_sigint_stops_the_platform_and_closes_the_log(tmp_path: Path) -> None:
     poses = write_poses(tmp_path / "poses.csv", FOUR * 3)
     log = tmp_path / "run.mcap"
     process = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--sim", "--poses", str(poses), "-o", str(log),
-                                "--realtime", "0", "--no-progress", "--fault-resets", "3"],
+                                "--no-progress", *TOLERANT],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO_ROOT)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
@@ -84,7 +86,7 @@ def test_sigint_stops_the_platform_and_closes_the_log(tmp_path: Path) -> None:
             break
         time.sleep(0.2)
     process.send_signal(signal.SIGINT)
-    out, err = process.communicate(timeout=60)
+    _, err = process.communicate(timeout=60)
     assert process.returncode == 3, err
     assert "interrupted" in err and "--resume" in err
     contents = fmt.read_log(log)
@@ -97,8 +99,7 @@ def test_sigint_stops_the_platform_and_closes_the_log(tmp_path: Path) -> None:
 
 def test_demo_writes_every_promised_file(tmp_path: Path) -> None:
     out = tmp_path / "demo"
-    result = stewart("demo", "--poses", "10", "--validation", "3", "--out", str(out), "--no-progress",
-                     "--realtime", "0", timeout=400)
+    result = stewart("demo", "--poses", "10", "--validation", "3", "--out", str(out), "--no-progress", timeout=400)
     assert result.returncode == 0, result.stderr[-3000:]
     for name in ("run.mcap", "truth.toml", "calibrated-42.toml", "calibrated-48.toml", "report.json",
                  "pose-errors.png"):
