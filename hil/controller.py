@@ -146,6 +146,8 @@ class Controller:
         self._last_sync_ns = 0
         self._overruns_in_a_row = 0
         self._stale_in_a_row = 0
+        self._rx_frames: list[tuple[int, int, bytes]] = []
+        self._tx_frames: list[tuple[int, int, bytes]] = []
         self._setpoint_deadline_ns = 0
 
     # --- life cycle -----------------------------------------------------------------------------------
@@ -345,10 +347,19 @@ class Controller:
             self._set_state(State.IDLE, "disabled")
 
     def _log_frame(self, direction: str, can_id: int, data: bytes, t_ns: int) -> None:
+        (self._rx_frames if direction == "rx" else self._tx_frames).append((t_ns, can_id, data))
+
+    def _log_frames(self, deadline_ns: int) -> None:
+        """One message per direction and cycle with the frames since the last one (list swaps are atomic)."""
         log = self.log
-        if log is not None:
-            log.log(fmt.TOPIC_CAN_RX if direction == "rx" else fmt.TOPIC_CAN_TX,
-                    {"t_ns": t_ns, "id": can_id, "extended": False, "data": data.hex()})
+        if log is None:
+            return
+        for topic, name in ((fmt.TOPIC_CAN_RX, "_rx_frames"), (fmt.TOPIC_CAN_TX, "_tx_frames")):
+            frames: list[tuple[int, int, bytes]] = getattr(self, name)
+            if frames:
+                setattr(self, name, [])
+                log.log(topic, {"t_ns": deadline_ns,
+                                "frames": [{"t_ns": t, "id": i, "data": d.hex()} for t, i, d in frames]})
 
     # --- the cycle ------------------------------------------------------------------------------------
 
@@ -378,6 +389,7 @@ class Controller:
                 stats.lateness_ns.append(tick.lateness_ns)
                 stats.work_ns.append(work_ns - tick.lateness_ns)
             if self.log is not None:
+                self._log_frames(tick.deadline_ns)
                 self.log.log(fmt.TOPIC_TIMING, {"t_ns": tick.deadline_ns, "cycle": tick.index,
                                                 "lateness_ns": tick.lateness_ns,
                                                 "work_ns": work_ns - tick.lateness_ns,

@@ -69,9 +69,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "timestamp": _TIME, "level": {"type": "integer", "minimum": 0, "maximum": 5},
         "message": {"type": "string"}, "name": {"type": "string"}, "file": {"type": "string"},
         "line": {"type": "integer", "minimum": 0}}),
-    "stewart.CanFrame": _object("stewart.CanFrame", {
-        "t_ns": {"type": "integer"}, "id": {"type": "integer"}, "extended": {"type": "boolean"},
-        "data": {"type": "string", "description": "payload as hex"}}),
+    "stewart.CanFrames": _object("stewart.CanFrames", {
+        "t_ns": {"type": "integer", "description": "cycle deadline"},
+        "frames": {"type": "array", "items": _object("stewart.CanFrame", {
+            "t_ns": {"type": "integer"}, "id": {"type": "integer"},
+            "data": {"type": "string", "description": "payload as hex"}})}}),
     "stewart.LegReadings": _object("stewart.LegReadings", {
         "t_ns": {"type": "integer"}, "readings_mm": _NUMBERS6,
         "age_ns": {"type": "array", "items": {"type": "integer"}}}),
@@ -95,7 +97,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 TOPIC_SCHEMAS: dict[str, str] = {
-    TOPIC_CAN_RX: "stewart.CanFrame", TOPIC_CAN_TX: "stewart.CanFrame",
+    TOPIC_CAN_RX: "stewart.CanFrames", TOPIC_CAN_TX: "stewart.CanFrames",
     TOPIC_READINGS: "stewart.LegReadings", TOPIC_SETPOINTS: "stewart.LegSetpoints",
     TOPIC_POSE: "foxglove.PoseInFrame", TOPIC_POSE_SETPOINT: "foxglove.PoseInFrame",
     TOPIC_TF: "foxglove.FrameTransform", TOPIC_TIMING: "stewart.LoopTiming",

@@ -85,8 +85,8 @@ def test_unreachable_target_is_refused_and_nothing_is_sent(session: tuple[Contro
     setpoints = np.array([m["setpoints_mm"] for m in messages(buffer, fmt.TOPIC_SETPOINTS)])
     assert len(setpoints) > 10
     assert np.abs(setpoints - setpoints[0]).max() < 1e-9  # only the hold set-point was ever sent
-    sent = {m["id"] for m in messages(buffer, fmt.TOPIC_CAN_TX)}
-    received = {m["id"] for m in messages(buffer, fmt.TOPIC_CAN_RX)}
+    sent = {f["id"] for m in messages(buffer, fmt.TOPIC_CAN_TX) for f in m["frames"]}
+    received = {f["id"] for m in messages(buffer, fmt.TOPIC_CAN_RX) for f in m["frames"]}
     assert cp.SYNC_ID in sent and {cp.RPDO1_BASE + n for n in cp.DRIVE_NODE_IDS} <= sent
     assert {cp.TPDO1_BASE + n for n in cp.ENCODER_NODE_IDS} <= received
 

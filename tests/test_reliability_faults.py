@@ -131,8 +131,8 @@ EXTRA_FAULTS: dict[str, tuple[Injector, Reference, str]] = {
 
 
 def _analyse(fault: str, buffer: io.BytesIO, inject_ns: int, reference: Reference, reason: str) -> FaultFigures:
-    tx = log_messages(buffer, fmt.TOPIC_CAN_TX)
-    rx = log_messages(buffer, fmt.TOPIC_CAN_RX)
+    tx = [f for m in log_messages(buffer, fmt.TOPIC_CAN_TX) for f in m["frames"]]  # one message per cycle
+    rx = [f for m in log_messages(buffer, fmt.TOPIC_CAN_RX) for f in m["frames"]]
     holds = [m["t_ns"] for m in tx if m["id"] in CONTROL_IDS and m["data"] == HOLD and m["t_ns"] >= inject_ns]
     assert holds, f"{fault}: no HOLD command was sent after the fault"
     hold_ns = holds[0]
