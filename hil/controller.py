@@ -246,9 +246,11 @@ class Controller:
     def move_to(self, target: Pose) -> PoseMove:
         """Start a move to `target` (mm, rad); LimitError (nothing sent) if it is unreachable."""
         with self._lock:
-            if self._state not in (State.ENABLED, State.HOLDING, State.MOVING):
+            # Not while MOVING: a new move starts at rest, so re-targeting mid-move would step the leg velocity.
+            if self._state not in (State.ENABLED, State.HOLDING):
                 raise ControllerError(f"move_to() needs ENABLED or HOLDING, not {self._state.value}"
-                                      + (f" ({self._fault_reason})" if self._fault_reason else ""))
+                                      + (f" ({self._fault_reason})" if self._fault_reason else "")
+                                      + ("; wait_settled() first" if self._state == State.MOVING else ""))
             move = plan_move(self.geometry, self._commanded, np.asarray(target, dtype=np.float64), self.config.limits)
             self._move = move
             self._move_start_ns = 0  # the first cycle that sees the move starts it on its deadline
