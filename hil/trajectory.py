@@ -36,6 +36,9 @@ class MotionLimits:
     stroke_margin: float = 2.0
 
 
+MAX_PATH_RATE = 500.0  # 1/s: the whole path in no less than ~4 ms
+
+
 class PoseMove:
     """A timed straight-line move; `pose_at(t)` gives the set-point pose t seconds after its start."""
 
@@ -103,9 +106,10 @@ def plan_move(geometry: Geometry, start: Pose, target: Pose, limits: MotionLimit
         raise LimitError(f"the move to {pose_to_display(target).round(3).tolist()} (mm, deg) takes leg {leg + 1} to "
                          f"{ik.readings[k, leg]:.2f} mm, outside its stroke [{lo[leg]:g}, {hi[leg]:g}] (with margin); "
                          "refused, nothing sent")
-    nonzero = np.abs(delta) > 0
-    v = float(np.min(limits.velocity[nonzero] / np.abs(delta[nonzero])))
-    a = float(np.min(limits.acceleration[nonzero] / np.abs(delta[nonzero])))
+    # Path-parameter rates, capped so that a vanishing move still takes a few ms and stays finite.
+    span = np.maximum(np.abs(delta), 1e-12)
+    v = min(float(np.min(limits.velocity / span)), MAX_PATH_RATE)
+    a = min(float(np.min(limits.acceleration / span)), MAX_PATH_RATE**2)
     ds = 1.0 / samples
     first = np.abs(np.diff(ik.readings, axis=0)).max() / ds  # max |dℓ/ds|
     second = np.abs(np.diff(ik.readings, 2, axis=0)).max() / ds**2 if samples > 1 else 0.0

@@ -68,3 +68,9 @@ def test_path_through_the_stroke_end_is_refused() -> None:
     plan_move(GEOMETRY, GEOMETRY.home, closest, LIMITS)  # reachable with the default 2 mm margin
     with pytest.raises(LimitError, match=r"takes leg \d to .* outside its stroke"):
         plan_move(GEOMETRY, GEOMETRY.home, closest, MotionLimits(stroke_margin=60.0))
+
+
+def test_a_vanishing_move_is_finite_and_short() -> None:
+    move = plan_move(GEOMETRY, GEOMETRY.home, GEOMETRY.home + np.array([1e-300, 0, 0, 0, 0, 1e-200]), LIMITS)
+    assert 0.0 < move.duration < 0.01
+    assert np.all(np.isfinite(sampled(move)))
