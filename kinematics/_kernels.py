@@ -169,12 +169,26 @@ def fk_batch(base: np.ndarray, platform: np.ndarray, offset: np.ndarray, scale: 
         iterations[n] = it
 
 
-@nb.njit(parallel=True, cache=True, nogil=True)
+@_jit
+def fk_batch_serial(base: np.ndarray, platform: np.ndarray, offset: np.ndarray, scale: np.ndarray,
+             stroke: np.ndarray, envelope_lo: np.ndarray, envelope_hi: np.ndarray,
+             readings: np.ndarray, guesses: np.ndarray, out: np.ndarray, status: np.ndarray,
+             iterations: np.ndarray, residual_tol: float, step_tol: float, max_iter: int,
+             singular_ratio: float) -> None:
+    """FK for N readings (N, 6) from N guesses (N, 6), on this thread; fills out, status and iterations."""
+    for n in range(readings.shape[0]):
+        s, it = fk_solve(base, platform, offset, scale, stroke, envelope_lo, envelope_hi, readings[n],
+                         guesses[n], out[n], residual_tol, step_tol, max_iter, singular_ratio)
+        status[n] = s
+        iterations[n] = it
+
+
+@_jit
 def leg_jacobians(base: np.ndarray, platform: np.ndarray, poses: np.ndarray,
                   lengths: np.ndarray, jacobians: np.ndarray) -> None:
     """Leg lengths (N, 6) and leg Jacobians (N, 6, 6) at N poses."""
-    for n in nb.prange(poses.shape[0]):
-        rot = np.empty((3, 3))
+    rot = np.empty((3, 3))
+    for n in range(poses.shape[0]):
         lengths_and_jacobian(base, platform, poses[n], lengths[n], jacobians[n], rot)
 
 

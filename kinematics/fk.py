@@ -47,6 +47,9 @@ class FKSettings:
 
 
 DEFAULT_SETTINGS = FKSettings()
+# Below this many poses a batch runs on the calling thread: the parallel kernel's worker threads keep
+# spinning after it returns and slow down the BLAS calls that typically follow (the LM's Jacobian).
+PARALLEL_BATCH = 5000
 
 
 class FKBatchResult(NamedTuple):
@@ -102,7 +105,8 @@ def forward_kinematics_batch(geometry: Geometry, readings: ArrayLike, guess: Arr
     out = np.empty((n, 6))
     status = np.empty(n, dtype=np.int64)
     iterations = np.empty(n, dtype=np.int64)
-    k.fk_batch(geometry.base, geometry.platform, geometry.offset, geometry.scale, geometry.stroke, lo, hi,
+    kernel = k.fk_batch if n >= PARALLEL_BATCH else k.fk_batch_serial
+    kernel(geometry.base, geometry.platform, geometry.offset, geometry.scale, geometry.stroke, lo, hi,
                s, guesses, out, status, iterations, settings.residual_tol, settings.step_tol,
                settings.max_iterations, settings.singular_ratio)
     return FKBatchResult(out, status, iterations)

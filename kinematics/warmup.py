@@ -16,5 +16,5 @@ def warm_up(geometry: Geometry) -> None:
     readings = readings_from_poses(geometry, home)[0]
     forward_kinematics(geometry, readings, home)
     readings_for_pose(geometry, home)
-    forward_kinematics_batch(geometry, readings[None], home)
+    forward_kinematics_batch(geometry, readings[None], home)  # the serial kernel; the parallel one compiles on first use
     error_jacobian(geometry, home[None], readings[None])

@@ -119,3 +119,16 @@ def test_singular_configuration_raises_with_condition_number() -> None:
 def test_wrong_number_of_readings_is_a_value_error() -> None:
     with pytest.raises(ValueError, match="six readings"):
         forward_kinematics(GEOMETRY, np.zeros(5))
+
+
+def test_parallel_and_serial_batches_agree() -> None:
+    from kinematics.fk import PARALLEL_BATCH
+
+    rng = np.random.default_rng(9)
+    poses = rng.uniform(GEOMETRY.workspace_min, GEOMETRY.workspace_max, (PARALLEL_BATCH + 10, 6))
+    readings = readings_from_poses(GEOMETRY, poses)
+    parallel = forward_kinematics_batch(GEOMETRY, readings)
+    serial = forward_kinematics_batch(GEOMETRY, readings[: PARALLEL_BATCH - 1])
+    assert parallel.ok.all() and serial.ok.all()
+    np.testing.assert_array_equal(parallel.poses[: PARALLEL_BATCH - 1], serial.poses)
+    assert_pose_close(parallel.poses, poses)
