@@ -4,9 +4,11 @@
 `spy://PATH?file=dump.txt`, ...) or takes an open `serial.SerialBase` that the caller owns.
 `measure()` triggers one measurement and returns a `CMMMeasurement`: the tooling balls by id
 (`P1..` platform balls, `B1..` base balls) as (3,) arrays in mm in the CMM frame. Every read has a
-deadline (CMMTimeout). Garbage, partial, over-long, bad-checksum and stale lines are dropped and counted
-in `rejected` (by reason); they never raise. A measurement that lost ball lines raises CMMError
-after `retries` more tries.
+deadline (CMMTimeout), and so has every write (an instrument that stops reading cannot block the
+trigger). Garbage, partial, over-long, bad-checksum and stale lines are dropped and counted in `rejected`
+(by reason); they never raise. A measurement that lost ball lines raises CMMError after `retries` more
+tries. `available` turns False (with `unavailable_reason`) when the instrument stays silent or its port
+fails, and True again with the next good answer.
 """
 
 from __future__ import annotations
@@ -63,6 +65,8 @@ class CMM:
         self.timeout_s = timeout_s
         self.retries = retries
         self.rejected: Counter[str] = Counter()
+        self.available = True  # False after a timeout or a port failure, until the next good answer
+        self.unavailable_reason = ""
         self._seq = 0
         self._buf = bytearray()
         self._discarding = False
@@ -121,15 +125,27 @@ class CMM:
             try:
                 chunk = self._serial.read(max(1, getattr(self._serial, "in_waiting", 1)))
             except (serial.SerialException, OSError) as exc:
-                raise CMMError(f"reading the CMM port failed: {exc}; check the cable / that the CMM runs") from exc
+                raise self._unavailable(CMMError(f"reading the CMM port failed: {exc}; check the cable / that "
+                                                 "the CMM runs")) from exc
             self._buf.extend(chunk)
 
+    def _unavailable(self, error: CMMError) -> CMMError:
+        self.available = False
+        self.unavailable_reason = str(error)
+        return error
+
+    def _answered(self) -> None:
+        self.available = True
+        self.unavailable_reason = ""
+
     def _send(self, fields: list[str]) -> None:
+        # bounded: a port whose far end stops reading fills up, and a plain write (or tcdrain) then waits forever
+        self._serial.write_timeout = self.timeout_s
         try:
             self._serial.write(proto.format_line(fields))
-            self._serial.flush()
         except (serial.SerialException, OSError) as exc:
-            raise CMMError(f"writing to the CMM port failed: {exc}") from exc
+            raise self._unavailable(CMMError(f"writing to the CMM port failed: {exc}; is the CMM on and "
+                                             "reading its line?")) from exc
 
     def _next_fields(self, deadline: float) -> list[str] | None:
         while True:
@@ -148,8 +164,10 @@ class CMM:
         while True:
             fields = self._next_fields(deadline)
             if fields is None:
-                raise CMMTimeout(f"no IDN answer within {timeout_s or self.timeout_s} s; is the CMM on this port?")
+                raise self._unavailable(CMMTimeout(f"no IDN answer within {timeout_s or self.timeout_s} s; is "
+                                                   "the CMM on this port?"))
             if fields[0] == "IDN":
+                self._answered()
                 return ",".join(fields[1:])
             self._reject("unexpected", f"{fields!r} while waiting for IDN")
 
@@ -158,9 +176,11 @@ class CMM:
         error: CMMError | None = None
         for _ in range(self.retries + 1):
             try:
-                return self._measure_once(timeout_s or self.timeout_s)
-            except CMMTimeout:
-                raise
+                measurement = self._measure_once(timeout_s or self.timeout_s)
+                self._answered()
+                return measurement
+            except CMMTimeout as exc:
+                raise self._unavailable(exc) from None
             except CMMError as exc:
                 error = exc
                 logger.warning("CMM measurement failed (%s), retrying", exc)
