@@ -8,6 +8,7 @@ runs in benchmarks/bench_reliability.py, group `cmm_line`).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import threading
@@ -38,10 +39,8 @@ def pty() -> Iterator[tuple[int, str]]:
         yield master, os.ttyname(slave)
     finally:
         for fd in (master, slave):
-            try:
+            with contextlib.suppress(OSError):
                 os.close(fd)
-            except OSError:
-                pass
 
 
 def answer(seq: int, balls: dict[str, tuple[float, float, float]] = BALLS) -> bytes:
@@ -127,8 +126,8 @@ def test_a_silent_instrument_times_out_on_time_and_shows_as_unavailable(pty: tup
         result, overshoot = timed(cmm.measure)
         assert isinstance(result, CMMTimeout) and "not finished within 0.3 s" in str(result)
         assert not cmm.available and "not finished" in cmm.unavailable_reason
-        result, overshoot_idn = timed(cmm.identify)
-        assert isinstance(result, CMMTimeout)
+        idn, overshoot_idn = timed(cmm.identify)
+        assert isinstance(idn, CMMTimeout)
     assert_bounded(max(overshoot, overshoot_idn))
 
 
