@@ -38,7 +38,7 @@ class LogLayout:
     """An intact log: its bytes, the samples by pose id, and (chunk end offset, pose ids in it) in file order."""
 
     data: bytes
-    samples: dict[int, dict]  # type: ignore[type-arg]
+    samples: dict[int, dict]
     chunks: tuple[tuple[int, frozenset[int]], ...]
 
     def complete_before(self, offset: int) -> set[int]:
@@ -74,7 +74,7 @@ def layout_of(path: Path) -> LogLayout:
     assert summary is not None
     topics = {c.id: c.topic for c in summary.channels.values()}
     chunks = []
-    samples: dict[int, dict] = {}  # type: ignore[type-arg]
+    samples: dict[int, dict] = {}
     for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
         start, end = index.chunk_start_offset, index.chunk_start_offset + index.chunk_length
         ids = set()
