@@ -1,14 +1,18 @@
 """`FastSlcanBus`: python-can's slcan interface with a chunked reader, for 500 Hz over a serial CAN adapter.
 
 python-can's `slcanBus` reads the serial port one byte per `read(1)` call: about 3 µs per byte, ~0.3 ms for
-the six encoder TPDOs of one SYNC. This subclass changes only `_read`: it takes everything the port holds in
-one call and hands out one line at a time (~25 µs for the same six frames; benchmarks/bench_can.py).
+the six encoder TPDOs of one SYNC. This subclass changes `_read`: it takes everything the port holds in one
+call and hands out one line at a time (~25 µs for the same six frames; benchmarks/bench_can.py). It also
+changes `_write`: python-can follows every frame with `flush()`, a `tcdrain()` that blocks until the other end
+has taken the bytes (a millisecond and more when the adapter or the simulator is busy); the kernel keeps the
+frames in order without it.
 Wire protocol, constructor arguments and behaviour are python-can's. Registered as the python-can interface
 `stewart_slcan` (entry point), so `can.Bus(interface="stewart_slcan", channel=PORT, bitrate=...)` works.
 """
 
 from __future__ import annotations
 
+import can
 import serial
 from can.interfaces.slcan import slcanBus
 
@@ -25,6 +29,13 @@ class FastSlcanBus(slcanBus):
         line = buf[:end + 1].decode("ascii", "replace")
         del buf[:end + 1]
         return line
+
+    def _write(self, string: str) -> None:
+        """Hand one command line to the port without waiting for it to drain."""
+        try:
+            self.serialPortOrig.write(string.encode() + self.LINE_TERMINATOR)
+        except serial.SerialException as exc:
+            raise can.CanOperationError(f"could not write to the serial CAN adapter: {exc}") from exc
 
     def _read(self, timeout: float | None) -> str | None:
         """The next line from the adapter (terminator included), or None after `timeout` s."""

@@ -38,7 +38,7 @@ from kinematics.pose import Pose, pose_to_display
 
 logger = logging.getLogger(__name__)
 Readings = NDArray[np.float64]  # (6,) mm
-SWITCH_INTERVAL_S = 0.0002
+SWITCH_INTERVAL_S = 0.00005
 VELOCITY_WINDOW = 10  # cycles over which leg velocity is estimated for settling (filters encoder noise)
 
 

@@ -32,10 +32,10 @@ def enable_realtime(priority: int = DEFAULT_PRIORITY) -> str:
 
 
 def quiet_garbage_collector() -> None:
-    """Freeze the objects allocated so far and raise the collection thresholds (cycles are still collected)."""
+    """Freeze the objects allocated so far; young collections stay small, full ones rare."""
     gc.collect()
     gc.freeze()
-    gc.set_threshold(50_000, 50, 100)
+    gc.set_threshold(700, 10, 100)
 
 
 def drop_realtime_for_this_thread() -> None:

@@ -91,7 +91,7 @@ def main(argv: Sequence[str]) -> int:
         if args.realtime:  # a full collection of the heap would stall the nodes for 10-20 ms
             gc.collect()
             gc.freeze()
-            gc.set_threshold(50_000, 50, 100)
+            gc.set_threshold(700, 10, 100)
     except (SimError, OSError, ValueError) as exc:
         print(f"stewart sim: {exc}", file=sys.stderr)
         return 2
