@@ -416,7 +416,13 @@ class Controller:
         sync_ns = self._last_sync_ns = self.legs.send_sync()
         if self._state in (State.ENABLED, State.MOVING, State.HOLDING):
             self._command(deadline_ns)
-        if snapshot is None:
+        if cycle % config.health_every == 0 and self._state not in (State.FAULT,):
+            try:
+                self.legs.check_health(config.heartbeat_timeout_s)
+            except DriverError as error:
+                if self._state != State.IDLE:
+                    self.stop(f"node fault: {error}")
+        if snapshot is None:  # node health is checked above even when the readings are stale
             return
         readings = np.asarray(snapshot.readings_mm, dtype=np.float64)
         guess = self._measured if self._measured is not None else self.geometry.home
@@ -435,12 +441,6 @@ class Controller:
             if self._collector is not None and len(self._collector) < self._collect_target:
                 self._collector.append(readings)
             self._lock.notify_all()
-        if cycle % config.health_every == 0 and self._state not in (State.FAULT,):
-            try:
-                self.legs.check_health(config.heartbeat_timeout_s)
-            except DriverError as error:
-                if self._state != State.IDLE:
-                    self.stop(f"node fault: {error}")
         self._supervise(readings, previous, sync_ns)
         if self.log is not None:
             now = time.time_ns()

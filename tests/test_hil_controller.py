@@ -94,6 +94,7 @@ def test_unreachable_target_is_refused_and_nothing_is_sent(session: tuple[Contro
 FAULTS = {
     "stale encoder": (("drop_encoder", 3), "stale encoder data"),
     "frozen encoder": (("freeze_encoder", 2), "stale encoder data"),
+    "encoder alarm": (("encoder_alarm", 5), "EMCY"),
     "heartbeat loss": (("stop_heartbeat", cp.DRIVE_NODE_IDS[4]), "heartbeat"),
     "EMCY": (("send_emcy", cp.ENCODER_NODE_IDS[1]), "EMCY"),
 }
