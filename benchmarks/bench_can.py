@@ -8,7 +8,6 @@ HIL rig runs), then 10 s each at normal priority and with python-can's stock `sl
 from __future__ import annotations
 
 import os
-import statistics
 import sys
 import time
 from collections.abc import Callable
@@ -16,6 +15,8 @@ from pathlib import Path
 
 import can
 import numpy as np
+
+from benchmarks.common import median_seconds
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -110,13 +111,7 @@ def can_sync_roundtrip() -> dict[str, float]:
 
 
 def _per_call_us(fn: Callable[[], None], n: int = 20000, repeats: int = 5) -> float:
-    runs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        runs.append((time.perf_counter() - t0) / n * 1e6)
-    return statistics.median(runs)
+    return median_seconds(fn, repeats=repeats, inner=n) * 1e6
 
 
 def pdo_decode() -> dict[str, float]:
