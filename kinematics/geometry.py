@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import tempfile
 import tomllib
 from dataclasses import dataclass, field
@@ -69,14 +70,56 @@ def default_geometry_path() -> Path:
     return Path(__file__).resolve().parents[1] / "configs" / "default.toml"
 
 
-class _Reader:
-    """Checks one parsed TOML document key by key, naming the file and key in every error."""
+_LABEL = re.compile(r"^(?P<table>[a-z_]+)(?:\[(?P<index>\d+)\])?(?:\.(?P<key>[a-z_]+))?")
 
-    def __init__(self, source: str) -> None:
+
+def key_line(text: str, label: str) -> int | None:
+    """The 1-based line of a key label such as 'leg[3].offset' or 'workspace.min' in TOML text (None if unknown).
+
+    A key that is missing gives the line of its table's header; a table that is missing gives None.
+    """
+    match = _LABEL.match(label)
+    if match is None:
+        return None
+    table, index, key = match["table"], int(match["index"] or 1), match["key"]
+    lines = text.splitlines()
+    if key is None and table not in ("leg", "workspace", "tooling_balls", "tolerance"):
+        key, table = table, ""  # a top-level key such as 'name'
+    start, seen = 0, 0
+    if table:
+        header = re.compile(rf"^\s*\[\[?\s*{table}\s*\]\]?\s*(#.*)?$")
+        for number, line in enumerate(lines):
+            if header.match(line):
+                seen += 1
+                if seen == index:
+                    start = number
+                    break
+        else:
+            return None
+        if key is None:
+            return start + 1
+    assignment = re.compile(rf"^\s*{key}\s*=")
+    for number in range(start + 1 if table else 0, len(lines)):
+        if table and lines[number].lstrip().startswith("["):
+            break
+        if not table and lines[number].lstrip().startswith("["):
+            return None
+        if assignment.match(lines[number]):
+            return number + 1
+    return start + 1 if table else None
+
+
+class _Reader:
+    """Checks one parsed TOML document key by key, naming the file, the key and its line in every error."""
+
+    def __init__(self, source: str, text: str | None = None) -> None:
         self.source = source
+        self.text = text
 
     def fail(self, key: str, problem: str, fix: str) -> GeometryError:
-        return GeometryError(f"{self.source}: key '{key}': {problem}. Fix: {fix}")
+        line = key_line(self.text, key) if self.text is not None else None
+        where = f"{self.source}, line {line}" if line is not None else self.source
+        return GeometryError(f"{where}: key '{key}': {problem}. Fix: {fix}")
 
     def table(self, doc: dict[str, Any], key: str) -> dict[str, Any]:
         value = doc.get(key)
@@ -123,9 +166,10 @@ class _Reader:
         return points
 
 
-def geometry_from_dict(doc: dict[str, Any], source: str = "<geometry>") -> Geometry:
-    """Validate a parsed geometry document (mm, degrees) and return the Geometry (mm, rad)."""
-    reader = _Reader(source)
+def geometry_from_dict(doc: dict[str, Any], source: str = "<geometry>", text: str | None = None) -> Geometry:
+    """Validate a parsed geometry document (mm, degrees) and return the Geometry (mm, rad); with the TOML
+    `text`, errors also name the line."""
+    reader = _Reader(source, text)
     name = doc.get("name", "unnamed")
     if not isinstance(name, str):
         raise reader.fail("name", f"expected a string, got {name!r}", 'write name = "my-rig"')
@@ -188,12 +232,16 @@ def load_geometry(path: str | os.PathLike[str]) -> Geometry:
     source = os.fspath(path)
     try:
         with open(source, "rb") as handle:
-            doc = tomllib.load(handle)
+            raw = handle.read()
+        text = raw.decode("utf-8")
+        doc = tomllib.loads(text)
     except FileNotFoundError:
         raise GeometryError(f"{source}: no such geometry file. Fix: give an existing file to --geometry") from None
+    except UnicodeDecodeError as error:
+        raise GeometryError(f"{source}: not UTF-8 text ({error}). Fix: save the geometry as UTF-8 TOML") from None
     except tomllib.TOMLDecodeError as error:
         raise GeometryError(f"{source}: not valid TOML: {error}. Fix: correct the syntax at that line") from None
-    return geometry_from_dict(doc, source)
+    return geometry_from_dict(doc, source, text)
 
 
 def _number(value: float) -> str:
