@@ -39,7 +39,15 @@ from hil.controller import Controller, ControllerConfig
 from hil.logwriter import LogWriter
 from hil.realtime import DEFAULT_PRIORITY, enable_realtime
 from hil.session import Endpoints, SessionError, SimProcess, open_hardware
-from kinematics import Geometry, GeometryError, default_geometry_path, geometry_to_toml, load_geometry
+from hil.trajectory import check_target
+from kinematics import (
+    Geometry,
+    GeometryError,
+    LimitError,
+    default_geometry_path,
+    geometry_to_toml,
+    load_geometry,
+)
 from kinematics.pose import Poses
 
 logger = logging.getLogger(__name__)
@@ -74,6 +82,19 @@ def load_plan(path: str | Path) -> tuple[Poses, list[int]]:
     if len(set(pose_ids)) != len(pose_ids):
         raise ValueError(f"{path}: pose_id values repeat. Fix: give every pose its own id")
     return poses, pose_ids
+
+
+def check_plan(path: str | Path, poses: Poses, geometry: Geometry) -> None:
+    """ValueError naming the file and line of the first pose outside the workspace (wrong units, wrong rig)."""
+    lines = [k + 1 for k, text in enumerate(Path(path).read_text(encoding="utf-8").splitlines())
+             if text.strip() and not text.lstrip().startswith("#")][1:]  # data lines, after the header
+    for row, pose in enumerate(poses):
+        try:
+            check_target(geometry, pose)
+        except LimitError as error:
+            line = lines[row] if row < len(lines) else row + 2
+            raise ValueError(f"{path}, line {line}: pose {row + 1}: {error} (poses are mm and degrees; "
+                             "metres or radians would do this)") from None
 
 
 def plan_from_log(contents: fmt.LogContents, source: str) -> tuple[Poses, list[int]]:
@@ -214,6 +235,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         resume = Path(args.resume) if args.resume else None
         if args.poses:
             poses, pose_ids = load_plan(args.poses)
+            check_plan(args.poses, poses, geometry)  # before anything starts: all of it or nothing
         elif resume is not None:
             poses, pose_ids = plan_from_log(fmt.read_log(resume), str(resume))
         else:
