@@ -45,12 +45,11 @@ def test_help_of_every_hil_command() -> None:
 
 
 def test_run_export_and_calibrate_from_the_log(tmp_path: Path) -> None:
-    poses = write_poses(tmp_path / "poses.csv", [*FOUR, [0, 0, 2500, 0, 0, 0]])  # the last one is unreachable
+    poses = write_poses(tmp_path / "poses.csv", FOUR)
     log = tmp_path / "run.mcap"
     run = stewart("run", "--sim", "--poses", str(poses), "-o", str(log), "--no-progress", *TOLERANT)
     assert run.returncode == 0, run.stderr
-    assert "4 samples (0 carried over), 1 skipped" in run.stdout and "pose 14 skipped" in run.stdout
-    assert "outside the workspace" in run.stdout
+    assert "4 samples (0 carried over), 0 skipped" in run.stdout
     assert fmt.read_log(log).complete
     export = stewart("export", str(log), "--csv", str(tmp_path / "samples.csv"))
     assert export.returncode == 0, export.stderr
@@ -71,6 +70,10 @@ def test_run_refuses_missing_targets_and_bad_poses(tmp_path: Path) -> None:
     bad.write_text("x,y,z,roll,pitch\n1,2,3,4,5\n")
     result = stewart("run", "--sim", "--poses", str(bad), "-o", str(tmp_path / "x.mcap"), "--realtime", "0")
     assert result.returncode == 1 and str(bad) in result.stderr and "yaw" in result.stderr
+    assert not (tmp_path / "x.mcap").exists()
+    metres = write_poses(tmp_path / "metres.csv", [[0, 0, 1.8, 0, 0, 0]])  # metres, not mm
+    result = stewart("run", "--sim", "--poses", str(metres), "-o", str(tmp_path / "x.mcap"), "--realtime", "0")
+    assert result.returncode == 1 and f"{metres}, line 2" in result.stderr and "outside the workspace" in result.stderr
     assert not (tmp_path / "x.mcap").exists()
 
 
