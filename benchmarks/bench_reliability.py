@@ -238,87 +238,14 @@ def damaged_logs() -> dict[str, float]:
 # --- fuzzing --------------------------------------------------------------------------------------------------
 
 
-def _fuzz_targets() -> dict[str, Callable[[bytes], None]]:
-    """Target name -> function of raw bytes that may raise only the target's typed errors."""
-    import tomllib
-
-    import can
-
-    from calibration.errors import CalibrationError
-    from calibration.samples import read_poses_csv, read_samples_csv
-    from drivers import LegNetwork
-    from drivers import can_protocol as cp
-    from drivers import cmm_protocol as proto
-    from kinematics import GeometryError, geometry_from_dict
-
-    bus = can.Bus(interface="virtual", channel="fuzz-can")
-    legs = LegNetwork(bus, use_canopen_nodes=False)  # never started: frames go straight into notify
-    ids = [cp.encoder_tpdo_id(0), cp.drive_status_id(2), cp.HEARTBEAT_BASE + 3, cp.EMCY_BASE + 0x14, cp.SYNC_ID]
-    folder = Path(tempfile.mkdtemp(prefix="stewart-fuzz-"))
-
-    def can_frames(data: bytes) -> None:
-        if not data:
-            return
-        can_id = ids[data[0] % len(ids)] if data[0] < 200 else int.from_bytes(data[:2], "little") & 0x7FF
-        payload = data[1:9]
-        legs.notify(can_id, payload, 0.0)  # never raises: errors are counted
-        for decode in (cp.decode_encoder_tpdo, cp.decode_drive_status, cp.decode_emcy, cp.decode_setpoint,
-                       cp.decode_control):
-            with contextlib.suppress(cp.FrameError):
-                decode(payload)
-        legs.latest_readings()
-        legs.health()
-
-    def cmm_lines(data: bytes) -> None:
-        for line in data.split(b"\n"):
-            try:
-                fields = proto.parse_line(line)
-            except proto.LineError as error:
-                assert error.reason in proto.REJECT_REASONS
-                continue
-            with contextlib.suppress(proto.LineError):
-                proto.parse_ball(fields)
-            with contextlib.suppress(proto.LineError):
-                proto.parse_seq(fields, fields[0], len(fields))
-
-    def geometry(data: bytes) -> None:
-        try:
-            doc = tomllib.loads(data.decode("utf-8", "replace"))
-        except tomllib.TOMLDecodeError:
-            return
-        with contextlib.suppress(GeometryError):
-            geometry_from_dict(doc, "fuzz.toml")
-
-    def csv_files(data: bytes) -> None:
-        path = folder / "fuzz.csv"
-        path.write_bytes(data)
-        for read in (read_samples_csv, read_poses_csv):
-            with contextlib.suppress(CalibrationError):
-                read(path)
-
-    return {"can_frames": can_frames, "cmm_lines": cmm_lines, "geometry_toml": geometry, "csv_files": csv_files}
-
-
-SEEDS = {
-    "can_frames": [bytes([0]) + bytes(5), bytes([1]) + bytes(6), bytes([2, 5]), bytes([3]) + bytes(8)],
-    "cmm_lines": [b"$BALL,1,P1,1.0000,2.0000,3.0000,OK*1234\r\n", b"$END,1,4,OK*ABCD\r\n"],
-    "geometry_toml": [(REPO_ROOT / "configs" / "default.toml").read_bytes()],
-    "csv_files": [b"s1,s2,s3,s4,s5,s6,x,y,z,roll,pitch,yaw\n1,2,3,4,5,6,0,0,1800,0,0,0\n",
-                  b"x,y,z,roll,pitch,yaw,pose_id\n0,0,1800,0,0,0,1\n"],
-}
-
-
 def _hypothesis_fuzz(name: str, target: Callable[[bytes], None], runs: int) -> float:
     from hypothesis import HealthCheck, Phase, given, settings
-    from hypothesis import strategies as st
 
-    seeds = SEEDS[name]
-    mutated = st.tuples(st.sampled_from(seeds), st.integers(0, 4096), st.binary(max_size=64)).map(
-        lambda t: t[0][:t[1]] + t[2] + t[0][t[1]:])
+    from tests.test_reliability_fuzz import fuzz_inputs
 
     @settings(max_examples=runs, deadline=None, database=None, phases=[Phase.generate],
               suppress_health_check=list(HealthCheck))
-    @given(data=st.one_of(st.binary(max_size=512), mutated))
+    @given(data=fuzz_inputs(name))
     def run(data: bytes) -> None:
         target(data)
 
@@ -329,6 +256,8 @@ def _hypothesis_fuzz(name: str, target: Callable[[bytes], None], runs: int) -> f
 
 def _atheris_fuzz(name: str, runs: int) -> tuple[float, int, str]:
     """Run the atheris harness of one target in a subprocess; (seconds, exit code, last lines)."""
+    from tests.test_reliability_fuzz import SEEDS
+
     with tempfile.TemporaryDirectory() as corpus:
         for k, seed in enumerate(SEEDS[name]):
             (Path(corpus) / f"seed{k}").write_bytes(seed)
@@ -344,9 +273,12 @@ def fuzz() -> dict[str, float]:
     """FUZZ_RUNS inputs per target with hypothesis, and with atheris when it is installed."""
     import importlib.util
 
+    from tests.test_reliability_fuzz import SEEDS, fuzz_targets
+
     out: dict[str, float] = {"fuzz_runs_per_target": float(FUZZ_RUNS)}
-    for name, target in _fuzz_targets().items():
-        out[f"fuzz_{name}_hypothesis_s"] = _hypothesis_fuzz(name, target, FUZZ_RUNS)
+    with contextlib.ExitStack() as stack:
+        for name, target in fuzz_targets(stack).items():
+            out[f"fuzz_{name}_hypothesis_s"] = _hypothesis_fuzz(name, target, FUZZ_RUNS)
     out["fuzz_hypothesis_findings"] = 0.0  # any finding raises above
     if importlib.util.find_spec("atheris") is None:
         print("[fuzz: atheris not installed (pip install -e '.[fuzz]'); hypothesis only]", file=sys.stderr)
@@ -371,8 +303,9 @@ def _atheris_main(argv: list[str]) -> None:
         import drivers.cmm_protocol
         import drivers.legs  # noqa: F401
         import kinematics.geometry  # noqa: F401
-    target = _fuzz_targets()[name]
-    atheris.Setup([sys.argv[0], *argv[1:]], target)
+        from tests.test_reliability_fuzz import fuzz_targets
+    stack = contextlib.ExitStack()  # atheris.Fuzz() exits the process: the OS cleans up
+    atheris.Setup([sys.argv[0], *argv[1:]], fuzz_targets(stack)[name])
     atheris.Fuzz()
 
 
