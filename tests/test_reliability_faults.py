@@ -255,7 +255,8 @@ def test_a_killed_simulator_process_stops_the_controller() -> None:
                 assert wait_for(lambda: controller.state == State.FAULT, 3.0)
                 detect_ms = (time.monotonic_ns() - killed) / 1e6
                 reason = controller.fault_reason
-                assert any(why in reason for why in ("stale encoder data", "Could not write", "CAN interface")), reason
+                assert any(why in reason.lower() for why in ("stale encoder data", "could not write", "can interface")), \
+                    reason
                 assert wait_for(lambda: legs.health().receive_errors > 0, 2.0)
                 with pytest.raises(BusError, match="receiving from the CAN interface failed"):
                     legs.check_health(math.inf)
