@@ -18,21 +18,11 @@ from hil.logwriter import LogWriter
 from hil.session import Endpoints, open_hardware
 from kinematics import LimitError, load_geometry
 from tests.conftest import DEFAULT_GEOMETRY
-from tests.transports import RIGS, Rig
+from tests.transports import Rig
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
 # Generous stale/overrun limits: the tests share two cores with the simulator; the fault tests set their own.
 CONFIG = ControllerConfig(stale_cycles=25, overrun_limit=50)
-
-
-@pytest.fixture(scope="module", params=list(RIGS))
-def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
-    """One running simulator per transport for this module."""
-    r = RIGS[request.param]()
-    try:
-        yield r
-    finally:
-        r.close()
 
 
 @pytest.fixture

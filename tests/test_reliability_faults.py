@@ -18,7 +18,7 @@ import math
 import os
 import signal
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,7 +36,7 @@ from hil.logwriter import LogWriter
 from hil.session import Endpoints, SimProcess, open_hardware
 from kinematics import load_geometry
 from tests.conftest import DEFAULT_GEOMETRY
-from tests.transports import RIGS, Rig, VirtualRig
+from tests.transports import Rig, VirtualRig
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
 STALE_CYCLES = 5  # k: the default ControllerConfig.stale_cycles
@@ -196,16 +196,6 @@ def run_fault(rig: Rig, fault: str, config: ControllerConfig = CONFIG, tries: in
         assert expected in reason, f"{fault}: stopped for another reason: {reason}"
         return _analyse(fault, buffer, inject_ns, reference, reason)
     raise AssertionError(f"{fault}: the controller faulted before the injection in all {tries} tries")
-
-
-@pytest.fixture(scope="module", params=list(RIGS))
-def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
-    """One running simulator per transport for this module."""
-    r = RIGS[request.param]()
-    try:
-        yield r
-    finally:
-        r.close()
 
 
 def check_and_show(rig_name: str, figures: FaultFigures, capsys: pytest.CaptureFixture[str]) -> None:

@@ -13,17 +13,7 @@ import pytest
 
 from drivers import CMM, HeartbeatLost, LegNetwork, NodeFault, StaleReadingError
 from drivers import can_protocol as cp
-from tests.transports import RIGS, Rig
-
-
-@pytest.fixture(scope="module", params=list(RIGS))
-def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
-    """One running simulator per transport, shared by this module's tests."""
-    r = RIGS[request.param]()
-    try:
-        yield r
-    finally:
-        r.close()
+from tests.transports import Rig
 
 
 @pytest.fixture
