@@ -74,8 +74,8 @@ class LogWriter:
         now = time.time_ns() if time_ns is None else time_ns
         return self.log(fmt.TOPIC_EVENTS, fmt.log_event(message, now, level), now)
 
-    def metadata(self, name: str, record: Mapping[str, str]) -> None:
-        """Queue a metadata record (strings only)."""
+    def metadata(self, name: str, record: Mapping[str, object]) -> None:
+        """Queue a metadata record; values are written as strings."""
         self._queue.put(("__metadata__", 0, (name, {str(k): str(v) for k, v in record.items()})))
 
     @property

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import canopen
 import pytest
 from hypothesis import given
@@ -64,7 +66,7 @@ def test_node_ids_and_cob_ids_do_not_collide() -> None:
 
 @pytest.mark.parametrize(("device", "node_id"), [("encoder", 3), ("drive", 0x13)])
 def test_eds_files_load_and_match_the_codecs(device: str, node_id: int) -> None:
-    od = canopen.import_od(str(cp.eds_path(device)), node_id=node_id)
+    od: Any = canopen.import_od(str(cp.eds_path(device)), node_id=node_id)  # entries are records or variables
     assert od[cp.OD_HEARTBEAT_TIME].default == cp.HEARTBEAT_MS
     assert od[0x1800][1].default == cp.TPDO1_BASE + node_id
     mapped = [od[0x1A00][k].default for k in (1, 2)]

@@ -7,6 +7,7 @@ import logging
 import os
 import time
 import tty
+from collections.abc import Iterator
 
 import can
 import numpy as np
@@ -18,7 +19,7 @@ from drivers.slcan import FastSlcanBus
 
 
 @pytest.fixture
-def net() -> LegNetwork:
+def net() -> Iterator[LegNetwork]:
     with can.Bus(interface="virtual", channel="legs-unit") as bus:
         yield LegNetwork(bus, use_canopen_nodes=False)  # never started: no thread
 

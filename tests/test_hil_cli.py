@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +26,7 @@ def stewart(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[s
                           cwd=REPO_ROOT)
 
 
-def write_poses(path: Path, rows: list[list[float]]) -> Path:
+def write_poses(path: Path, rows: Sequence[Sequence[float]]) -> Path:
     path.write_text("x,y,z,roll,pitch,yaw,pose_id\n" + "".join(
         ",".join(str(v) for v in row) + f",{10 + i}\n" for i, row in enumerate(rows)))
     return path

@@ -6,6 +6,7 @@ import io
 import json
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -43,7 +44,7 @@ def session(rig: Rig) -> Iterator[tuple[Controller, io.BytesIO]]:
     buffer.seek(0)
 
 
-def messages(buffer: io.BytesIO, topic: str) -> list[dict]:  # type: ignore[type-arg]
+def messages(buffer: io.BytesIO, topic: str) -> list[dict[str, Any]]:
     buffer.seek(0)
     return [json.loads(m[2].data) for m in make_reader(buffer).iter_messages(topics=[topic])]
 
@@ -109,7 +110,7 @@ def test_each_injected_fault_leads_to_a_latched_controlled_stop(rig: Rig, sessio
     states = [m["state"] for m in messages(buffer, fmt.TOPIC_STATE)]
     assert states[-2:] == ["STOPPING", "FAULT"]
     rig.call("clear_faults")
-    controller.legs.reset_faults()  # type: ignore[attr-defined]
+    controller.legs.reset_faults()
     controller.reset_fault()
     assert controller.state == State.IDLE
 

@@ -6,6 +6,7 @@ import io
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 from mcap.reader import make_reader
 
@@ -59,7 +60,7 @@ class StalledStream(io.BytesIO):
         super().__init__()
         self.release = False
 
-    def write(self, data) -> int:  # type: ignore[no-untyped-def,override]
+    def write(self, data: Any) -> int:
         while not self.release:
             time.sleep(0.001)
         return super().write(data)

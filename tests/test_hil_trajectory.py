@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.trajectory import MotionLimits, plan_move
+from hil.trajectory import MotionLimits, PoseMove, plan_move
 from kinematics import LimitError, load_geometry, readings_from_poses
 from tests.conftest import DEFAULT_GEOMETRY
 from tests.kinematics_strategies import workspace_poses
@@ -19,7 +19,7 @@ LIMITS = MotionLimits()
 DT = 0.002
 
 
-def sampled(move, dt: float = DT) -> np.ndarray:  # type: ignore[no-untyped-def]
+def sampled(move: PoseMove, dt: float = DT) -> np.ndarray:
     times = np.arange(0.0, move.duration + 2 * dt, dt)
     return np.array([move.pose_at(t) for t in times])
 

@@ -15,8 +15,9 @@ from kinematics.cli import main
 
 
 def stewart(*args: str) -> subprocess.CompletedProcess[str]:
-    command = [shutil.which("stewart")] if shutil.which("stewart") else [sys.executable, "-m", "hil.cli"]
-    return subprocess.run([*command, *args], capture_output=True, text=True, timeout=120)  # type: ignore[list-item]
+    script = shutil.which("stewart")
+    command = [script] if script else [sys.executable, "-m", "hil.cli"]
+    return subprocess.run([*command, *args], capture_output=True, text=True, timeout=120)
 
 
 def test_help_lists_the_subcommands() -> None:
