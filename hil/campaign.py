@@ -41,6 +41,7 @@ class CampaignConfig:
     min_average_cycles: int = 10  # readings averaged while the CMM measures: at least this many cycles
     settle_timeout_s: float = 15.0
     cmm_tries: int = 3
+    cmm_timeout_s: float = 5.0  # one measurement, trigger to end line
     ball_sigma_mm: float = 0.005  # the CMM's 1-sigma per coordinate, for the pose covariances
     registration_measurements: int = 3
     reset_pause_s: float = 0.5
@@ -75,7 +76,11 @@ def register_cmm(cmm: CMM, geometry: Geometry, config: CampaignConfig, log: LogW
     count = len(geometry.balls_base)
     samples = []
     for _ in range(config.registration_measurements):
-        measurement = cmm.measure()
+        try:
+            measurement = cmm.measure()
+        except CMMError as error:
+            raise CampaignError(f"the CMM could not register its frame: {error}. Fix: check that the CMM is on, "
+                                "connected and sees the base tooling balls") from error
         points, found = ball_array(measurement.base_balls(), "B", count)
         if found.sum() < 3:
             raise CampaignError(f"the CMM saw only {int(found.sum())} of {count} base tooling balls; at least 3 are "
@@ -159,6 +164,11 @@ def run_campaign(controller: Controller, cmm: CMM, registration: FrameFit, poses
             result.skipped[pose_id] = outcome
             if log is not None:
                 log.event(f"pose {pose_id} skipped: {outcome}", fmt.LOG_WARNING)
+            if not getattr(cmm, "available", True):  # a silent CMM would cost every remaining pose its tries
+                result.interrupted = f"the CMM is unavailable: {cmm.unavailable_reason}"
+                if log is not None:
+                    log.event(f"campaign stopped at pose {pose_id}: {result.interrupted}", fmt.LOG_ERROR)
+                return result
             continue
         fit, mean, balls = outcome
         result.taken.append(pose_id)

@@ -7,8 +7,9 @@ measured pose → safety checks → records to the logger. The readings are ther
 round trip may take up to a whole period without stalling the loop.
 
 States: IDLE → ENABLED → MOVING ⇄ HOLDING, and STOPPING → FAULT on any fault. A controlled stop
-(IEC 60204-1 category 2) commands the drives to HOLD with power on and freezes the set-points; the fault is
-latched until `reset_fault()`. Faults: stale encoder data for `stale_cycles` cycles, heartbeat loss, EMCY or a
+(IEC 60204-1 category 2) commands the drives to HOLD with power on and sends no more set-points; the fault is
+latched until `reset_fault()`. An operator's stop (`stop(fault=False)`, SIGINT) ends in IDLE with the drives
+holding; `enable()` takes over again from the measured pose. Faults: stale encoder data for `stale_cycles` cycles, heartbeat loss, EMCY or a
 drive in FAULT, FK failure, tracking error beyond its bound, `overrun_limit` overruns in a row, a set-point that
 would leave the stroke or exceed the leg rate limit, and an exception anywhere in the cycle.
 """
@@ -79,6 +80,9 @@ class Legs(Protocol):
     def check_health(self, max_heartbeat_age_s: float = ...) -> None: ...
 
 
+STOPPED = (State.FAULT, State.STOPPING, State.IDLE)  # states in which waiting for motion or samples ends
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     """Loop rate, fault thresholds and settle criteria (mm, s)."""
@@ -130,6 +134,7 @@ class Controller:
         self._lock = threading.Condition()
         self._state = State.IDLE
         self._fault_reason = ""
+        self._stop_reason = ""
         self._move: PoseMove | None = None
         self._move_start_ns = 0
         self._commanded: Pose = np.array(geometry.home, dtype=np.float64)
@@ -264,8 +269,8 @@ class Controller:
         dwell_ns = round(self.config.settle_dwell_s * 1e9)
         with self._lock:
             while True:
-                if self._state in (State.FAULT, State.STOPPING):
-                    raise ControllerError(f"controller stopped while settling: {self._fault_reason}")
+                if self._state in STOPPED:
+                    raise ControllerError(f"controller stopped while settling: {self._stop_reason}")
                 since = self._settled_since_ns
                 if self._state == State.HOLDING and since is not None and time.monotonic_ns() - since >= dwell_ns:
                     return
@@ -286,8 +291,8 @@ class Controller:
         with self._lock:
             values = np.array(self._collector or [])
             self._collector = None
-            state, reason = self._state, self._fault_reason
-        if state in (State.FAULT, State.STOPPING):
+            state, reason = self._state, self._stop_reason
+        if state in STOPPED:
             raise ControllerError(f"controller stopped while sampling: {reason}")
         if len(values) < min_cycles:
             raise ControllerError(f"only {len(values)} fresh readings while sampling, {min_cycles} needed")
@@ -298,7 +303,7 @@ class Controller:
         self.begin_average(cycles)
         deadline = time.monotonic() + timeout_s
         with self._lock:
-            while len(self._collector or []) < cycles and self._state not in (State.FAULT, State.STOPPING):
+            while len(self._collector or []) < cycles and self._state not in STOPPED:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     break
@@ -307,13 +312,18 @@ class Controller:
         return mean, std
 
     def stop(self, reason: str, fault: bool = True) -> None:
-        """Controlled stop (category 2): drives HOLD, set-points frozen; FAULT (latched) or HOLDING."""
+        """Controlled stop (category 2): drives HOLD, no more set-points; then FAULT (latched) or IDLE.
+
+        From IDLE the drives are held again with `enable()`, which starts the set-points at the measured pose.
+        """
         with self._lock:
             if self._state in (State.FAULT, State.IDLE):
                 return
             self._move = None
+            self._setpoints = None
             if self._measured is not None:
                 self._commanded = self._measured.copy()
+            self._stop_reason = reason
             if fault:
                 self._fault_reason = reason
         self._set_state(State.STOPPING, reason)
@@ -321,7 +331,7 @@ class Controller:
             self.legs.hold()
         except Exception:  # the bus may be the fault; the drives also hold on heartbeat loss
             logger.exception("could not send HOLD to the drives")
-        self._set_state(State.FAULT if fault else State.HOLDING, reason)
+        self._set_state(State.FAULT if fault else State.IDLE, reason if fault else f"{reason}; drives holding")
 
     def wait_stopped(self, timeout_s: float) -> State:
         """Wait (at most `timeout_s`) until a controlled stop in progress has finished; returns the state."""
@@ -343,9 +353,11 @@ class Controller:
         self._set_state(State.IDLE, "fault reset")
 
     def disable(self) -> None:
-        """Drives disabled (valves closed); state IDLE. Only from ENABLED or HOLDING."""
-        if self._state in (State.ENABLED, State.HOLDING):
-            self.legs.disable()
+        """Drives disabled (valves closed); state IDLE, or FAULT stays latched. Not while moving."""
+        if self._state in (State.MOVING, State.STOPPING):
+            raise ControllerError(f"disable() while {self._state.value}: stop() first")
+        self.legs.disable()
+        if self._state != State.FAULT:
             self._set_state(State.IDLE, "disabled")
 
     def _log_frame(self, direction: str, can_id: int, data: bytes, t_ns: int) -> None:

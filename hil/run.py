@@ -21,14 +21,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
 from tqdm import tqdm
 
 from calibration.samples import read_poses_csv, write_poses_csv
 from drivers import can_protocol as cp
+from drivers.errors import DriverError
 from hil import logformat as fmt
 from hil.campaign import (
     CampaignConfig,
+    CampaignError,
     CampaignResult,
     carry_over,
     register_cmm,
@@ -78,7 +81,13 @@ def load_plan(path: str | Path) -> tuple[Poses, list[int]]:
     """Poses (mm, rad) and pose ids from a poses CSV (pose_id column optional: row numbers then)."""
     poses, extra = read_poses_csv(path)
     ids = extra.get("pose_id")
-    pose_ids = [int(v) for v in ids] if ids else list(range(len(poses)))
+    pose_ids = list(range(len(poses)))
+    for row, text in enumerate(ids or ()):
+        try:
+            pose_ids[row] = int(text)
+        except ValueError:
+            raise ValueError(f"{path}: data row {row + 1}: pose_id {text!r} is not a whole number. "
+                             "Fix: give integer pose ids, or leave the column out") from None
     if len(set(pose_ids)) != len(pose_ids):
         raise ValueError(f"{path}: pose_id values repeat. Fix: give every pose its own id")
     return poses, pose_ids
@@ -132,7 +141,7 @@ def stop_on_signals(stop: threading.Event, on_stop: Callable[[str], None]) -> It
 def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids: Sequence[int], output: Path,
                 resume: Path | None = None, campaign: CampaignConfig | None = None,
                 controller_config: ControllerConfig | None = None, progress: bool = True,
-                geometry_source: str = "") -> RunReport:
+                geometry_source: str = "", on_sample: Callable[[int, str], None] | None = None) -> RunReport:
     """Run (or resume) a campaign over `poses` and log it to `output`; returns what was done."""
     campaign = campaign or CampaignConfig()
     controller_config = controller_config or ControllerConfig()
@@ -154,7 +163,7 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
         if previous is not None:
             carried = carry_over(previous, log)
         todo = [i for i, pid in enumerate(pose_ids) if pid not in carried]
-        with open_hardware(endpoints) as (_bus, legs, cmm):
+        with open_hardware(endpoints, campaign.cmm_timeout_s) as (_bus, legs, cmm):
             controller = Controller(legs, geometry, log, controller_config)
             bar = tqdm(total=len(pose_ids), initial=len(pose_ids) - len(todo), desc="campaign", unit="pose",
                        disable=not progress, file=sys.stderr, dynamic_ncols=True)
@@ -162,9 +171,11 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
                 controller.enable()
                 registration = register_cmm(cmm, geometry, campaign, log)
 
-                def step(_done: int, text: str) -> None:
+                def step(done: int, text: str) -> None:
                     bar.update(1)
                     bar.set_postfix_str(text[-40:])
+                    if on_sample is not None:
+                        on_sample(done, text)
 
                 result = run_campaign(controller, cmm, registration, poses[todo], [pose_ids[i] for i in todo], log,
                                       campaign, step, stop)
@@ -254,7 +265,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                   overrun_limit=args.overrun_limit,
                                                   tracking_error_mm=args.tracking_error),
                                  progress=not args.no_progress, geometry_source=args.geometry)
-    except (GeometryError, ValueError, SessionError, fmt.LogFormatError, OSError) as error:
+    except (GeometryError, ValueError, SessionError, CampaignError, fmt.LogFormatError, OSError, can.CanError,
+            DriverError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
     result = report.result

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -28,6 +29,7 @@ from drivers import can_protocol as cp
 from drivers.cmm import CMM
 from drivers.legs import LegNetwork
 
+logger = logging.getLogger(__name__)
 PR_SET_PDEATHSIG = 1
 FAST_INTERFACES = {"slcan": "stewart_slcan"}  # drivers.slcan.FastSlcanBus
 
@@ -66,10 +68,17 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0) -> Iterator[
         raise SessionError(f"cannot open CAN interface {endpoints.can_interface!r} channel "
                            f"{endpoints.can_channel!r}: {error}. Fix: check --can-interface/--can-channel, the "
                            "adapter and its driver") from error
-    with bus, LegNetwork(bus) as legs, CMM(endpoints.cmm_port, timeout_s=cmm_timeout_s) as cmm:
-        legs.start_nodes()
-        legs.wait_nmt_state(cp.NMTState.OPERATIONAL, 3.0)
-        yield bus, legs, cmm
+    try:
+        with LegNetwork(bus) as legs, CMM(endpoints.cmm_port, timeout_s=cmm_timeout_s) as cmm:
+            legs.start_nodes()
+            legs.wait_nmt_state(cp.NMTState.OPERATIONAL, 3.0)
+            yield bus, legs, cmm
+    finally:
+        try:
+            bus.shutdown()
+        except (can.CanError, OSError) as error:  # an unplugged adapter cannot be closed cleanly: say so, go on
+            logger.warning("closing CAN interface %s %s failed: %s", endpoints.can_interface,
+                           endpoints.can_channel, error)
 
 
 def _die_with_parent() -> None:

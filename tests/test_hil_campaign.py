@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 
 from calibration.identify import identify
 from hil import logformat as fmt
-from hil.campaign import CampaignConfig
+from hil.campaign import CampaignConfig, CampaignError
 from hil.controller import ControllerConfig
 from hil.demo import calibration_poses
 from hil.run import run_session
@@ -65,6 +65,23 @@ def test_twelve_pose_campaign_identifies_the_truth_within_the_noise(
     assert 0.3 < result.reduced_chi2 < 3.0  # the residuals are the CMM noise, nothing else
     before, after = pose_error_rms(NOMINAL, truth), pose_error_rms(result.geometry, truth)
     assert before > 0.5 and after < 0.05 * before
+
+
+def test_a_cmm_that_falls_silent_stops_the_campaign_instead_of_skipping_every_pose(tmp_path: Path) -> None:
+    quick = CampaignConfig(cmm_timeout_s=0.3, cmm_tries=2)
+    with Simulator(SimConfig(transport="virtual", channel="silent-cmm", seed=5,
+                             plant=PlantConfig(cmm_time_s=0.05))) as sim:
+        endpoints = Endpoints.from_json(sim.endpoints())
+        report = run_session(endpoints, NOMINAL, POSES[:6], list(range(6)), tmp_path / "run.mcap", campaign=quick,
+                             controller_config=CONFIG, progress=False,
+                             on_sample=lambda *_: sim.cmm_fault(delay_s=30.0))  # silent after the first sample
+        with pytest.raises(CampaignError, match="the CMM could not register its frame"):
+            run_session(endpoints, NOMINAL, POSES[:6], list(range(6)), tmp_path / "again.mcap", campaign=quick,
+                        controller_config=CONFIG, progress=False)
+    assert report.result.taken == [0] and list(report.result.skipped) == [1]
+    assert "the CMM is unavailable" in report.result.interrupted
+    events = [m.payload["message"] for m in fmt.read_log(tmp_path / "run.mcap").topic(fmt.TOPIC_EVENTS)]
+    assert any("campaign stopped at pose 1" in e for e in events)
 
 
 def test_the_log_opens_in_mcap_and_its_poses_follow_the_foxglove_schema(tmp_path: Path) -> None:

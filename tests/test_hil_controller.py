@@ -115,6 +115,25 @@ def test_each_injected_fault_leads_to_a_latched_controlled_stop(rig: Rig, sessio
     assert controller.state == State.IDLE
 
 
+def test_an_operator_stop_mid_move_holds_without_a_fault_and_enable_takes_over(
+        session: tuple[Controller, io.BytesIO]) -> None:
+    controller, _ = session
+    controller.move_to(GEOMETRY.home + np.array([150.0, 0, 100.0, 0, 0, 0]))
+    time.sleep(0.1)
+    controller.stop("operator stop", fault=False)
+    assert controller.wait_stopped(2.0) == State.IDLE and controller.fault_reason == ""
+    time.sleep(0.05)
+    assert controller.state == State.IDLE  # no spurious fault from the frozen set-point
+    with pytest.raises(ControllerError, match="stopped while settling: operator stop"):
+        controller.wait_settled(1.0)
+    controller.enable()
+    target = GEOMETRY.home + np.array([0, 50.0, 0, 0, 0, 0])
+    controller.move_to(target)
+    controller.wait_settled(10.0)
+    measured = controller.measured_pose
+    assert measured is not None and np.abs(measured[:3] - target[:3]).max() < 0.01
+
+
 def test_stuck_leg_trips_the_tracking_bound_or_the_drive(rig: Rig, session: tuple[Controller, io.BytesIO]) -> None:
     controller, _ = session
     rig.call("stick_leg", 4)
