@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 
 from drivers.errors import DriverError, StaleReadingError
 from hil import logformat as fmt
+from hil.realtime import quiet_garbage_collector
 from hil.timing import CycleTimer
 from hil.trajectory import MotionLimits, PoseMove, plan_move
 from kinematics import FKError, Geometry, forward_kinematics, readings_for_pose, warm_up
@@ -97,7 +98,7 @@ class ControllerConfig:
     settle_error_mm: float = 0.01
     settle_dwell_s: float = 0.05
     readings_wait_fraction: float = 0.25  # of the period, waiting for late readings of the previous SYNC
-    spin_us: float = 300.0
+    spin_us: float = 100.0  # busy-wait before each deadline (SCHED_FIFO wakes within tens of µs)
     limits: MotionLimits = field(default_factory=MotionLimits)
 
     @property
@@ -165,6 +166,7 @@ class Controller:
             add_tap(self._log_frame)
         # The GIL is handed over every 5 ms by default: far too coarse for a 2 ms cycle next to a busy log writer.
         sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
+        quiet_garbage_collector()  # the drivers' object dictionaries etc. out of reach of full collections
         self._stop_thread.clear()
         self._thread = threading.Thread(target=self._run, name="stewart-loop", daemon=True)
         self._thread.start()

@@ -31,6 +31,9 @@ from drivers.legs import LegNetwork
 
 logger = logging.getLogger(__name__)
 PR_SET_PDEATHSIG = 1
+# A serial read returns as soon as a byte arrives; python-can's 1 ms default only makes the receive thread
+# wake a thousand times a second for nothing (CPU that real-time threads must not waste).
+SLCAN_READ_TIMEOUT_S = 0.05
 FAST_INTERFACES = {"slcan": "stewart_slcan"}  # drivers.slcan.FastSlcanBus
 
 
@@ -61,9 +64,12 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0) -> Iterator[
     """Open the bus, start the leg network (nodes OPERATIONAL) and open the CMM; closes all on exit."""
     # Same wire protocol and arguments; python-can's own slcan reader costs ~0.3 ms of CPU per SYNC.
     interface = FAST_INTERFACES.get(endpoints.can_interface, endpoints.can_interface)
+    options = dict(endpoints.bus_options)
+    if interface == "stewart_slcan":
+        options.setdefault("timeout", SLCAN_READ_TIMEOUT_S)
     try:
         bus = can.Bus(interface=interface, channel=endpoints.can_channel, bitrate=endpoints.can_bitrate,
-                      **dict(endpoints.bus_options))
+                      **options)
     except (can.CanError, OSError, ValueError) as error:
         raise SessionError(f"cannot open CAN interface {endpoints.can_interface!r} channel "
                            f"{endpoints.can_channel!r}: {error}. Fix: check --can-interface/--can-channel, the "
