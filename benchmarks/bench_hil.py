@@ -16,15 +16,32 @@ from hil.controller import Controller, ControllerConfig
 from hil.logwriter import LogWriter
 from hil.realtime import DEFAULT_PRIORITY, enable_realtime
 from hil.session import SimProcess, open_hardware
+from hil.timing import CycleTimer
 from kinematics import default_geometry_path, load_geometry
 
 LOOP_SECONDS = float(os.environ.get("STEWART_BENCH_LOOP_S", "60"))
+BARE_SECONDS = float(os.environ.get("STEWART_BENCH_BARE_S", "30"))
+
+
+def bare_loop(seconds: float) -> tuple[float, float]:
+    """The machine's own floor: an empty 500 Hz sleep/spin loop on this thread (no I/O, no other threads).
+
+    Returns (p99 lateness µs, % of cycles more than a period late).
+    """
+    timer = CycleTimer(500.0, ControllerConfig.spin_us)
+    late = np.array([timer.wait().lateness_ns for _ in range(int(seconds * 500))]) / 1e3
+    over = np.sum(late > timer.period_ns / 1e3) + timer.skipped
+    return float(np.percentile(late, 99)), float(100.0 * over / (len(late) + timer.skipped))
 
 
 def loop() -> dict[str, float]:
-    """60 s of the 500 Hz loop, enabled and holding, logging everything, sim over slcan-pty in its own process."""
+    """60 s of the 500 Hz loop, moving, logging everything, sim over slcan-pty in its own process.
+
+    Measured after 30 s of an empty loop on the same thread and scheduling: the machine's own floor.
+    """
     geometry = load_geometry(default_geometry_path())
     scheduling = enable_realtime(DEFAULT_PRIORITY)
+    bare_p99, bare_overrun = bare_loop(BARE_SECONDS)
     with tempfile.TemporaryDirectory() as folder, \
             SimProcess(seed=0, extra_args=("--realtime", str(DEFAULT_PRIORITY))) as endpoints, \
             open_hardware(endpoints) as (_bus, legs, _cmm), \
@@ -54,6 +71,8 @@ def loop() -> dict[str, float]:
         "loop_500hz_p99_late_us": float(np.percentile(late, 99)),
         "loop_500hz_max_late_us": float(late.max()),
         "loop_overrun_pct": 100.0 * overruns / max(cycles, 1),
+        "loop_bare_p99_late_us": bare_p99,
+        "loop_bare_overrun_pct": bare_overrun,
         "loop_cpu_pct": 100.0 * cpu / wall,
         "loop_cycles_per_s": cycles / wall,
         "loop_log_dropped": float(dropped),
