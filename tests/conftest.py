@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 import threading
 import time
+import tty
 import weakref
 from collections.abc import Iterator
 from pathlib import Path
@@ -65,3 +68,17 @@ def rig(request: pytest.FixtureRequest) -> Iterator[Any]:
         yield running
     finally:
         running.close()
+
+
+@pytest.fixture
+def pty() -> Iterator[tuple[int, str]]:
+    """A raw pty: (master fd the test writes as the instrument, slave path the driver opens)."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    os.set_blocking(master, False)
+    try:
+        yield master, os.ttyname(slave)
+    finally:
+        for fd in (master, slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)

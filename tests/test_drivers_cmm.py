@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import os
-import tty
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -12,18 +10,6 @@ import pytest
 
 from drivers import CMM, CMMError, CMMTimeout
 from drivers import cmm_protocol as proto
-
-
-@pytest.fixture
-def pty() -> Iterator[tuple[int, str]]:
-    master, slave = os.openpty()
-    tty.setraw(slave)
-    os.set_blocking(master, False)
-    try:
-        yield master, os.ttyname(slave)
-    finally:
-        os.close(master)
-        os.close(slave)
 
 
 def answer(seq: int, balls: dict[str, tuple[float, float, float]], count: int | None = None) -> bytes:

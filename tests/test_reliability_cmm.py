@@ -8,13 +8,11 @@ runs in benchmarks/bench_reliability.py, group `cmm_line`).
 
 from __future__ import annotations
 
-import contextlib
 import os
 import select
 import threading
 import time
-import tty
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import TypeVar
 
 import numpy as np
@@ -28,19 +26,6 @@ T = TypeVar("T")
 TIMEOUT_S = 0.3
 BALLS = {"P1": (1.0, 2.0, 3.0), "P2": (-4.5, 5.25, 6.0), "P3": (7.0, -8.0, 9.5), "B1": (1000.0, 0.0, -0.0001)}
 
-
-@pytest.fixture
-def pty() -> Iterator[tuple[int, str]]:
-    """A raw pty: (master fd the test writes as the instrument, slave path the driver opens)."""
-    master, slave = os.openpty()
-    tty.setraw(slave)
-    os.set_blocking(master, False)
-    try:
-        yield master, os.ttyname(slave)
-    finally:
-        for fd in (master, slave):
-            with contextlib.suppress(OSError):
-                os.close(fd)
 
 
 def answer(seq: int, balls: dict[str, tuple[float, float, float]] = BALLS) -> bytes:
