@@ -18,9 +18,10 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from calibration.errors import CalibrationError
 from calibration.frames import FrameFit, cmm_to_base, fit_pose
 from drivers.cmm import CMM, CMMMeasurement
-from drivers.errors import CMMError
+from drivers.errors import CMMError, DriverError
 from hil import logformat as fmt
 from hil.controller import Controller, ControllerError, State
 from hil.logwriter import LogWriter
@@ -28,6 +29,9 @@ from kinematics import Geometry, LimitError
 from kinematics.pose import Pose, Poses, pose_to_display
 
 Progress = Callable[[int, str], None]  # (poses done so far, status text)
+
+
+SAMPLE_WAIT_S = 5.0  # a sample may wait this long for room in the log queue: samples are never dropped silently
 
 
 class CampaignError(Exception):
@@ -158,8 +162,12 @@ def run_campaign(controller: Controller, cmm: CMM, registration: FrameFit, poses
                     log.event(f"pose {pose_id}: fault reset {resets} of {config.fault_resets} after: "
                               f"{controller.fault_reason}; retrying the pose", fmt.LOG_WARNING)
                 time.sleep(config.reset_pause_s)  # let a stalled device recover before re-enabling
-                controller.reset_fault()
-                controller.enable()
+                try:
+                    controller.reset_fault()
+                    controller.enable()
+                except (ControllerError, DriverError) as again:
+                    result.interrupted = f"{exc}; the reset failed: {again}"
+                    return result
         if isinstance(outcome, str):
             result.skipped[pose_id] = outcome
             if log is not None:
@@ -173,9 +181,14 @@ def run_campaign(controller: Controller, cmm: CMM, registration: FrameFit, poses
         fit, mean, balls = outcome
         result.taken.append(pose_id)
         result.measured[pose_id] = fit.pose
-        if log is not None:
-            log.log(fmt.TOPIC_SAMPLES, fmt.sample_message(pose_id, mean, fit.pose, fit.covariance, fit.rms, target,
-                                                          balls, time.monotonic_ns()))
+        if log is not None and not log.log(
+                fmt.TOPIC_SAMPLES, fmt.sample_message(pose_id, mean, fit.pose, fit.covariance, fit.rms, target, balls,
+                                                      time.monotonic_ns()), wait_s=SAMPLE_WAIT_S):
+            result.taken.pop()
+            result.measured.pop(pose_id)
+            result.interrupted = (f"the log writer could not take the sample of pose {pose_id} "
+                                  f"({log.error!r}); check the disk, then --resume")
+            return result
         if progress is not None:
             progress(done + 1, f"pose {pose_id}: fit rms {fit.rms * 1e3:.1f} µm")
     return result
@@ -193,7 +206,7 @@ def _visit(controller: Controller, cmm: CMM, registration: FrameFit, target: Pos
     controller.begin_average()  # the readings are averaged over the CMM's own measuring time
     try:
         fit, balls, _ = measure_pose(controller, cmm, registration, config, log, pose_id)
-    except CMMError as exc:
+    except (CMMError, CalibrationError) as exc:  # no or unusable balls: the pose is skipped
         controller.end_average(0)
         return str(exc)
     mean, _, _ = controller.end_average(config.min_average_cycles)
@@ -216,7 +229,7 @@ def order_for_travel(poses: Poses, start: Pose, speeds: NDArray[np.float64]) -> 
 def resume_log(path: str | os.PathLike[str]) -> tuple[fmt.LogContents, Path]:
     """Read an interrupted log and move it aside (RUN.interrupted-K.mcap); returns its contents and new path."""
     source = Path(path)
-    contents = fmt.read_log(source)
+    contents = fmt.read_log(source, [fmt.TOPIC_SAMPLES])  # and the metadata; the cyclic topics are not decoded
     k = 1
     while (aside := source.with_name(f"{source.stem}.interrupted-{k}{source.suffix}")).exists():
         k += 1
@@ -225,7 +238,7 @@ def resume_log(path: str | os.PathLike[str]) -> tuple[fmt.LogContents, Path]:
 
 
 def carry_over(contents: fmt.LogContents, log: LogWriter) -> set[int]:
-    """Copy the samples (and their CMM records) of an interrupted log into the new one; returns their pose ids."""
+    """Copy the samples of an interrupted log into the new one; returns their pose ids."""
     done: set[int] = set()
     for message in contents.topic(fmt.TOPIC_SAMPLES):
         pose_id = int(message.payload.get("pose_id", -1))

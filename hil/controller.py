@@ -136,6 +136,7 @@ class Controller:
         self._state = State.IDLE
         self._fault_reason = ""
         self._stop_reason = ""
+        self._stop_fault = False
         self._move: PoseMove | None = None
         self._move_start_ns = 0
         self._commanded: Pose = np.array(geometry.home, dtype=np.float64)
@@ -209,8 +210,11 @@ class Controller:
         """The current set-point pose (mm, rad)."""
         return self._commanded.copy()
 
-    def _set_state(self, state: State, reason: str = "") -> None:
+    def _set_state(self, state: State, reason: str = "", only_from: tuple[State, ...] | None = None) -> bool:
+        """Change state (atomically with the `only_from` check); False when the current state is not allowed."""
         with self._lock:
+            if only_from is not None and self._state not in only_from:
+                return False
             previous, self._state = self._state, state
             if previous != state:  # logged before anyone waiting on the state change wakes up
                 now = time.monotonic_ns()
@@ -222,6 +226,7 @@ class Controller:
                                                    "reason": reason})
                     self.log.event(text, level)
             self._lock.notify_all()
+        return True
 
     def wait_for_readings(self, timeout_s: float = 2.0) -> Pose:
         """Block until the loop has a measured pose; ControllerError on timeout or fault."""
@@ -242,13 +247,18 @@ class Controller:
             raise ControllerError(f"enable() needs state IDLE, not {self._state.value}"
                                   + (" (call reset_fault() first)" if self._state == State.FAULT else ""))
         pose = self.wait_for_readings(timeout_s)
+        try:
+            self.legs.enable()
+        except Exception as error:
+            raise ControllerError(f"the drives could not be enabled: {error}; check the CAN connection") from error
         with self._lock:
             self._commanded = pose
             self._move = None
             self._setpoints = None
             self._overruns_in_a_row = 0  # start-up transients of the IDLE cycles do not count
-        self._set_state(State.ENABLED, "holding the measured pose")
-        self.legs.enable()
+            if not self._set_state(State.ENABLED, "holding the measured pose", only_from=(State.IDLE,)):
+                raise ControllerError(f"enable() interrupted: the controller went to {self._state.value} "
+                                      f"({self._stop_reason})")
 
     def move_to(self, target: Pose) -> PoseMove:
         """Start a move to `target` (mm, rad); LimitError (nothing sent) if it is unreachable."""
@@ -262,7 +272,8 @@ class Controller:
             self._move = move
             self._move_start_ns = 0  # the first cycle that sees the move starts it on its deadline
             self._settled_since_ns = None
-        self._set_state(State.MOVING, f"to {pose_to_display(move.target).round(3).tolist()} in {move.duration:.2f} s")
+            self._set_state(State.MOVING, f"to {pose_to_display(move.target).round(3).tolist()} "
+                                          f"in {move.duration:.2f} s")
         return move
 
     def wait_settled(self, timeout_s: float) -> None:
@@ -321,19 +332,26 @@ class Controller:
         with self._lock:
             if self._state in (State.FAULT, State.IDLE):
                 return
+            if self._state == State.STOPPING:  # a stop is under way: a fault still makes it end in FAULT
+                if fault and not self._stop_fault:
+                    self._stop_fault, self._fault_reason = True, reason
+                return
             self._move = None
             self._setpoints = None
             if self._measured is not None:
                 self._commanded = self._measured.copy()
             self._stop_reason = reason
+            self._stop_fault = fault
             if fault:
                 self._fault_reason = reason
-        self._set_state(State.STOPPING, reason)
+            self._set_state(State.STOPPING, reason)
         try:
             self.legs.hold()
         except Exception:  # the bus may be the fault; the drives also hold on heartbeat loss
             logger.exception("could not send HOLD to the drives")
-        self._set_state(State.FAULT if fault else State.IDLE, reason if fault else f"{reason}; drives holding")
+        with self._lock:
+            fault, reason = self._stop_fault, self._fault_reason if self._stop_fault else reason
+            self._set_state(State.FAULT if fault else State.IDLE, reason if fault else f"{reason}; drives holding")
 
     def wait_stopped(self, timeout_s: float) -> State:
         """Wait (at most `timeout_s`) until a controlled stop in progress has finished; returns the state."""
@@ -391,7 +409,8 @@ class Controller:
             try:
                 self._cycle(tick.deadline_ns, wait_s, cycle)
             except Exception as error:  # never let the loop die: stop the platform and keep cycling
-                logger.exception("control cycle failed")
+                if self._state not in (State.FAULT, State.STOPPING):  # one traceback, not 500 a second
+                    logger.exception("control cycle failed")
                 self.stop(f"exception in the control cycle: {error!r}")
             work_ns = time.monotonic_ns() - tick.deadline_ns
             overrun = work_ns > period_ns
@@ -427,7 +446,7 @@ class Controller:
                 self.stop(f"stale encoder data for {self._stale_in_a_row} cycles: {error}")
         else:
             self._stale_in_a_row = 0
-        sync_ns = self._last_sync_ns = self.legs.send_sync()
+        self._last_sync_ns = self.legs.send_sync()
         if self._state in (State.ENABLED, State.MOVING, State.HOLDING):
             self._command(deadline_ns)
         if cycle % config.health_every == 0 and self._state not in (State.FAULT,):
@@ -455,10 +474,10 @@ class Controller:
             if self._collector is not None and len(self._collector) < self._collect_target:
                 self._collector.append(readings)
             self._lock.notify_all()
-        self._supervise(readings, previous, sync_ns)
+        self._supervise(readings, previous, previous_sync_ns)
         if self.log is not None:
             now = time.time_ns()
-            self.log.log(fmt.TOPIC_READINGS, {"t_ns": sync_ns, "readings_mm": readings.tolist(),
+            self.log.log(fmt.TOPIC_READINGS, {"t_ns": previous_sync_ns, "readings_mm": readings.tolist(),
                                               "age_ns": (np.asarray(snapshot.age_s) * 1e9).astype(np.int64).tolist()},
                          now)
             self.log.log(fmt.TOPIC_POSE, fmt.pose_in_frame(pose, now), now)
@@ -499,7 +518,7 @@ class Controller:
             self.log.log(fmt.TOPIC_SETPOINTS, {"t_ns": deadline_ns, "setpoints_mm": setpoints.tolist()}, now)
             self.log.log(fmt.TOPIC_POSE_SETPOINT, fmt.pose_in_frame(commanded, now), now)
         if move is not None and self._move is None:
-            self._set_state(State.HOLDING, "move done")
+            self._set_state(State.HOLDING, "move done", only_from=(State.MOVING,))
 
     def _supervise(self, readings: Readings, previous: Readings | None, sync_ns: int) -> None:
         """Tracking-error bound and settle detection; `previous` is the reading VELOCITY_WINDOW cycles ago."""

@@ -178,6 +178,8 @@ def run_demo(out: Path, poses: int = 120, seed: int = 0, validation: int = 12, p
                               campaign=DEMO_CAMPAIGN, controller_config=DEMO_CONTROLLER, progress=progress, geometry_source=f"calibrated-{name}.toml" if name != "nominal"
                               else "configs/default.toml")
             timings[f"validate_{name}_s"] = time.monotonic() - t
+            if run.result.interrupted:
+                raise RuntimeError(f"the validation run of the {name} model was interrupted: {run.result.interrupted}")
             taken = run.result.measured
             errors[name] = np.array([pose_difference(taken[i], checks[i]) if i in taken else np.full(6, np.nan)
                                      for i in range(len(checks))])

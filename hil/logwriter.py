@@ -34,7 +34,7 @@ class LogWriter:
         self._owns_stream = isinstance(output, str | os.PathLike)
         self._stream: IO[bytes] = open(output, "wb") if isinstance(output, str | os.PathLike) else output  # noqa: SIM115
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._writer.start(profile=fmt.PROFILE, library=f"stewart-hil/{_version()}")
+        self._writer.start(profile=fmt.PROFILE, library=f"stewart-hil/{software_version()}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
@@ -57,13 +57,18 @@ class LogWriter:
     def __exit__(self, *exc: object) -> None:
         self.finish()
 
-    def log(self, topic: str, payload: Mapping[str, Any], log_time_ns: int | None = None) -> bool:
-        """Queue one message (never blocks); returns False and counts it when the queue is full or closed."""
-        if self._finished:
+    def log(self, topic: str, payload: Mapping[str, Any], log_time_ns: int | None = None,
+            wait_s: float = 0.0) -> bool:
+        """Queue one message, waiting at most `wait_s` for room (0: never blocks); False, counted, if it fails."""
+        if self._finished or self.error is not None:
             self.dropped += 1
             return False
         try:
-            self._queue.put_nowait((topic, time.time_ns() if log_time_ns is None else log_time_ns, payload))
+            item = (topic, time.time_ns() if log_time_ns is None else log_time_ns, payload)
+            if wait_s > 0:
+                self._queue.put(item, timeout=wait_s)
+            else:
+                self._queue.put_nowait(item)
         except queue.Full:
             self.dropped += 1
             return False
@@ -89,7 +94,8 @@ class LogWriter:
             if self._finished:
                 return
             self._finished = True
-        self._queue.put(_STOP)
+        if self._thread.is_alive():
+            self._queue.put(_STOP)
         self._thread.join()
         try:
             self._report_drops(force=True)
@@ -119,7 +125,13 @@ class LogWriter:
         if topic == "__metadata__":
             self._writer.add_metadata(*payload)
             return
-        self._writer.add_message(self._channel(topic), log_time, fmt.encode(payload), log_time)
+        try:
+            data = fmt.encode(payload)
+        except (TypeError, ValueError):  # one bad payload costs that message, never the writer
+            self.dropped += 1
+            logger.exception("message on %s could not be encoded; dropped", topic)
+            return
+        self._writer.add_message(self._channel(topic), log_time, data, log_time)
         self.written += 1
 
     def _report_drops(self, force: bool = False) -> None:
@@ -151,13 +163,13 @@ class LogWriter:
                     if self._owns_stream:
                         os.fsync(self._stream.fileno())
                     next_flush = time.monotonic() + self._flush_interval_s
-        except BaseException as error:  # keep the error for the owner; never die silently
+        except BaseException as error:  # keep the error for the owner (log() then returns False); never silent
             self.error = error
             logger.exception("MCAP log writer failed; further messages are dropped")
-            self._finished = True
 
 
-def _version() -> str:
+def software_version() -> str:
+    """The installed stewart-hil version (0+unknown when run from a bare checkout)."""
     from importlib.metadata import PackageNotFoundError, version
 
     try:

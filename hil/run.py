@@ -25,6 +25,7 @@ import can
 import numpy as np
 from tqdm import tqdm
 
+from calibration.errors import CalibrationError
 from calibration.samples import read_poses_csv, write_poses_csv
 from drivers import can_protocol as cp
 from drivers.errors import DriverError
@@ -38,8 +39,8 @@ from hil.campaign import (
     resume_log,
     run_campaign,
 )
-from hil.controller import Controller, ControllerConfig
-from hil.logwriter import LogWriter
+from hil.controller import Controller, ControllerConfig, ControllerError
+from hil.logwriter import LogWriter, software_version
 from hil.realtime import DEFAULT_PRIORITY, enable_realtime
 from hil.session import Endpoints, SessionError, SimProcess, open_hardware
 from hil.trajectory import check_target
@@ -151,7 +152,7 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
         previous, aside = resume_log(resume)
         logger.info("interrupted log moved to %s", aside)
     metadata = {
-        fmt.META_SOFTWARE: {"name": "stewart-hil", "format": fmt.FORMAT_VERSION},
+        fmt.META_SOFTWARE: {"name": "stewart-hil", "version": software_version(), "format": fmt.FORMAT_VERSION},
         fmt.META_GEOMETRY: {"toml": geometry_to_toml(geometry), "path": geometry_source},
         fmt.META_CONFIG: {"rate_hz": str(controller_config.rate_hz), "min_average_cycles": str(campaign.min_average_cycles),
                           "ball_sigma_mm": str(campaign.ball_sigma_mm), "can_interface": endpoints.can_interface,
@@ -184,6 +185,8 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
                 loop = {"cycles": controller.stats.cycles, "overruns": controller.stats.overruns,
                         "stale_cycles": controller.stats.stale_cycles, "state": controller.state.value,
                         "fault": controller.fault_reason}
+                controller.stop("campaign over", fault=False)  # no-op unless it is still under control
+                controller.wait_stopped(2.0)
                 controller.disable()
             log.event(f"campaign {'interrupted: ' + result.interrupted if result.interrupted else 'complete'}: "
                       f"{len(result.taken) + len(carried)} samples, {len(result.skipped)} skipped")
@@ -248,7 +251,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             poses, pose_ids = load_plan(args.poses)
             check_plan(args.poses, poses, geometry)  # before anything starts: all of it or nothing
         elif resume is not None:
-            poses, pose_ids = plan_from_log(fmt.read_log(resume), str(resume))
+            poses, pose_ids = plan_from_log(fmt.read_log(resume, [fmt.TOPIC_SAMPLES]), str(resume))
         else:
             poses, pose_ids = load_plan(DEFAULT_POSES)
         scheduling = enable_realtime(args.realtime)
@@ -265,8 +268,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                   overrun_limit=args.overrun_limit,
                                                   tracking_error_mm=args.tracking_error),
                                  progress=not args.no_progress, geometry_source=args.geometry)
-    except (GeometryError, ValueError, SessionError, CampaignError, fmt.LogFormatError, OSError, can.CanError,
-            DriverError) as error:
+    except (GeometryError, ValueError, SessionError, CampaignError, ControllerError, CalibrationError,
+            fmt.LogFormatError, OSError, can.CanError, DriverError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
     result = report.result

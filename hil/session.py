@@ -75,7 +75,8 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0) -> Iterator[
                            f"{endpoints.can_channel!r}: {error}. Fix: check --can-interface/--can-channel, the "
                            "adapter and its driver") from error
     try:
-        with LegNetwork(bus) as legs, CMM(endpoints.cmm_port, timeout_s=cmm_timeout_s) as cmm:
+        # retries=0: the campaign retries a failed measurement itself (CampaignConfig.cmm_tries)
+        with LegNetwork(bus) as legs, CMM(endpoints.cmm_port, timeout_s=cmm_timeout_s, retries=0) as cmm:
             legs.start_nodes()
             legs.wait_nmt_state(cp.NMTState.OPERATIONAL, 3.0)
             yield bus, legs, cmm

@@ -81,3 +81,13 @@ def test_stalled_writer_never_blocks_and_drops_are_counted_and_logged() -> None:
     stream.seek(0)
     events = [json.loads(m[2].data)["message"] for m in make_reader(stream).iter_messages(topics=[fmt.TOPIC_EVENTS])]
     assert any(f"({writer.dropped} in all)" in e for e in events)
+
+
+def test_a_payload_that_cannot_be_encoded_costs_that_message_only() -> None:
+    buffer = io.BytesIO()
+    with LogWriter(buffer) as writer:
+        writer.log(fmt.TOPIC_EVENTS, {"message": object()})
+        writer.log(fmt.TOPIC_SETPOINTS, {"t_ns": 1, "setpoints_mm": [0.0] * 6}, wait_s=1.0)
+    assert writer.error is None and writer.dropped == 1 and writer.written >= 1
+    buffer.seek(0)
+    assert [json.loads(m[2].data)["t_ns"] for m in make_reader(buffer).iter_messages(topics=[fmt.TOPIC_SETPOINTS])] == [1]
