@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from calibration.errors import CalibrationError
-from kinematics import Geometry, rotation_matrices
+from kinematics import Geometry, euler_from_matrices, rotation_matrices
 
 Points = NDArray[np.float64]  # (M, 3) mm
 Pose = NDArray[np.float64]  # (6,) mm, rad
@@ -38,15 +38,6 @@ class FrameFits(NamedTuple):
     rms: NDArray[np.float64]
     covariances: NDArray[np.float64]
     residuals: NDArray[np.float64]
-
-
-def euler_from_matrices(rotations: ArrayLike) -> NDArray[np.float64]:
-    """Roll, pitch, yaw (N, 3) in rad of (N, 3, 3) rotation matrices R = Rz·Ry·Rx."""
-    r = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
-    pitch = np.arcsin(np.clip(-r[:, 2, 0], -1.0, 1.0))
-    roll = np.arctan2(r[:, 2, 1], r[:, 2, 2])
-    yaw = np.arctan2(r[:, 1, 0], r[:, 0, 0])
-    return np.stack([roll, pitch, yaw], axis=1)
 
 
 def _check_model(model: NDArray[np.float64]) -> None:

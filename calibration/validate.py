@@ -93,12 +93,13 @@ class ValidationReport:
     rows: tuple[ErrorRow, ...]
     folds: int
     failures: dict[str, int] = field(default_factory=dict)
+    title: str = ""  # default: the cross-validation heading
 
     def table(self) -> str:
         """The report in the paper's Table 4/5 layout (mm and degrees), improvement in %."""
         head = (f"{'':<26}{'RMS_p x':>9}{'y':>9}{'z':>9}{'ΣRMS_p':>10}   {'RMS_o roll':>10}{'pitch':>9}"
                 f"{'yaw':>9}{'ΣRMS_o':>10}")
-        lines = [f"cross-validated pose error ({self.folds}-fold; mm, degrees)", head]
+        lines = [self.title or f"cross-validated pose error ({self.folds}-fold; mm, degrees)", head]
 
         def fmt(label: str, p: ArrayLike, ps: float, o: ArrayLike, os_: float, digits: int) -> str:
             p, o = np.asarray(p), np.asarray(o)

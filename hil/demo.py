@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from calibration.identify import identify, pose_difference
 from calibration.poses import coordinate_exchange, random_poses
-from calibration.validate import ErrorRow, error_row, improvement
+from calibration.validate import ValidationReport, error_row
 from hil import logformat as fmt
 from hil.campaign import CampaignConfig, order_for_travel
 from hil.controller import ControllerConfig
@@ -73,29 +73,6 @@ def embedded_sim(seed: int, truth: Path, realtime: int) -> Iterator[tuple[Endpoi
     with Simulator(SimConfig(transport="virtual", channel=f"stewart-demo-{seed}", seed=seed,
                              truth_path=str(truth))) as sim:
         yield Endpoints.from_json(sim.endpoints()), "virtual bus, in-process"
-
-
-def table_text(rows: Sequence[ErrorRow], title: str) -> str:
-    """Rows in the paper's Table 4/5 layout: RMS per axis and their sums, then the improvement in %."""
-    head = (f"{'':<24}{'RMS_p x':>9}{'y':>9}{'z':>9}{'ΣRMS_p':>10}   {'RMS_o roll':>10}{'pitch':>9}{'yaw':>9}"
-            f"{'ΣRMS_o':>10}")
-
-    def line(label: str, p: Sequence[float], ps: float, o: Sequence[float], os_: float, digits: int) -> str:
-        return (f"{label:<24}" + "".join(f"{v:>9.{digits}f}" for v in p) + f"{ps:>10.{digits}f}   "
-                + f"{o[0]:>10.{digits}f}" + "".join(f"{v:>9.{digits}f}" for v in o[1:]) + f"{os_:>10.{digits}f}")
-
-    nominal, calibrated = rows[0], rows[1]
-    return "\n".join([
-        title, head,
-        line("nominal parameters", list(nominal.position), nominal.position_sum, list(nominal.orientation),
-             nominal.orientation_sum, 4),
-        line(f"estimated ({calibrated.label})", list(calibrated.position), calibrated.position_sum,
-             list(calibrated.orientation), calibrated.orientation_sum, 4),
-        line("improvement %", [improvement(b, a) for b, a in zip(nominal.position, calibrated.position, strict=True)],
-             improvement(nominal.position_sum, calibrated.position_sum),
-             [improvement(b, a) for b, a in zip(nominal.orientation, calibrated.orientation, strict=True)],
-             improvement(nominal.orientation_sum, calibrated.orientation_sum), 2),
-    ])
 
 
 def plot_errors(path: Path, errors: dict[str, NDArray[np.float64]]) -> None:
@@ -184,9 +161,9 @@ def run_demo(out: Path, poses: int = 120, seed: int = 0, validation: int = 12, p
             errors[name] = np.array([pose_difference(taken[i], checks[i]) if i in taken else np.full(6, np.nan)
                                      for i in range(len(checks))])
     rows = {name: error_row(name, errors[name]) for name in MODELS}
-    tables = {model: table_text([rows["nominal"], rows[model]],
-                                f"CMM-measured pose error at {len(checks)} validation poses, {model}-parameter model "
-                                "(mm, degrees)") for model in ("48", "42")}
+    tables = {model: ValidationReport((rows["nominal"], rows[model]), folds=0,
+                                      title=f"CMM-measured pose error at {len(checks)} validation poses, "
+                                            f"{model}-parameter model (mm, degrees)").table() for model in ("48", "42")}
     plot_errors(out / "pose-errors.png", errors)
     timings["total_s"] = time.monotonic() - start
     report.update({

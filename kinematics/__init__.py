@@ -49,6 +49,7 @@ from kinematics.parameters import (
 from kinematics.pose import (
     Pose,
     Poses,
+    euler_from_matrices,
     euler_from_matrix,
     euler_from_quaternion,
     pose_from_display,
@@ -64,7 +65,7 @@ __all__ = [
     "DEFAULT_SETTINGS", "LEG_COUNT", "PARAMETER_COUNT", "PARAMETER_NAMES", "FKBatchResult", "FKError",
     "FKSettings", "Geometry", "GeometryError", "IKResult", "KinematicsError", "LimitError", "Pose", "Poses",
     "Tolerance", "atomic_write_text", "characteristic_length", "default_geometry_path", "error_jacobian",
-    "euler_from_matrix", "euler_from_quaternion", "forward_kinematics", "forward_kinematics_batch",
+    "euler_from_matrices", "euler_from_matrix", "euler_from_quaternion", "forward_kinematics", "forward_kinematics_batch",
     "geometry_from_dict", "geometry_from_vector", "geometry_to_toml", "inverse_kinematics", "leg_jacobian",
     "leg_jacobians", "lengths_from_readings", "load_geometry", "parameter_sigmas", "parameter_vector",
     "plausibility_envelope", "pose_from_display", "pose_to_display", "quaternion_from_euler",

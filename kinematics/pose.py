@@ -42,13 +42,18 @@ def rotation_matrix(rpy: ArrayLike) -> Rotation:
     return rotation_matrices(rpy)[0]
 
 
+def euler_from_matrices(rotations: ArrayLike) -> NDArray[np.float64]:
+    """Roll, pitch, yaw (N, 3) in rad of (N, 3, 3) rotation matrices, pitch in [-pi/2, pi/2]."""
+    r = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    pitch = np.arcsin(np.clip(-r[:, 2, 0], -1.0, 1.0))
+    roll = np.arctan2(r[:, 2, 1], r[:, 2, 2])
+    yaw = np.arctan2(r[:, 1, 0], r[:, 0, 0])
+    return np.stack([roll, pitch, yaw], axis=1)
+
+
 def euler_from_matrix(rotation: ArrayLike) -> Vector3:
     """Roll, pitch, yaw (rad) of a rotation matrix, pitch in [-pi/2, pi/2]."""
-    r = np.asarray(rotation, dtype=np.float64)
-    pitch = np.arcsin(np.clip(-r[2, 0], -1.0, 1.0))
-    roll = np.arctan2(r[2, 1], r[2, 2])
-    yaw = np.arctan2(r[1, 0], r[0, 0])
-    return np.array([roll, pitch, yaw])
+    return euler_from_matrices(rotation)[0]
 
 
 def quaternion_from_euler(rpy: ArrayLike) -> Quaternion:

@@ -7,18 +7,17 @@ trigger), then sends one BALL line per tooling ball (CMM frame, with noise) and 
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 import select
 import threading
-import tty
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from drivers import cmm_protocol as proto
+from sim_backend.ptyserver import PtyServer
 
 logger = logging.getLogger(__name__)
 
@@ -37,7 +36,7 @@ class CMMFaults:
     notfound: int = 0  # report the next N balls as NOTFOUND
 
 
-class CMMServer:
+class CMMServer(PtyServer):
     """The CMM emulator; `port` is the pty path to open with `serial_for_url`."""
 
     def __init__(self, balls: BallSource, measure_time_s: float = 0.3, ident: str = "SIMCMM,0") -> None:
@@ -47,29 +46,9 @@ class CMMServer:
         self.faults = CMMFaults()
         self.measurements = 0
         self.bad_commands = 0
-        self.master_fd, self.slave_fd = os.openpty()
-        tty.setraw(self.slave_fd)
-        os.set_blocking(self.master_fd, False)
-        self.port = os.ttyname(self.slave_fd)
+        super().__init__("sim-cmm")
         self._lock = threading.Lock()
         self._buf = bytearray()
-        self._stop = threading.Event()
-        self._wake_r, self._wake_w = os.pipe()
-        self._thread = threading.Thread(target=self._run, name="sim-cmm", daemon=True)
-
-    def start(self) -> None:
-        """Start answering on the pty."""
-        self._thread.start()
-
-    def stop(self) -> None:
-        """Stop answering and close the pty."""
-        self._stop.set()
-        os.write(self._wake_w, b"x")
-        if self._thread.is_alive():
-            self._thread.join(timeout=5.0)
-        for fd in (self.master_fd, self.slave_fd, self._wake_r, self._wake_w):
-            with contextlib.suppress(OSError):
-                os.close(fd)
 
     def inject(self, **faults: float) -> None:
         """Set fault counters/delay (see CMMFaults), e.g. `inject(corrupt=1)`."""

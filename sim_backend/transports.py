@@ -11,18 +11,17 @@ sent. Links:
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 import select
 import threading
-import tty
 from collections.abc import Callable
 from typing import Protocol
 
 import can
 
 from sim_backend.nodes import Frame
+from sim_backend.ptyserver import PtyServer
 
 logger = logging.getLogger(__name__)
 
@@ -128,7 +127,7 @@ def _encode_slcan(frames: list[Frame]) -> bytes:
     return "".join(parts).encode("ascii")
 
 
-class SlcanPtyLink:
+class SlcanPtyLink(PtyServer):
     """A pty that behaves as an slcan serial CAN adapter on the hub; `port` is the path a host opens."""
 
     def __init__(self, hub: Hub, bitrate: int, name: str = "slcan", max_line: int = 64) -> None:
@@ -136,10 +135,7 @@ class SlcanPtyLink:
         self.hub = hub
         self.bitrate = bitrate
         self.max_line = max_line
-        self.master_fd, self.slave_fd = os.openpty()
-        tty.setraw(self.slave_fd)
-        os.set_blocking(self.master_fd, False)
-        self.port = os.ttyname(self.slave_fd)
+        super().__init__(f"sim-{name}-rx")
         self.is_open = False
         self.listen_only = False
         self.host_bitrate: int | None = None
@@ -148,21 +144,6 @@ class SlcanPtyLink:
         self.frames_from_host = 0
         self._buf = bytearray()
         self._write_lock = threading.Lock()
-        self._wake_r, self._wake_w = os.pipe()
-        self._thread = threading.Thread(target=self._run, name=f"sim-{name}-rx", daemon=True)
-
-    def start(self) -> None:
-        """Start serving the adapter protocol."""
-        self._thread.start()
-
-    def stop(self) -> None:
-        """Stop serving and close the pty."""
-        os.write(self._wake_w, b"x")
-        if self._thread.is_alive():
-            self._thread.join(timeout=5.0)
-        for fd in (self.master_fd, self.slave_fd, self._wake_r, self._wake_w):
-            with contextlib.suppress(OSError):
-                os.close(fd)
 
     @property
     def forwarding(self) -> bool:
