@@ -250,6 +250,25 @@ class LegNetwork:
         if self._taps:
             self._tap("tx", can_id, msg.data)
 
+    def send_messages(self, frames: Sequence[tuple[int, bytes]]) -> None:
+        """Send data frames back to back, in order (thread safe).
+
+        A bus with `send_batch` (the `stewart_slcan` adapter) gets them in one write: one system call and one
+        hand-over of the interpreter lock per batch instead of one per frame, which is what a 500 Hz loop in
+        Python pays for. Other buses get them one `send` at a time.
+        """
+        messages = [can.Message(arbitration_id=can_id, data=data, is_extended_id=False) for can_id, data in frames]
+        send_batch = getattr(self.bus, "send_batch", None)
+        with self._send_lock:
+            if send_batch is not None:
+                send_batch(messages)
+            else:
+                for msg in messages:
+                    self.bus.send(msg)
+        if self._taps:
+            for msg in messages:
+                self._tap("tx", msg.arbitration_id, msg.data)
+
     def send_periodic(self, can_id: int, data: bytes, period: float, remote: bool = False) -> can.CyclicSendTaskABC:
         """Let the bus send a frame every `period` s (canopen compatibility, e.g. node guarding)."""
         msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_remote_frame=remote)
@@ -441,8 +460,7 @@ class LegNetwork:
         if values.shape != (cp.LEGS,) or not np.all(np.isfinite(values)):
             raise ValueError(f"send_setpoints needs six finite readings in mm, got {values!r}")
         frames = [cp.encode_setpoint(float(v)) for v in values]  # all encoded before any is sent
-        for can_id, data in zip(self._setpoint_ids, frames, strict=True):
-            self.send_message(can_id, data)
+        self.send_messages(list(zip(self._setpoint_ids, frames, strict=True)))
 
     # --- drive states -----------------------------------------------------------------------------------
 

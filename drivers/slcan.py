@@ -5,12 +5,14 @@ the six encoder TPDOs of one SYNC. This subclass changes `_read`: it takes every
 call and hands out one line at a time (~25 µs for the same six frames; benchmarks/bench_can.py). It also
 changes `_write`: python-can follows every frame with `flush()`, a `tcdrain()` that blocks until the other end
 has taken the bytes (a millisecond and more when the adapter or the simulator is busy); the kernel keeps the
-frames in order without it.
+frames in order without it. `send_batch` writes several frames at once (the six set-points of a cycle).
 Wire protocol, constructor arguments and behaviour are python-can's. Registered as the python-can interface
 `stewart_slcan` (entry point), so `can.Bus(interface="stewart_slcan", channel=PORT, bitrate=...)` works.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import can
 import serial
@@ -30,10 +32,30 @@ class FastSlcanBus(slcanBus):
         del buf[:end + 1]
         return line
 
-    def _write(self, string: str) -> None:
-        """Hand one command line to the port without waiting for it to drain."""
+    _batch: list[bytes] | None = None  # command lines collected by `send_batch`
+
+    def send_batch(self, msgs: Sequence[can.Message], timeout: float | None = None) -> None:
+        """Send several frames, in order, with one write to the port (python-can's encoding of each)."""
+        self._batch = []
         try:
-            self.serialPortOrig.write(string.encode() + self.LINE_TERMINATOR)
+            for msg in msgs:
+                self.send(msg, timeout)
+            lines = b"".join(self._batch)
+        finally:
+            self._batch = None
+        self._write_bytes(lines)
+
+    def _write(self, string: str) -> None:
+        """Hand one command line to the port without waiting for it to drain (or keep it for `send_batch`)."""
+        line = string.encode() + self.LINE_TERMINATOR
+        if self._batch is not None:
+            self._batch.append(line)
+        else:
+            self._write_bytes(line)
+
+    def _write_bytes(self, data: bytes) -> None:
+        try:
+            self.serialPortOrig.write(data)
         except serial.SerialException as exc:
             raise can.CanOperationError(f"could not write to the serial CAN adapter: {exc}") from exc
 

@@ -7,7 +7,7 @@ import logging
 import os
 import time
 import tty
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import can
 import numpy as np
@@ -146,3 +146,54 @@ def test_fast_slcan_reads_what_stock_slcan_reads() -> None:
     assert out[FastSlcanBus] == out[can.interfaces.slcan.slcanBus]
     assert out[FastSlcanBus][0] == (0x181, bytes.fromhex("0011223344"), False)
     assert len(out[FastSlcanBus]) == 4
+
+
+def _read_all(master: int, size: int, timeout_s: float = 1.0) -> bytes:
+    data, deadline = b"", time.monotonic() + timeout_s
+    while len(data) < size and time.monotonic() < deadline:
+        with contextlib.suppress(BlockingIOError):
+            data += os.read(master, 4096)
+    return data
+
+
+def test_setpoints_over_fast_slcan_are_one_write_of_what_stock_slcan_sends() -> None:
+    setpoints = [500.0, 512.5, 640.0, 700.25, 333.0, 1000.0]
+    wire, writes = {}, {}
+    for cls in (FastSlcanBus, can.interfaces.slcan.slcanBus):
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        os.set_blocking(master, False)
+        with cls(channel=os.ttyname(slave), bitrate=1_000_000, sleep_after_open=0) as bus:
+            _read_all(master, 1, timeout_s=0.2)  # the bitrate and open commands
+            port = bus.serialPortOrig
+            calls: list[bytes] = []
+            real_write = port.write
+
+            def counted_write(data: bytes, real_write: Callable[[bytes], int | None] = real_write,
+                              calls: list[bytes] = calls) -> int | None:
+                calls.append(data)
+                return real_write(data)
+
+            port.write = counted_write  # type: ignore[method-assign,assignment]
+            LegNetwork(bus, use_canopen_nodes=False).send_setpoints(setpoints)
+            wire[cls] = _read_all(master, 6 * 22)
+            writes[cls] = len(calls)
+        os.close(master)
+        os.close(slave)
+    assert wire[FastSlcanBus] == wire[can.interfaces.slcan.slcanBus]
+    lines = wire[FastSlcanBus].split(b"\r")[:-1]
+    assert [int(line[1:4], 16) for line in lines] == [cp.RPDO1_BASE + node for node in cp.DRIVE_NODE_IDS]
+    assert writes[FastSlcanBus] == 1 and writes[can.interfaces.slcan.slcanBus] == 6
+
+
+def test_send_messages_keeps_order_on_a_bus_without_batches() -> None:
+    with can.Bus(interface="virtual", channel="legs-batch") as tx, \
+            can.Bus(interface="virtual", channel="legs-batch") as rx:
+        taps: list[tuple[str, int, bytes]] = []
+        net = LegNetwork(tx, use_canopen_nodes=False)
+        net.add_frame_tap(lambda direction, can_id, data, _t: taps.append((direction, can_id, data)))
+        frames = [(0x201 + i, bytes([i] * (i + 1))) for i in range(5)]
+        net.send_messages(frames)
+        received = [rx.recv(1.0) for _ in frames]
+    assert [(m.arbitration_id, bytes(m.data)) for m in received if m is not None] == frames
+    assert taps == [("tx", i, d) for i, d in frames]
