@@ -5,13 +5,18 @@ the six encoder TPDOs of one SYNC. This subclass changes `_read`: it takes every
 call and hands out one line at a time (~25 µs for the same six frames; benchmarks/bench_can.py). It also
 changes `_write`: python-can follows every frame with `flush()`, a `tcdrain()` that blocks until the other end
 has taken the bytes (a millisecond and more when the adapter or the simulator is busy); the kernel keeps the
-frames in order without it. `send_batch` writes several frames at once (the six set-points of a cycle).
+frames in order without it. And it writes with `os.write` on the non-blocking port, waiting in `select` only
+when the kernel has no room: pyserial selects after every write, and on a pty that select can sleep for 2-4 ms
+behind the kernel's tty buffer worker (seen with ftrace in the loop benchmark). `send_batch` writes several
+frames at once (the six set-points of a cycle).
 Wire protocol, constructor arguments and behaviour are python-can's. Registered as the python-can interface
 `stewart_slcan` (entry point), so `can.Bus(interface="stewart_slcan", channel=PORT, bitrate=...)` works.
 """
 
 from __future__ import annotations
 
+import os
+import select
 from collections.abc import Sequence
 
 import can
@@ -54,9 +59,20 @@ class FastSlcanBus(slcanBus):
             self._write_bytes(line)
 
     def _write_bytes(self, data: bytes) -> None:
+        port = self.serialPortOrig
+        fd = getattr(port, "fd", None)
         try:
-            self.serialPortOrig.write(data)
-        except serial.SerialException as exc:
+            if fd is None:  # a URL port (socket://, loop://): pyserial's own write
+                port.write(data)
+                return
+            view = memoryview(data)
+            while view:  # the port is non-blocking: wait for room only when the kernel has none
+                try:
+                    view = view[os.write(fd, view):]
+                except BlockingIOError:
+                    if not select.select([], [fd], [], port.write_timeout)[1]:
+                        raise serial.SerialTimeoutException("write timeout") from None
+        except (OSError, serial.SerialException) as exc:
             raise can.CanOperationError(f"could not write to the serial CAN adapter: {exc}") from exc
 
     def _read(self, timeout: float | None) -> str | None:

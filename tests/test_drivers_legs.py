@@ -7,7 +7,7 @@ import logging
 import os
 import time
 import tty
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import can
 import numpy as np
@@ -156,26 +156,27 @@ def _read_all(master: int, size: int, timeout_s: float = 1.0) -> bytes:
     return data
 
 
-def test_setpoints_over_fast_slcan_are_one_write_of_what_stock_slcan_sends() -> None:
+def test_setpoints_over_fast_slcan_are_one_write_of_what_stock_slcan_sends(monkeypatch: pytest.MonkeyPatch) -> None:
     setpoints = [500.0, 512.5, 640.0, 700.25, 333.0, 1000.0]
     wire, writes = {}, {}
+    real_write = os.write
     for cls in (FastSlcanBus, can.interfaces.slcan.slcanBus):
         master, slave = os.openpty()
         tty.setraw(slave)
         os.set_blocking(master, False)
         with cls(channel=os.ttyname(slave), bitrate=1_000_000, sleep_after_open=0) as bus:
             _read_all(master, 1, timeout_s=0.2)  # the bitrate and open commands
-            port = bus.serialPortOrig
-            calls: list[bytes] = []
-            real_write = port.write
+            port_fd = bus.serialPortOrig.fd
+            assert port_fd is not None
+            calls: list[int] = []
 
-            def counted_write(data: bytes, real_write: Callable[[bytes], int | None] = real_write,
-                              calls: list[bytes] = calls) -> int | None:
-                calls.append(data)
-                return real_write(data)
+            def counted_write(fd: int, data: bytes, port_fd: int | None = port_fd, calls: list[int] = calls) -> int:
+                calls += [fd] if fd == port_fd else []
+                return real_write(fd, data)
 
-            port.write = counted_write  # type: ignore[method-assign,assignment]
+            monkeypatch.setattr(os, "write", counted_write)
             LegNetwork(bus, use_canopen_nodes=False).send_setpoints(setpoints)
+            monkeypatch.setattr(os, "write", real_write)
             wire[cls] = _read_all(master, 6 * 22)
             writes[cls] = len(calls)
         os.close(master)
@@ -184,6 +185,24 @@ def test_setpoints_over_fast_slcan_are_one_write_of_what_stock_slcan_sends() -> 
     lines = wire[FastSlcanBus].split(b"\r")[:-1]
     assert [int(line[1:4], 16) for line in lines] == [cp.RPDO1_BASE + node for node in cp.DRIVE_NODE_IDS]
     assert writes[FastSlcanBus] == 1 and writes[can.interfaces.slcan.slcanBus] == 6
+
+
+def test_fast_slcan_waits_for_room_when_the_port_is_full() -> None:
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    os.set_blocking(master, False)
+    frame = can.Message(arbitration_id=0x201, data=bytes(8), is_extended_id=False)
+    try:
+        with FastSlcanBus(channel=os.ttyname(slave), bitrate=1_000_000, sleep_after_open=0) as bus:
+            with pytest.raises(can.CanOperationError, match="write timeout"):
+                for _ in range(100_000):  # nobody reads the far end: the pty fills up
+                    bus.send(frame, timeout=0.05)
+            drained = len(_read_all(master, 10**6, timeout_s=0.2))
+            bus.send(frame)  # room again: the next frame goes through whole
+            assert drained > 1000 and _read_all(master, 22).endswith(b"t2018" + b"0" * 16 + b"\r")
+    finally:
+        os.close(master)
+        os.close(slave)
 
 
 def test_send_messages_keeps_order_on_a_bus_without_batches() -> None:
