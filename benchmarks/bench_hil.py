@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import io
 import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -21,6 +23,7 @@ from kinematics import default_geometry_path, load_geometry
 
 LOOP_SECONDS = float(os.environ.get("STEWART_BENCH_LOOP_S", "60"))
 BARE_SECONDS = float(os.environ.get("STEWART_BENCH_BARE_S", "30"))
+LOOP_REPEATS = int(os.environ.get("STEWART_BENCH_LOOP_REPEATS", "3"))
 
 
 def bare_loop(seconds: float) -> tuple[float, float]:
@@ -34,11 +37,51 @@ def bare_loop(seconds: float) -> tuple[float, float]:
     return float(np.percentile(late, 99)), float(100.0 * over / (len(late) + timer.skipped))
 
 
-def loop() -> dict[str, float]:
-    """60 s of the 500 Hz loop, moving, logging everything, sim over slcan-pty in its own process.
+def stall_probe(cpu: int, seconds: float) -> list[tuple[int, int]]:
+    """An empty 500 Hz loop pinned to `cpu`: the (start, end) `time.monotonic_ns()` of every gap between two
+    wake-ups longer than two periods, i.e. every time this CPU did not run the loop for a whole period."""
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {cpu})
+    enable_realtime(DEFAULT_PRIORITY)
+    timer = CycleTimer(500.0, ControllerConfig.spin_us)
+    stalls, previous = [], time.monotonic_ns()
+    for _ in range(int(seconds * 500)):
+        timer.wait()
+        now = time.monotonic_ns()
+        if now - previous > 2 * timer.period_ns:
+            stalls.append((previous, now))
+        previous = now
+    return stalls
 
-    Measured after 30 s of an empty loop on the same thread and scheduling: the machine's own floor.
-    """
+
+def machine_floor() -> dict[str, float]:
+    """Two empty 500 Hz loops at once, one per CPU, each in its own process: how often and how long each CPU
+    stopped running its loop, and how many of those stops hit both CPUs at the same time (a pause of the
+    whole machine, which no scheduling inside it can avoid). `STEWART_BENCH_LOOP_S` seconds (default 60)."""
+    cpus = sorted(os.sched_getaffinity(0))[:2] if hasattr(os, "sched_getaffinity") else [0]
+    probes = [subprocess.Popen([sys.executable, __file__, "--stall-probe", str(cpu), str(LOOP_SECONDS)],
+                               stdout=subprocess.PIPE, text=True) for cpu in cpus]
+    stalls = [[tuple(map(int, line.split())) for line in probe.communicate()[0].splitlines()] for probe in probes]
+    if any(probe.returncode for probe in probes):
+        raise RuntimeError("a stall probe failed; see its traceback above")
+    period_ns, cycles = 2_000_000, LOOP_SECONDS * 500
+    figures: dict[str, float] = {}
+    for cpu, own in zip(cpus, stalls, strict=True):
+        missed = sum((end - start) // period_ns - 1 for start, end in own)
+        figures[f"floor_cpu{cpu}_overrun_pct"] = 100.0 * missed / cycles
+        figures[f"floor_cpu{cpu}_stalls"] = float(len(own))
+    every = [stall for own in stalls for stall in own]
+    figures["floor_longest_stall_ms"] = max(((end - start) / 1e6 for start, end in every), default=0.0)
+    if len(stalls) == 2:
+        figures["floor_stalls_on_both_cpus"] = float(sum(
+            any(start < other_end and other_start < end for other_start, other_end in stalls[1])
+            for start, end in stalls[0]))
+    return figures
+
+
+def loop_once() -> dict[str, float]:
+    """One run: 30 s of the empty loop (the machine's own floor), then 60 s of the 500 Hz loop, moving, logging
+    everything, sim over slcan-pty in its own process."""
     geometry = load_geometry(default_geometry_path())
     scheduling = enable_realtime(DEFAULT_PRIORITY)
     bare_p99, bare_overrun = bare_loop(BARE_SECONDS)
@@ -63,20 +106,39 @@ def loop() -> dict[str, float]:
             cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
             late = np.array(stats.lateness_ns[first:]) / 1e3
             cycles = len(late)
-            overruns = stats.overruns - overruns0 + stats.missed - missed0
+            work_overruns, missed = stats.overruns - overruns0, stats.missed - missed0
         written, dropped = log.written, log.dropped
-    print(f"[loop: {scheduling}; {cycles} cycles in {wall:.1f} s; {written} messages logged, {dropped} dropped]")
-    return {
+    figures = {
         "loop_500hz_p50_late_us": float(np.percentile(late, 50)),
         "loop_500hz_p99_late_us": float(np.percentile(late, 99)),
         "loop_500hz_max_late_us": float(late.max()),
-        "loop_overrun_pct": 100.0 * overruns / max(cycles, 1),
+        "loop_overrun_pct": 100.0 * (work_overruns + missed) / max(cycles, 1),
+        "loop_work_overrun_pct": 100.0 * work_overruns / max(cycles, 1),
+        "loop_missed_deadline_pct": 100.0 * missed / max(cycles, 1),
         "loop_bare_p99_late_us": bare_p99,
         "loop_bare_overrun_pct": bare_overrun,
         "loop_cpu_pct": 100.0 * cpu / wall,
         "loop_cycles_per_s": cycles / wall,
         "loop_log_dropped": float(dropped),
     }
+    print(f"[loop: {scheduling}; {cycles} cycles in {wall:.1f} s; {written} messages logged, {dropped} dropped; "
+          f"overruns {figures['loop_overrun_pct']:.3f} % ({work_overruns} work, {missed} missed), "
+          f"empty loop {bare_overrun:.3f} %]", file=sys.stderr)
+    return figures
+
+
+def loop() -> dict[str, float]:
+    """Medians over `STEWART_BENCH_LOOP_REPEATS` runs (default 3) of `loop_once`; the overrun range too.
+
+    Overruns are cycles whose work ended after the next deadline plus deadlines skipped whole (a stall of the
+    process). The empty loop's figure, measured in the same run, is the machine's own floor.
+    """
+    runs = [loop_once() for _ in range(LOOP_REPEATS)]
+    figures = {key: float(np.median([run[key] for run in runs])) for key in runs[0]}
+    overruns = [run["loop_overrun_pct"] for run in runs]
+    figures.update(loop_overrun_min_pct=min(overruns), loop_overrun_max_pct=max(overruns),
+                   loop_runs=float(len(runs)))
+    return figures
 
 
 def mcap_write() -> dict[str, float]:
@@ -105,4 +167,8 @@ def mcap_write() -> dict[str, float]:
             "mcap_write_ratio_vs_bare": float(np.median(rates) / np.median(bare))}
 
 
-BENCHMARKS = {"loop": loop, "mcap_write": mcap_write}
+BENCHMARKS = {"loop": loop, "machine_floor": machine_floor, "mcap_write": mcap_write}
+
+if __name__ == "__main__" and sys.argv[1:2] == ["--stall-probe"]:  # one process of `machine_floor`
+    for stall_start, stall_end in stall_probe(int(sys.argv[2]), float(sys.argv[3])):
+        print(stall_start, stall_end)
