@@ -24,6 +24,7 @@ from kinematics import default_geometry_path, load_geometry
 LOOP_SECONDS = float(os.environ.get("STEWART_BENCH_LOOP_S", "60"))
 BARE_SECONDS = float(os.environ.get("STEWART_BENCH_BARE_S", "30"))
 LOOP_REPEATS = int(os.environ.get("STEWART_BENCH_LOOP_REPEATS", "3"))
+RATE_HZ = 500.0  # of the loop and of the empty loops that measure the machine
 
 
 def bare_loop(seconds: float) -> tuple[float, float]:
@@ -31,8 +32,8 @@ def bare_loop(seconds: float) -> tuple[float, float]:
 
     Returns (p99 lateness µs, % of cycles more than a period late).
     """
-    timer = CycleTimer(500.0, ControllerConfig.spin_us)
-    late = np.array([timer.wait().lateness_ns for _ in range(int(seconds * 500))]) / 1e3
+    timer = CycleTimer(RATE_HZ, ControllerConfig.spin_us)
+    late = np.array([timer.wait().lateness_ns for _ in range(int(seconds * RATE_HZ))]) / 1e3
     over = np.sum(late > timer.period_ns / 1e3) + timer.skipped
     return float(np.percentile(late, 99)), float(100.0 * over / (len(late) + timer.skipped))
 
@@ -43,9 +44,9 @@ def stall_probe(cpu: int, seconds: float) -> list[tuple[int, int]]:
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {cpu})
     enable_realtime(DEFAULT_PRIORITY)
-    timer = CycleTimer(500.0, ControllerConfig.spin_us)
+    timer = CycleTimer(RATE_HZ, ControllerConfig.spin_us)
     stalls, previous = [], time.monotonic_ns()
-    for _ in range(int(seconds * 500)):
+    for _ in range(int(seconds * RATE_HZ)):
         timer.wait()
         now = time.monotonic_ns()
         if now - previous > 2 * timer.period_ns:
@@ -64,7 +65,7 @@ def machine_floor() -> dict[str, float]:
     stalls = [[tuple(map(int, line.split())) for line in probe.communicate()[0].splitlines()] for probe in probes]
     if any(probe.returncode for probe in probes):
         raise RuntimeError("a stall probe failed; see its traceback above")
-    period_ns, cycles = 2_000_000, LOOP_SECONDS * 500
+    period_ns, cycles = round(1e9 / RATE_HZ), LOOP_SECONDS * RATE_HZ
     figures: dict[str, float] = {}
     for cpu, own in zip(cpus, stalls, strict=True):
         missed = sum((end - start) // period_ns - 1 for start, end in own)
@@ -89,7 +90,8 @@ def loop_once() -> dict[str, float]:
             SimProcess(seed=0, extra_args=("--realtime", str(DEFAULT_PRIORITY))) as endpoints, \
             open_hardware(endpoints) as (_bus, legs, _cmm), \
             LogWriter(Path(folder) / "loop.mcap") as log:
-        config = ControllerConfig(stale_cycles=10**9, overrun_limit=10**9, tracking_error_mm=1e9)  # measure only
+        config = ControllerConfig(rate_hz=RATE_HZ, stale_cycles=10**9, overrun_limit=10**9,  # measure only
+                                  tracking_error_mm=1e9)
         with Controller(legs, geometry, log, config, keep_timing=True) as controller:
             controller.enable()
             time.sleep(1.0)

@@ -176,14 +176,7 @@ def cmm_line() -> dict[str, float]:
                 t.write_all(master, first[:len(first) // 2] + b"\xff" * 50 + b"\r\n" + t.answer(3))
                 overshoots["noisy"].append(t.timed(cmm.measure)[1])
                 overshoots["noisy"].append(t.timed(cmm.measure)[1])
-                jam = _os.open(port, _os.O_RDWR | _os.O_NONBLOCK | _os.O_NOCTTY)
-                refused = 0
-                while refused < 20:
-                    try:
-                        _os.write(jam, b"x" * 1024)
-                    except BlockingIOError:
-                        refused += 1
-                        time.sleep(0.002)
+                jam = t.jam_line(port, pause_s=0.002)
                 overshoots["jammed"].append(t.timed(cmm.measure)[1])
                 _os.close(jam)
             with CMM(port, timeout_s=2.0, retries=0) as cmm:
@@ -221,10 +214,8 @@ def damaged_logs() -> dict[str, float]:
         rng = random.Random(3)
         typed_errors = 0
         for _ in range(2000):
-            damaged = bytearray(layout.data)
-            offset = rng.randrange(len(damaged))
-            damaged[offset] ^= 1 << rng.randrange(8)
-            contents, seconds = t.read_damaged(Path(folder) / "flip.mcap", bytes(damaged))
+            damaged, offset = t.flip_one_bit(layout.data, rng)
+            contents, seconds = t.read_damaged(Path(folder) / "flip.mcap", damaged)
             typed_errors += contents is None
             t.check_recovery(layout, contents, offset)
             times.append(seconds)

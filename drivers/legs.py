@@ -152,6 +152,7 @@ class LegNetwork:
         self._subscribers: dict[int, list[Callback]] = {}
         self._taps: list[FrameTap] = []
         self._send_lock = threading.Lock()
+        self._send_batch: Callable[[list[can.Message]], None] | None = getattr(bus, "send_batch", None)
         self._cond = threading.Condition()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -244,24 +245,20 @@ class LegNetwork:
 
     def send_message(self, can_id: int, data: bytes | bytearray | Sequence[int], remote: bool = False) -> None:
         """Send one frame on the bus (thread safe); raises can.CanError if the interface refuses it."""
-        msg = can.Message(arbitration_id=can_id, data=bytes(data), is_extended_id=False, is_remote_frame=remote)
-        with self._send_lock:
-            self.bus.send(msg)
-        if self._taps:
-            self._tap("tx", can_id, msg.data)
+        self.send_messages([(can_id, bytes(data))], remote)
 
-    def send_messages(self, frames: Sequence[tuple[int, bytes]]) -> None:
-        """Send data frames back to back, in order (thread safe).
+    def send_messages(self, frames: Sequence[tuple[int, bytes]], remote: bool = False) -> None:
+        """Send frames back to back, in order (thread safe); raises can.CanError if the interface refuses one.
 
         A bus with `send_batch` (the `stewart_slcan` adapter) gets them in one write: one system call and one
         hand-over of the interpreter lock per batch instead of one per frame, which is what a 500 Hz loop in
         Python pays for. Other buses get them one `send` at a time.
         """
-        messages = [can.Message(arbitration_id=can_id, data=data, is_extended_id=False) for can_id, data in frames]
-        send_batch = getattr(self.bus, "send_batch", None)
+        messages = [can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_remote_frame=remote)
+                    for can_id, data in frames]
         with self._send_lock:
-            if send_batch is not None:
-                send_batch(messages)
+            if self._send_batch is not None:
+                self._send_batch(messages)
             else:
                 for msg in messages:
                     self.bus.send(msg)

@@ -46,6 +46,20 @@ def write_all(fd: int, data: bytes) -> None:
             select.select([], [fd], [], 0.05)
 
 
+def jam_line(port: str, pause_s: float = 0.005) -> int:
+    """Open `port` a second time and fill the line towards the instrument until the kernel refuses 20 writes in
+    a row; returns the fd (close it to free the line)."""
+    jam = os.open(port, os.O_RDWR | os.O_NONBLOCK | os.O_NOCTTY)
+    refused = 0
+    while refused < 20:
+        try:
+            os.write(jam, b"x" * 1024)
+        except BlockingIOError:
+            refused += 1
+            time.sleep(pause_s)
+    return jam
+
+
 def timed(call: Callable[[], T], timeout_s: float = TIMEOUT_S) -> tuple[T | BaseException, float]:
     """The call's result or exception, and how long it blocked beyond `timeout_s` (s, may be negative)."""
     start = time.monotonic()
@@ -142,15 +156,8 @@ def test_an_instrument_unplugged_mid_measurement_raises_and_shows_as_unavailable
 def test_an_instrument_that_stops_reading_cannot_block_the_trigger(pty: tuple[int, str]) -> None:
     master, port = pty
     with CMM(port, timeout_s=TIMEOUT_S, retries=0) as cmm:
-        jam = os.open(port, os.O_RDWR | os.O_NONBLOCK | os.O_NOCTTY)  # fills the line towards the instrument
+        jam = jam_line(port)
         try:
-            refused = 0
-            while refused < 20:
-                try:
-                    os.write(jam, b"x" * 1024)
-                except BlockingIOError:
-                    refused += 1
-                    time.sleep(0.005)
             result, overshoot = timed(cmm.measure)
         finally:
             os.close(jam)

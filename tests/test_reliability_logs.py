@@ -139,14 +139,20 @@ def test_a_log_truncated_anywhere_keeps_every_complete_sample(layout: LogLayout,
     print(f"\n  slowest read of a truncated log: {slowest * 1e3:.1f} ms")
 
 
+def flip_one_bit(data: bytes, rng: random.Random) -> tuple[bytes, int]:
+    """A copy of `data` with one bit flipped at a random offset, and that offset."""
+    damaged = bytearray(data)
+    offset = rng.randrange(len(damaged))
+    damaged[offset] ^= 1 << rng.randrange(8)
+    return bytes(damaged), offset
+
+
 def test_flipped_bytes_give_typed_errors_and_keep_every_sample_before_them(layout: LogLayout, tmp_path: Path) -> None:
     rng = random.Random(11)
     slowest = 0.0
     for _ in range(250):
-        damaged = bytearray(layout.data)
-        offset = rng.randrange(len(damaged))
-        damaged[offset] ^= 1 << rng.randrange(8)
-        contents, seconds = read_damaged(tmp_path / "flipped.mcap", bytes(damaged))
+        damaged, offset = flip_one_bit(layout.data, rng)
+        contents, seconds = read_damaged(tmp_path / "flipped.mcap", damaged)
         slowest = max(slowest, seconds)
         check_recovery(layout, contents, offset)
     print(f"\n  slowest read of a log with a flipped bit: {slowest * 1e3:.1f} ms")
