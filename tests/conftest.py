@@ -9,14 +9,10 @@ import time
 import tty
 import weakref
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import can
 import pytest
-
-REPO_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_GEOMETRY = REPO_ROOT / "configs" / "default.toml"
 
 
 @pytest.fixture(autouse=True)

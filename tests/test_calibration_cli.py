@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,11 +14,7 @@ from calibration.poses import random_poses
 from calibration.samples import read_poses_csv, write_samples_csv
 from calibration.simulate import perturbed_geometry, simulate_samples
 from kinematics import Geometry, default_geometry_path, load_geometry, save_geometry
-
-
-def stewart(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
-    command = [shutil.which("stewart")] if shutil.which("stewart") else [sys.executable, "-m", "hil.cli"]
-    return subprocess.run([*command, *args], capture_output=True, text=True, timeout=300, cwd=cwd)
+from tests.helpers import stewart
 
 
 @pytest.fixture(scope="module")

@@ -22,7 +22,7 @@ from hil.session import Endpoints, SimProcess
 from kinematics import Geometry, forward_kinematics_batch, load_geometry, readings_from_poses
 from sim_backend.plant import PlantConfig
 from sim_backend.simulator import SimConfig, Simulator
-from tests.conftest import DEFAULT_GEOMETRY
+from tests.helpers import DEFAULT_GEOMETRY
 
 NOMINAL = load_geometry(DEFAULT_GEOMETRY)
 POSES = calibration_poses(NOMINAL, 12, seed=4)

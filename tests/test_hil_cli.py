@@ -16,14 +16,9 @@ import numpy as np
 
 from hil import logformat as fmt
 from kinematics import load_geometry
-from tests.conftest import DEFAULT_GEOMETRY, REPO_ROOT
+from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, stewart
 
 NOMINAL = load_geometry(DEFAULT_GEOMETRY)
-
-
-def stewart(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True, timeout=timeout,
-                          cwd=REPO_ROOT)
 
 
 def write_poses(path: Path, rows: Sequence[Sequence[float]]) -> Path:

@@ -18,7 +18,7 @@ from hil.controller import Controller, ControllerConfig, ControllerError, State
 from hil.logwriter import LogWriter
 from hil.session import Endpoints, open_hardware
 from kinematics import LimitError, load_geometry
-from tests.conftest import DEFAULT_GEOMETRY
+from tests.helpers import DEFAULT_GEOMETRY
 from tests.transports import Rig
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)

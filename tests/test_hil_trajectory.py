@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from hil.trajectory import MotionLimits, PoseMove, plan_move
 from kinematics import LimitError, load_geometry, readings_from_poses
-from tests.conftest import DEFAULT_GEOMETRY
+from tests.helpers import DEFAULT_GEOMETRY
 from tests.kinematics_strategies import workspace_poses
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)

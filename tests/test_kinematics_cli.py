@@ -3,21 +3,13 @@
 from __future__ import annotations
 
 import json
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from kinematics.cli import main
-
-
-def stewart(*args: str) -> subprocess.CompletedProcess[str]:
-    script = shutil.which("stewart")
-    command = [script] if script else [sys.executable, "-m", "hil.cli"]
-    return subprocess.run([*command, *args], capture_output=True, text=True, timeout=120)
+from tests.helpers import stewart
 
 
 def test_help_lists_the_subcommands() -> None:

@@ -18,7 +18,7 @@ from kinematics import (
     raise_for_batch,
     readings_from_poses,
 )
-from tests.conftest import DEFAULT_GEOMETRY
+from tests.helpers import DEFAULT_GEOMETRY
 from tests.kinematics_strategies import workspace_poses
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from kinematics import GeometryError, default_geometry_path, geometry_to_toml, load_geometry, save_geometry
-from tests.conftest import DEFAULT_GEOMETRY
+from tests.helpers import DEFAULT_GEOMETRY
 
 
 def test_default_geometry_is_the_documented_rig() -> None:

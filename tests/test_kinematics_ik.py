@@ -13,7 +13,7 @@ from kinematics import (
     readings_for_pose,
     rotation_matrix,
 )
-from tests.conftest import DEFAULT_GEOMETRY
+from tests.helpers import DEFAULT_GEOMETRY
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
 

@@ -15,7 +15,7 @@ from kinematics import (
     readings_from_poses,
     scaled_condition,
 )
-from tests.conftest import DEFAULT_GEOMETRY
+from tests.helpers import DEFAULT_GEOMETRY
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
 

@@ -35,7 +35,7 @@ from hil.controller import Controller, ControllerConfig, State
 from hil.logwriter import LogWriter
 from hil.session import Endpoints, SimProcess, open_hardware
 from kinematics import load_geometry
-from tests.conftest import DEFAULT_GEOMETRY
+from tests.helpers import DEFAULT_GEOMETRY
 from tests.transports import Rig, VirtualRig
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)

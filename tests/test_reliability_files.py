@@ -17,7 +17,7 @@ from calibration.errors import SampleFormatError
 from calibration.samples import read_poses_csv, read_samples_csv
 from hil.run import check_plan, load_plan
 from kinematics import GeometryError, load_geometry
-from tests.conftest import DEFAULT_GEOMETRY, REPO_ROOT
+from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT
 
 GOOD_TOML = DEFAULT_GEOMETRY.read_text()
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)

@@ -35,7 +35,7 @@ from kinematics import (
     plausibility_envelope,
     readings_from_poses,
 )
-from tests.conftest import DEFAULT_GEOMETRY
+from tests.helpers import DEFAULT_GEOMETRY
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
 MAX_ITERATIONS = DEFAULT_SETTINGS.max_iterations

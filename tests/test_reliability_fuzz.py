@@ -25,7 +25,7 @@ from drivers import CMM, CMMError, LegNetwork
 from drivers import can_protocol as cp
 from drivers import cmm_protocol as proto
 from kinematics import GeometryError, load_geometry
-from tests.conftest import DEFAULT_GEOMETRY
+from tests.helpers import DEFAULT_GEOMETRY
 
 Target = Callable[[bytes], None]
 

@@ -30,7 +30,7 @@ from hil.logwriter import LogWriter
 from hil.session import Endpoints, open_hardware
 from hil.trajectory import MotionLimits, PoseMove, check_target, plan_move
 from kinematics import Geometry, LimitError, inverse_kinematics, load_geometry, readings_for_pose
-from tests.conftest import DEFAULT_GEOMETRY
+from tests.helpers import DEFAULT_GEOMETRY
 from tests.test_reliability_faults import log_messages
 from tests.transports import VirtualRig
 

@@ -27,7 +27,7 @@ from calibration.errors import CalibrationError
 from hil import logformat as fmt
 from hil.logwriter import LogWriter
 from kinematics import load_geometry
-from tests.conftest import DEFAULT_GEOMETRY
+from tests.helpers import DEFAULT_GEOMETRY
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
 SAMPLES = 40

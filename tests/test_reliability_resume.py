@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from hil import logformat as fmt
-from tests.conftest import REPO_ROOT
+from tests.helpers import REPO_ROOT
 
 TOLERANT = ("--stale-cycles", "50", "--overrun-limit", "1000", "--fault-resets", "3", "--realtime", "0")
 POSES = [[0, 0, 1800, 0, 0, 0], [60, -30, 1770, 2, -1, 3], [-60, 40, 1830, -2, 3, -2], [30, 80, 1760, 3, 1, -3],

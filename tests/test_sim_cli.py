@@ -13,20 +13,15 @@ from pathlib import Path
 import can
 
 import kinematics
-from tests.transports import REPO_ROOT
-
-
-def run_cli(*args: str, timeout: float = 30) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=REPO_ROOT)
+from tests.helpers import REPO_ROOT, stewart
 
 
 def test_help_and_bad_arguments() -> None:
-    out = run_cli("sim", "--help")
+    out = stewart("sim", "--help")
     assert out.returncode == 0 and "--transport" in out.stdout and "--endpoints" in out.stdout
-    bad = run_cli("sim", "--transport", "usb")
+    bad = stewart("sim", "--transport", "usb")
     assert bad.returncode == 2 and "invalid choice" in bad.stderr
-    nocan = run_cli("sim", "--transport", "socketcan", "--channel", "vcan9")
+    nocan = stewart("sim", "--transport", "socketcan", "--channel", "vcan9")
     assert nocan.returncode == 2 and "ip link add" in nocan.stderr
 
 

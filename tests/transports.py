@@ -14,7 +14,6 @@ import os
 import subprocess
 import sys
 import tempfile
-from pathlib import Path
 from typing import Any
 
 import can
@@ -23,8 +22,8 @@ import pytest
 from drivers.slcan import FastSlcanBus
 from sim_backend.plant import PlantConfig
 from sim_backend.simulator import SimConfig, Simulator, control_call
+from tests.helpers import REPO_ROOT
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
 CMM_TIME_S = 0.1
 
 
