@@ -37,9 +37,7 @@ from calibration.poses import (
     within_stroke,
 )
 from calibration.samples import (
-    SAMPLE_READERS,
     SampleSet,
-    load_samples,
     read_poses_csv,
     read_samples_csv,
     write_poses_csv,
@@ -49,12 +47,12 @@ from calibration.simulate import perturbed_geometry, simulate_samples
 from calibration.validate import CramerRao, ValidationReport, cramer_rao, cross_validate, pose_errors
 
 __all__ = [
-    "SAMPLE_READERS", "CalibrationError", "CalibrationResult", "Combination", "ConvergenceError", "CramerRao",
+    "CalibrationError", "CalibrationResult", "Combination", "ConvergenceError", "CramerRao",
     "FrameFit", "FrameFits", "IdentifiabilityError", "Observability", "Outlier", "ParameterModel",
     "PoseSetFigures", "SampleFormatError", "SampleSet", "ValidationReport", "cmm_to_base", "coordinate_exchange",
     "cramer_rao", "cross_validate", "estimation_error", "factorial_poses", "fit_pose", "fit_poses",
     "forward_jacobian", "forward_residual", "generate_poses", "identify", "inverse_identify", "inverse_residual",
-    "load_samples", "measure_platform", "model_mask", "parameter_units", "perturbed_geometry", "pose_covariances",
+    "measure_platform", "model_mask", "parameter_units", "perturbed_geometry", "pose_covariances",
     "pose_errors", "pose_set_figures", "random_poses", "read_poses_csv", "read_samples_csv", "register_base",
     "simulate_samples", "within_stroke", "write_poses_csv", "write_samples_csv",
 ]

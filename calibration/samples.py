@@ -10,12 +10,11 @@ Writes are atomic (temp file, then rename); a malformed file raises `SampleForma
 from __future__ import annotations
 
 import csv
-import importlib
 import io
 import math
 import os
 import re
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
@@ -38,11 +37,6 @@ SAMPLE_COLUMNS = READING_COLUMNS + POSE_COLUMNS
 COVARIANCE_COLUMNS = tuple(f"cov_{POSE_COLUMNS[i]}_{POSE_COLUMNS[j]}" for i in range(6) for j in range(i, 6))
 _BALL_COLUMN = re.compile(r"^ball(\d+)_([xyz])$")
 _TO_RAD = np.array([1.0, 1.0, 1.0, math.pi / 180, math.pi / 180, math.pi / 180])
-
-# File suffix -> "module:function" returning a SampleSet; the log-format module adds ".mcap" here.
-SAMPLE_READERS: dict[str, str] = {".csv": "calibration.samples:read_samples_csv",
-                                  ".mcap": "hil.logformat:read_samples"}  # the one module of the log format
-
 
 @dataclass(frozen=True, eq=False)
 class SampleSet:
@@ -294,15 +288,3 @@ def write_poses_csv(path: str | os.PathLike[str], poses: ArrayLike,
     for r, row in enumerate(p / _TO_RAD):
         writer.writerow([_number(v) for v in row] + [str(extra[k][r]) for k in extra])
     atomic_write_text(path, out.getvalue())
-
-
-def load_samples(path: str | os.PathLike[str]) -> SampleSet:
-    """Read samples from any supported file, chosen by suffix (see SAMPLE_READERS: .csv; .mcap with the HIL log)."""
-    suffix = Path(path).suffix.lower()
-    target = SAMPLE_READERS.get(suffix)
-    if target is None:
-        raise CalibrationError(f"{os.fspath(path)}: cannot read '{suffix or 'no suffix'}' sample files. Fix: give "
-                               f"one of {', '.join(sorted(SAMPLE_READERS))}")
-    module_name, _, function = target.partition(":")
-    reader: Callable[[str | os.PathLike[str]], SampleSet] = getattr(importlib.import_module(module_name), function)
-    return reader(path)

@@ -11,12 +11,11 @@ The sim's truth.toml is written for evaluation by people only; nothing here read
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +36,8 @@ from kinematics import Geometry, default_geometry_path, load_geometry, save_geom
 from kinematics.pose import Poses
 
 MODELS = ("nominal", "42", "48")
+OUTPUT_FILES = ("run.mcap", "truth.toml", "calibrated-42.toml", "calibrated-48.toml", "report.json",
+                "pose-errors.png", *(f"validate-{m}.mcap" for m in MODELS))
 # The simulator shares two cores with the controller and whatever else runs; a stall of its process reads as
 # stale encoder data. The demo widens the stale and overrun thresholds and resets such faults itself (each is
 # logged as an event) to retry the pose; a real rig keeps the defaults and no automatic resets.
@@ -179,40 +180,3 @@ def run_demo(out: Path, poses: int = 120, seed: int = 0, validation: int = 12, p
     temporary.write_text(json.dumps(report, indent=2) + "\n")
     temporary.replace(out / "report.json")
     return report
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """Parser of `stewart demo`."""
-    parser = argparse.ArgumentParser(prog="stewart demo", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("command", help=argparse.SUPPRESS)
-    parser.add_argument("--poses", type=int, default=120, help="calibration poses (default 120)")
-    parser.add_argument("--validation", type=int, default=12, help="validation poses per model (default 12)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the simulator's true geometry (default 0)")
-    parser.add_argument("--out", default="demo-out", help="output folder (default ./demo-out)")
-    parser.add_argument("--realtime", type=int, default=DEFAULT_PRIORITY, metavar="PRIO",
-                        help=f"SCHED_FIFO priority of controller and sim (default {DEFAULT_PRIORITY}; 0 = off)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-    return parser
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run `stewart demo ...`; prints the Table 4/5 reports."""
-    args = build_parser().parse_args(argv)
-    if args.poses < 8 or args.validation < 1:
-        print("error: --poses must be at least 8 (48 parameters) and --validation at least 1", file=sys.stderr)
-        return 2
-    try:
-        report = run_demo(Path(args.out), args.poses, args.seed, args.validation, not args.no_progress, args.realtime)
-    except (RuntimeError, SessionError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
-    print()
-    for model in ("48", "42"):
-        print(report["tables"][model])
-        print()
-    print(f"48-model position error after/before: {report['position_rms_ratio_48']:.4f} "
-          f"({1 / report['position_rms_ratio_48']:.1f}x better); total {report['timings_s']['total_s']:.0f} s")
-    print(f"files in {args.out}: run.mcap, truth.toml, calibrated-42.toml, calibrated-48.toml, report.json, "
-          "pose-errors.png, validate-*.mcap")
-    return 0

@@ -1,61 +1,46 @@
-"""`stewart run`: the calibration campaign on the real platform or on the embedded simulator.
-
-    stewart run --poses POSES.csv [--geometry G] (--sim | --can-interface I --can-channel C --cmm PORT) -o RUN.mcap
-    stewart run --resume RUN.mcap [...]          # continue an interrupted campaign
-
-`run_session` is the library function behind it; `stewart demo` reuses it.
-"""
+"""A campaign session: the pose plan, its checks, and `run_session`, behind `stewart run` and `stewart demo`."""
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import io
 import logging
 import signal
 import sys
 import threading
-import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import can
 import numpy as np
 from tqdm import tqdm
 
-from calibration.errors import CalibrationError
+import configs
 from calibration.samples import read_poses_csv, write_poses_csv
-from drivers import can_protocol as cp
-from drivers.errors import DriverError
+from configs import shipped_path
 from hil import logformat as fmt
 from hil.campaign import (
     CampaignConfig,
-    CampaignError,
     CampaignResult,
     carry_over,
     register_cmm,
     resume_log,
     run_campaign,
 )
-from hil.controller import Controller, ControllerConfig, ControllerError
+from hil.controller import Controller, ControllerConfig
 from hil.logwriter import LogWriter, software_version
-from hil.realtime import DEFAULT_PRIORITY, enable_realtime
-from hil.session import Endpoints, SessionError, SimProcess, open_hardware
+from hil.session import Endpoints, open_hardware
 from hil.trajectory import check_target
 from kinematics import (
     Geometry,
-    GeometryError,
     LimitError,
-    default_geometry_path,
     geometry_to_toml,
-    load_geometry,
 )
 from kinematics.pose import Poses
 
 logger = logging.getLogger(__name__)
-DEFAULT_POSES = Path(__file__).resolve().parents[1] / "configs" / "poses-120.csv"
+DEFAULT_POSES = shipped_path(configs.DEFAULT_POSES)
 
 
 @dataclass
@@ -191,98 +176,6 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
             log.event(f"campaign {'interrupted: ' + result.interrupted if result.interrupted else 'complete'}: "
                       f"{len(result.taken) + len(carried)} samples, {len(result.skipped)} skipped")
     return RunReport(result, output, len(carried), loop)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """Parser of `stewart run`."""
-    parser = argparse.ArgumentParser(prog="stewart run", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("command", help=argparse.SUPPRESS)
-    parser.add_argument("--poses", help="poses CSV: x,y,z,roll,pitch,yaw (mm, degrees) [,pose_id]; default: the "
-                                         "shipped 120 coordinate-exchange poses (configs/poses-120.csv)")
-    parser.add_argument("--geometry", default=str(default_geometry_path()),
-                        help="geometry TOML used for FK and IK (a calibrated one from 'stewart calibrate' works)")
-    parser.add_argument("-o", "--output", help="the MCAP log to write (default: the --resume file)")
-    parser.add_argument("--resume", help="continue the interrupted campaign of this log (it is kept aside)")
-    target = parser.add_argument_group("platform (one of)")
-    target.add_argument("--sim", action="store_true", help="the embedded simulator in its own process (slcan-pty)")
-    target.add_argument("--sim-seed", type=int, default=0, help="seed of the simulator's true geometry")
-    target.add_argument("--sim-truth", help="with --sim: write the simulator's true geometry here (evaluation only)")
-    target.add_argument("--can-interface", help="python-can interface (slcan, socketcan, pcan, kvaser, ...)")
-    target.add_argument("--can-channel", help="python-can channel (/dev/ttyACM0, can0, ...)")
-    target.add_argument("--can-bitrate", type=int, default=cp.BITRATE, help="CAN bit rate (default 1000000)")
-    target.add_argument("--cmm", help="CMM port or pyserial URL (/dev/ttyUSB0, socket://host:port, spy://...)")
-    parser.add_argument("--rate", type=float, default=500.0, help="loop rate in Hz (default 500, up to 1000)")
-    parser.add_argument("--ball-sigma", type=float, default=CampaignConfig.ball_sigma_mm,
-                        help="CMM 1-sigma per coordinate in mm, for the pose covariances (default 0.005)")
-    parser.add_argument("--realtime", type=int, default=DEFAULT_PRIORITY, metavar="PRIO",
-                        help=f"SCHED_FIFO priority of the controller (and of --sim) (default {DEFAULT_PRIORITY}; "
-                             "0 = normal scheduling)")
-    limits = parser.add_argument_group("fault thresholds")
-    limits.add_argument("--stale-cycles", type=int, default=ControllerConfig.stale_cycles,
-                        help=f"stop after this many cycles without fresh readings (default {ControllerConfig.stale_cycles})")
-    limits.add_argument("--overrun-limit", type=int, default=ControllerConfig.overrun_limit,
-                        help=f"stop after this many overruns in a row (default {ControllerConfig.overrun_limit})")
-    limits.add_argument("--tracking-error", type=float, default=ControllerConfig.tracking_error_mm,
-                        help=f"stop when a leg lags its set-point by more, mm (default {ControllerConfig.tracking_error_mm:g})")
-    parser.add_argument("--fault-resets", type=int, default=0,
-                        help="faults the campaign may reset by itself, retrying the pose (default 0: a fault "
-                             "stops the campaign; use --resume after fixing the cause)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    return parser
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run `stewart run ...`; 0 when the campaign completed, 1 on errors, 3 when it was interrupted."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    output = args.output or args.resume
-    if not output:
-        parser.error("give -o RUN.mcap (or --resume RUN.mcap)")
-    if not args.sim and not (args.can_interface and args.can_channel and args.cmm):
-        parser.error("give --sim, or all of --can-interface, --can-channel and --cmm")
-    if not 1.0 <= args.rate <= 1000.0:
-        parser.error("--rate must be within 1..1000 Hz")
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        geometry = load_geometry(args.geometry)
-        resume = Path(args.resume) if args.resume else None
-        if args.poses:
-            poses, pose_ids = load_plan(args.poses)
-            check_plan(args.poses, poses, geometry)  # before anything starts: all of it or nothing
-        elif resume is not None:
-            poses, pose_ids = plan_from_log(fmt.read_log(resume, [fmt.TOPIC_SAMPLES]), str(resume))
-        else:
-            poses, pose_ids = load_plan(DEFAULT_POSES)
-        scheduling = enable_realtime(args.realtime)
-        with contextlib.ExitStack() as stack:
-            if args.sim:
-                endpoints = stack.enter_context(SimProcess(seed=args.sim_seed, truth=args.sim_truth,
-                                                           geometry=args.geometry,
-                                                           extra_args=("--realtime", str(args.realtime))))
-            else:
-                endpoints = Endpoints(args.can_interface, args.can_channel, args.can_bitrate, args.cmm)
-            start = time.monotonic()
-            report = run_session(endpoints, geometry, poses, pose_ids, Path(output), resume,
-                                 CampaignConfig(ball_sigma_mm=args.ball_sigma, fault_resets=args.fault_resets), ControllerConfig(rate_hz=args.rate, stale_cycles=args.stale_cycles,
-                                                  overrun_limit=args.overrun_limit,
-                                                  tracking_error_mm=args.tracking_error),
-                                 progress=not args.no_progress, geometry_source=args.geometry)
-    except (GeometryError, ValueError, SessionError, CampaignError, ControllerError, CalibrationError,
-            fmt.LogFormatError, OSError, can.CanError, DriverError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
-    result = report.result
-    print(f"scheduling: {scheduling}")
-    print(f"{output}: {len(result.taken) + report.carried_over} samples "
-          f"({report.carried_over} carried over), {len(result.skipped)} skipped, "
-          f"{time.monotonic() - start:.1f} s")
-    for pose_id, why in result.skipped.items():
-        print(f"  pose {pose_id} skipped: {why}")
-    if result.interrupted:
-        print(f"interrupted: {result.interrupted}; continue with: stewart run --resume {output} ...", file=sys.stderr)
-        return 3
-    return 0
 
 
 def write_default_poses(path: Path, poses: Poses) -> None:

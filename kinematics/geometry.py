@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from configs import DEFAULT_GEOMETRY, shipped_path
 from kinematics.errors import GeometryError
 
 LEG_COUNT = 6
@@ -66,8 +67,8 @@ class Geometry:
 
 
 def default_geometry_path() -> Path:
-    """The shipped geometry, configs/default.toml."""
-    return Path(__file__).resolve().parents[1] / "configs" / "default.toml"
+    """The shipped geometry, configs/default.toml (package data)."""
+    return shipped_path(DEFAULT_GEOMETRY)
 
 
 _LABEL = re.compile(r"^(?P<table>[a-z_]+)(?:\[(?P<index>\d+)\])?(?:\.(?P<key>[a-z_]+))?")

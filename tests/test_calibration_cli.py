@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calibration.cli import main
 from calibration.identify import estimation_error
 from calibration.poses import random_poses
 from calibration.samples import read_poses_csv, write_samples_csv
 from calibration.simulate import perturbed_geometry, simulate_samples
+from hil.cli import main
 from kinematics import Geometry, default_geometry_path, load_geometry, save_geometry
 from tests.helpers import stewart
 

@@ -13,7 +13,6 @@ from calibration.poses import random_poses
 from calibration.samples import (
     SAMPLE_COLUMNS,
     SampleSet,
-    load_samples,
     read_poses_csv,
     read_samples_csv,
     write_poses_csv,
@@ -56,7 +55,7 @@ def test_minimal_file_in_degrees_reads_as_radians(tmp_path: Path) -> None:
     path = tmp_path / "s.csv"
     path.write_text("pose_id,s1,s2,s3,s4,s5,s6,x,y,z,roll,pitch,yaw\n"
                     "7,1,2,3,4,5,6,10,20,1800,90,-45,180\n\n")
-    s = load_samples(path)
+    s = read_samples_csv(path)
     assert len(s) == 1 and s.covariances is None and s.balls is None and s.extra == {"pose_id": ("7",)}
     np.testing.assert_allclose(s.poses[0], [10, 20, 1800, np.pi / 2, -np.pi / 4, np.pi])
 
@@ -92,11 +91,9 @@ def test_incomplete_covariance_columns_are_rejected(tmp_path: Path) -> None:
         read_samples_csv(path)
 
 
-def test_missing_file_and_unknown_suffix_say_what_to_do(tmp_path: Path) -> None:
+def test_missing_file_says_what_to_do(tmp_path: Path) -> None:
     with pytest.raises(CalibrationError, match="no such file"):
         read_samples_csv(tmp_path / "none.csv")
-    with pytest.raises(CalibrationError, match=r"cannot read '\.txt'.*\.csv"):
-        load_samples(tmp_path / "x.txt")
 
 
 def test_sample_set_refuses_nan_and_bad_shapes() -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kinematics.cli import main
+from hil.cli import main
 from tests.helpers import stewart
 
 

@@ -1,4 +1,4 @@
-"""`stewart sim`: run the simulated hexapod as its own process until SIGINT/SIGTERM.
+"""`stewart sim`: the simulated hexapod (sim_backend) as its own process until SIGINT/SIGTERM.
 
 Writes the endpoints JSON (can_interface, can_channel, can_bitrate, cmm_port, ...) once everything
 listens, prints it on stdout, and the truth file if asked.
@@ -13,10 +13,12 @@ import os
 import signal
 import sys
 import threading
-from collections.abc import Sequence
 from types import FrameType
+from typing import Any
 
 from drivers import can_protocol as cp
+from hil.cli.options import add_force, add_geometry
+from hil.cli.outputs import OutputPlan
 from sim_backend.plant import PlantConfig
 from sim_backend.simulator import TRANSPORTS, SimConfig, SimError, Simulator, control_call
 
@@ -33,10 +35,10 @@ def _serve_control(sim: Simulator, done: threading.Event) -> None:
     done.set()
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The parser of `stewart sim`."""
-    parser = argparse.ArgumentParser(
-        prog="stewart sim",
+def add_subparser(subparsers: Any) -> None:
+    """Register `sim`."""
+    parser = subparsers.add_parser(
+        "sim", help="simulated hexapod (CAN legs, CMM on a pty) as its own process",
         description="Simulated hexapod (legs, encoders, drives on CAN; CMM on a pty) for the controller to drive.",
         epilog="The controller connects with the endpoints file: e.g. "
                "can.Bus(interface=ep['can_interface'], channel=ep['can_channel'], bitrate=ep['can_bitrate']).")
@@ -47,8 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="virtual channel name or socketcan interface (default stewart-sim / vcan0)")
     parser.add_argument("--bitrate", type=int, default=cp.BITRATE, help="CAN bit rate in bit/s (default 1000000)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the true geometry, CMM frame and noises")
-    parser.add_argument("--geometry", default=None, help="nominal geometry TOML (default configs/default.toml)")
+    add_geometry(parser, "nominal geometry TOML")
     parser.add_argument("--truth", default=None, help="write the TRUE geometry here (evaluation only)")
+    add_force(parser)
     parser.add_argument("--endpoints", default=None, help="write the endpoints JSON here")
     parser.add_argument("--slcan-ports", type=int, default=1, help="number of slcan adapters on the bus")
     parser.add_argument("--cmm-time", type=float, default=0.3, help="CMM measuring time in s (default 0.3)")
@@ -60,12 +63,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--realtime", type=int, default=0, metavar="PRIO",
                         help="run with SCHED_FIFO priority PRIO (1-99; needs the right to), like a HIL rig")
     parser.add_argument("--duration", type=float, default=None, help="stop after this many s (default: run until signalled)")
-    return parser
+    parser.set_defaults(run=run_sim)
 
 
-def main(argv: Sequence[str]) -> int:
-    """Run `stewart sim`; argv[0] is the subcommand name. Returns the exit code."""
-    args = build_parser().parse_args(list(argv)[1:])
+def run_sim(args: argparse.Namespace) -> int:
+    """Run the simulator until SIGINT/SIGTERM, stdin EOF (with --control-stdin) or --duration."""
+    OutputPlan().read(args.geometry).write(args.truth, "true geometry").check(args.force)
     channel = args.channel or ("vcan0" if args.transport == "socketcan" else "stewart-sim")
     plant = PlantConfig(bandwidth_hz=args.bandwidth, encoder_noise_mm=args.encoder_noise,
                         cmm_noise_mm=args.cmm_noise, cmm_time_s=args.cmm_time)

@@ -1,0 +1,108 @@
+"""`stewart calibrate`: identify the kinematic parameters from a log or a samples CSV; write the geometry."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibration.errors import IdentifiabilityError
+from calibration.identify import DEFAULT_BALL_SIGMA_MM, ROBUST_LOSSES, identify
+from calibration.model import model_mask
+from calibration.samples import SampleSet, read_samples_csv
+from calibration.validate import cross_validate
+from hil import logformat
+from hil.cli.options import add_force, add_geometry
+from hil.cli.outputs import OutputError, OutputPlan
+from kinematics import atomic_write_text, load_geometry, save_geometry
+
+SAMPLE_SUFFIXES = (".csv", ".mcap")
+
+
+def load_samples(path: str | os.PathLike[str]) -> SampleSet:
+    """Samples from a CSV file or from the samples topic of an MCAP log written by `stewart run`."""
+    suffix = Path(path).suffix.lower()
+    if suffix == ".csv":
+        return read_samples_csv(path)
+    if suffix == ".mcap":
+        return logformat.read_samples(path)
+    raise OutputError(f"{os.fspath(path)}: cannot read '{suffix or 'no suffix'}' sample files. Fix: give a "
+                      f"{' or '.join(SAMPLE_SUFFIXES)} file (a log from 'stewart run' or 'stewart export')")
+
+
+def json_default(value: Any) -> Any:
+    """json.dumps default for numpy arrays and scalars."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def write_json(path: str | os.PathLike[str], data: Any) -> None:
+    """Write `data` as indented JSON, atomically."""
+    atomic_write_text(path, json.dumps(data, indent=2, default=json_default) + "\n")
+
+
+def add_subparser(subparsers: Any) -> None:
+    """Register `calibrate`."""
+    cal = subparsers.add_parser(
+        "calibrate", help="identify kinematic parameters from samples, write a calibrated geometry",
+        description="Identify 42, 48 or named parameters from calibration samples (an MCAP log from "
+                    "'stewart run', or CSV: s1..s6,x,y,z,roll,pitch,yaw in mm and degrees) and write the "
+                    "calibrated geometry. Prints the cross-validated Table 4/5 report and the parameters ±σ.")
+    cal.add_argument("samples", help="samples file: RUN.mcap or SAMPLES.csv")
+    add_geometry(cal, "nominal geometry TOML")
+    cal.add_argument("--model", default="48", help="42, 48 or comma-separated names/globs such as "
+                     "'leg*.offset,leg*.scale' (default 48)")
+    cal.add_argument("--no-prior", action="store_true", help="plain least squares, no tolerance prior")
+    cal.add_argument("--robust", nargs="?", const="soft_l1", choices=ROBUST_LOSSES,
+                     help="robust loss (default soft_l1 when given without a value)")
+    cal.add_argument("-o", "--output", required=True, help="calibrated geometry TOML to write")
+    cal.add_argument("--json", metavar="REPORT.json", help="also write the full report as JSON")
+    cal.add_argument("--ball-sigma", type=float, default=DEFAULT_BALL_SIGMA_MM,
+                     help="CMM ball noise in mm, used when the samples carry no pose covariance (default %(default)s)")
+    cal.add_argument("--folds", type=int, default=5, help="k of the k-fold validation; 0 skips it (default 5)")
+    cal.add_argument("--seed", type=int, default=0, help="seed of the fold split")
+    add_force(cal)
+    cal.set_defaults(run=run_calibrate)
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    """Identify, cross-validate, print the report and write the geometry (and JSON)."""
+    OutputPlan().read(args.samples, args.geometry).write(args.output, "calibrated geometry") \
+        .write(args.json, "JSON report").check(args.force)
+    geometry = load_geometry(args.geometry)
+    samples = load_samples(args.samples)
+    prior = not args.no_prior
+    result = identify(geometry, samples, args.model, prior, args.robust, ball_sigma_mm=args.ball_sigma)
+    report = None
+    if args.folds:
+        models: list[Any] = ["42", "48"]
+        if args.model not in models:
+            models.append(model_mask(args.model))
+        try:
+            report = cross_validate(geometry, samples, models, args.folds, prior, args.robust, args.seed,
+                                    args.ball_sigma)
+        except IdentifiabilityError as error:  # the fit itself succeeded; only the folds are too small
+            print(f"cross-validation skipped: {error}\n")
+    comment = (f"calibrated by stewart calibrate from {Path(args.samples).name}: {len(samples)} samples, "
+               f"model {args.model}, prior {'on' if prior else 'off'}, loss {args.robust or 'linear'}\n"
+               f"chi2/dof {result.reduced_chi2:.4g}, rank {result.observability.rank}, "
+               f"condition {result.observability.condition:.4g}")
+    save_geometry(result.geometry, args.output, comment)
+    if args.json:
+        write_json(args.json, {"calibration": result.to_dict(),
+                               "validation": None if report is None else report.to_dict()})
+    if report is not None:
+        print(report.table())
+        print()
+    print(result.parameter_table())
+    print()
+    print(result.summary())
+    print(f"wrote {args.output}" + (f" and {args.json}" if args.json else ""))
+    return 0

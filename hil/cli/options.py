@@ -1,0 +1,84 @@
+"""Options that several subcommands share, declared once, and the argparse types for numbers."""
+
+from __future__ import annotations
+
+import argparse
+import re
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from kinematics import default_geometry_path
+
+_NEGATIVE_VALUE = re.compile(r"^-(\d|\.\d)")
+
+
+def six_numbers(text: str) -> list[float]:
+    """argparse type: six comma-separated finite numbers."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not six comma-separated numbers") from None
+    if len(values) != 6 or not all(np.isfinite(values)):
+        raise argparse.ArgumentTypeError(f"expected six finite comma-separated numbers, got '{text}'")
+    return values
+
+
+def csv_list(kind: type, choices: Sequence[Any] | None = None) -> Any:
+    """argparse type: a comma-separated list of `kind`, each one of `choices` when given."""
+    def parse(text: str) -> list[Any]:
+        try:
+            values = [kind(v.strip()) for v in text.split(",") if v.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"'{text}' is not a comma-separated list of {kind.__name__}") from None
+        bad = [v for v in values if choices is not None and v not in choices]
+        if bad or not values:
+            raise argparse.ArgumentTypeError(f"'{text}': choose from {', '.join(str(c) for c in choices or [])}")
+        return values
+    return parse
+
+
+def add_geometry(parser: argparse.ArgumentParser, what: str = "geometry TOML used for FK and IK") -> None:
+    """--geometry FILE, defaulting to the shipped configs/default.toml."""
+    parser.add_argument("--geometry", default=str(default_geometry_path()),
+                        help=f"{what} (default: the shipped configs/default.toml)")
+
+
+def add_force(parser: argparse.ArgumentParser) -> None:
+    """--force: replace existing results (never an input of the same command)."""
+    parser.add_argument("--force", action="store_true",
+                        help="replace output files that already exist (an input file is never replaced)")
+
+
+def add_progress(parser: argparse.ArgumentParser) -> None:
+    """--no-progress: no progress bars."""
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def value_options(parser: argparse.ArgumentParser) -> set[str]:
+    """Every option string of `parser` and its subparsers that takes one value."""
+    found: set[str] = set()
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                found |= value_options(sub)
+        elif action.option_strings and action.nargs is None and not isinstance(
+                action, argparse._StoreConstAction | argparse._StoreTrueAction | argparse._CountAction):
+            found.update(s for s in action.option_strings if s.startswith("--"))
+    return found
+
+
+def join_negative_values(argv: Sequence[str], options: set[str]) -> list[str]:
+    """`--pose -12.5,3,...` -> `--pose=-12.5,3,...`: argparse reads a leading minus as a new option."""
+    out: list[str] = []
+    items = list(argv)
+    i = 0
+    while i < len(items):
+        if items[i] in options and i + 1 < len(items) and _NEGATIVE_VALUE.match(items[i + 1]):
+            out.append(f"{items[i]}={items[i + 1]}")
+            i += 2
+        else:
+            out.append(items[i])
+            i += 1
+    return out
