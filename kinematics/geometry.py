@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from configs import DEFAULT_GEOMETRY, shipped_path
 from kinematics.errors import GeometryError
+from kinematics.mechanism import check_mechanism
 
 LEG_COUNT = 6
 FloatArray = NDArray[np.float64]
@@ -217,6 +218,8 @@ def geometry_from_dict(doc: dict[str, Any], source: str = "<geometry>", text: st
         scale=reader.number(tolerance_doc, "scale", "tolerance.scale", True) if "scale" in tolerance_doc else defaults.scale,
     )
     to_rad = np.array([1.0, 1.0, 1.0, math.pi / 180, math.pi / 180, math.pi / 180])
+    check_mechanism(np.array(base), np.array(platform), np.array(offset), np.array(scale), np.array(stroke),
+                    home * to_rad, reader.fail)
     return Geometry(
         name=name,
         base=np.array(base), platform=np.array(platform), offset=np.array(offset), scale=np.array(scale),

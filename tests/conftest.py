@@ -1,4 +1,11 @@
-"""Shared fixtures. Every test is checked for leaked threads and open CAN buses."""
+"""Shared fixtures, the test tiers, and the leak checks (every test is checked for leaked threads and buses).
+
+Tiers (markers, set here so every module gets them the same way):
+- `unit`: pure functions and in-process objects; the default;
+- `rig`: a simulator behind a real transport (the `rig` fixture, a sim process, a pty);
+- `slow`: whole campaigns, the demo, lint and type checks: the tests over ~2.5 s on two cores.
+`python3 -m pytest -m "not slow"` is the fast tier; plain `python3 -m pytest` runs everything (CI).
+"""
 
 from __future__ import annotations
 
@@ -13,6 +20,37 @@ from typing import Any
 
 import can
 import pytest
+
+# node ids (or their prefixes) of the slow tier; keep it to the tests that take seconds, and add new ones here
+SLOW_TESTS = (
+    "tests/test_hil_cli.py::test_demo_writes_every_promised_file",
+    "tests/test_hil_cli.py::test_run_export_and_calibrate_from_the_log",
+    "tests/test_hil_cli.py::test_sigint_stops_the_platform_and_closes_the_log",
+    "tests/test_hil_cli.py::test_run_refuses_missing_targets_and_bad_poses",
+    "tests/test_hil_campaign.py::",
+    "tests/test_reliability_resume.py::",
+    "tests/test_reliability_files.py::test_outputs_are_whole_even_when_the_writer_is_killed_mid_write",
+    "tests/test_lint.py::",
+    "tests/test_calibration_cli.py::test_calibrate_writes_a_geometry_closer_to_the_truth",
+    "tests/test_calibration_study.py::test_jobs_do_not_change_the_numbers",
+    "tests/test_sim_cli.py::",
+    "tests/test_install.py::",
+    "tests/test_user_files.py::test_sigterm",
+)
+RIG_MODULES = ("tests/test_sim_hardware.py", "tests/test_hil_controller.py", "tests/test_reliability_faults.py",
+               "tests/test_sim_cli.py", "tests/test_reliability_resume.py", "tests/test_hil_campaign.py")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Give every test its tier: slow by SLOW_TESTS, rig by fixture or module, unit otherwise."""
+    for item in items:
+        node = item.nodeid
+        if node.startswith(SLOW_TESTS):
+            item.add_marker(pytest.mark.slow)
+        if "rig" in getattr(item, "fixturenames", ()) or node.startswith(RIG_MODULES):
+            item.add_marker(pytest.mark.rig)
+        elif not node.startswith(SLOW_TESTS):
+            item.add_marker(pytest.mark.unit)
 
 
 @pytest.fixture(autouse=True)
