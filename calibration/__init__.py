@@ -15,20 +15,10 @@ from calibration.frames import (
     pose_covariances,
     register_base,
 )
-from calibration.identify import (
-    CalibrationResult,
-    Combination,
-    Observability,
-    Outlier,
-    estimation_error,
-    forward_jacobian,
-    forward_residual,
-    identify,
-    inverse_identify,
-    inverse_residual,
-)
+from calibration.identify import CalibrationResult, Outlier, estimation_error, identify
+from calibration.initial import inverse_identify
 from calibration.model import ParameterModel, model_mask, parameter_units
-from calibration.observability import PoseSetFigures, pose_set_figures
+from calibration.observability import Combination, Observability, PoseSetFigures, pose_set_figures
 from calibration.poses import (
     coordinate_exchange,
     factorial_poses,
@@ -36,6 +26,7 @@ from calibration.poses import (
     random_poses,
     within_stroke,
 )
+from calibration.residuals import forward_jacobian, forward_residual, inverse_residual
 from calibration.samples import (
     SampleSet,
     read_poses_csv,

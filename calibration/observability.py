@@ -7,22 +7,91 @@ orientation rows both count per mm of CMM noise), and each column is expressed p
 (joints and offsets per mm, scales per stroke span: see `calibration.model`). With singular values
 σ_1 ≥ … ≥ σ_p of that matrix, O = σ_p²/σ_1, condition = σ_1/σ_p and log det = Σ 2·ln σ_i (D-optimality).
 Larger O and log det and smaller condition are better.
+
+The same SVD (`observability_of`) also judges an identification: there the rows are whitened by the samples'
+own pose covariances, and `check_identifiable` refuses a rank-deficient subset before any fit, naming the
+combinations that no pose sees.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from calibration.errors import IdentifiabilityError
 from calibration.frames import pose_informations
-from calibration.model import ModelSpec, model_mask, parameter_units
-from kinematics import Geometry, error_jacobian, readings_from_poses
+from calibration.model import ModelSpec, ParameterModel, model_mask, parameter_units
+from calibration.residuals import whitened_jacobian
+from calibration.samples import SampleSet
+from kinematics import PARAMETER_NAMES, Geometry, error_jacobian, readings_from_poses
 
 Contributions = NDArray[np.float64]  # (N, 6, n) whitened, column-scaled J_G blocks
 INDEX_KINDS = ("nai", "dopt", "condition")
+RANK_TOLERANCE = 1e-9  # singular value below this fraction of the largest (scaled) one = not identifiable
+
+
+@dataclass(frozen=True)
+class Combination:
+    """A direction in parameter space (unit vector in mm-equivalents) and its scaled singular value."""
+
+    singular_value: float
+    terms: tuple[tuple[str, float], ...]  # (name, coefficient), largest first
+
+    def describe(self, count: int = 4) -> str:
+        """'0.71·leg1.offset − 0.70·leg1.scale' with the `count` largest terms."""
+        parts = [f"{'-' if c < 0 else '+'} {abs(c):.2f}·{n}" for n, c in self.terms[:count]]
+        text = " ".join(parts)
+        return text[2:] if text.startswith("+ ") else "-" + text[2:]
+
+
+@dataclass(frozen=True)
+class Observability:
+    """Singular values of a whitened, column-scaled Jacobian; rank, condition, weakest combinations."""
+
+    singular_values: NDArray[np.float64]
+    rank: int
+    condition: float
+    least_observable: tuple[Combination, ...]
+
+
+def observability_of(jacobian: ArrayLike, names: tuple[str, ...], units: ArrayLike,
+                     count: int = 3) -> Observability:
+    """Rank, condition and the `count` least observable combinations of a whitened (m, n) Jacobian."""
+    scaled = np.asarray(jacobian, dtype=np.float64) / np.asarray(units, dtype=np.float64)  # per mm-equivalent
+    if scaled.shape[0] > scaled.shape[1]:
+        scaled = np.asarray(np.linalg.qr(scaled, mode="r"), dtype=np.float64)  # same σ and right vectors, cheaper
+    _, s, vt = np.linalg.svd(scaled, full_matrices=False)
+    rank = int(np.sum(s > RANK_TOLERANCE * s[0])) if s.size and s[0] > 0 else 0
+    condition = float(s[0] / s[-1]) if s[-1] > 0 else math.inf
+    combos = []
+    for k in range(len(s) - 1, max(len(s) - 1 - count, -1), -1):
+        v = vt[k]
+        order = np.argsort(-np.abs(v))
+        sign = 1.0 if v[order[0]] >= 0 else -1.0
+        combos.append(Combination(float(s[k]), tuple((names[j], float(sign * v[j])) for j in order
+                                                     if abs(v[j]) > 0.05)))
+    return Observability(s, rank, condition, tuple(combos))
+
+
+def check_identifiable(model: ParameterModel, samples: SampleSet) -> Observability:
+    """Raise IdentifiabilityError for too few samples or a rank-deficient data Jacobian; else its figures."""
+    n, count = model.size, len(samples)
+    if 6 * count < n:
+        raise IdentifiabilityError(
+            f"{count} samples give {6 * count} equations for {n} parameters; need at least {math.ceil(n / 6)} "
+            "samples (in practice 5-10x more, well spread). Fix: measure more poses or choose a smaller --model")
+    obs = observability_of(whitened_jacobian(model.nominal, model, samples), model.names, model.units(), count=n)
+    if obs.rank < n:
+        described = "; ".join(c.describe(6) for c in obs.least_observable[: n - obs.rank])
+        raise IdentifiabilityError(
+            f"the samples cannot identify {n - obs.rank} combination(s) of the {n} chosen parameters "
+            f"(rank {obs.rank}): {described} does not change any measured pose. Fix: add poses that move "
+            "these legs over more of their stroke and workspace, or drop those parameters from --model")
+    return Observability(obs.singular_values, obs.rank, obs.condition, obs.least_observable[:3])
 
 
 class PoseSetFigures(NamedTuple):
@@ -79,13 +148,15 @@ def index_from_eigenvalues(eigenvalues: ArrayLike, kind: str = "nai") -> NDArray
 def pose_set_figures(geometry: Geometry, poses: ArrayLike, model: ModelSpec = "48") -> PoseSetFigures:
     """O = σ_p²/σ_1, condition σ_1/σ_p and log det of the scaled stacked J_G of poses (mm, rad)."""
     mask = model_mask(model)
-    blocks = contributions(geometry, poses, mask)
-    s = np.linalg.svd(blocks.reshape(-1, blocks.shape[2]), compute_uv=False)
+    blocks = contributions(geometry, poses, mask)  # already per mm-equivalent
+    names = tuple(n for n, m in zip(PARAMETER_NAMES, mask, strict=True) if m)
+    obs = observability_of(blocks.reshape(-1, blocks.shape[2]), names, np.ones(blocks.shape[2]), count=0)
+    s = obs.singular_values
     smin, smax = float(s[-1]), float(s[0])
     return PoseSetFigures(
         nai=smin**2 / smax if smax > 0 else 0.0,
-        condition=smax / smin if smin > 0 else math.inf,
+        condition=obs.condition,
         log_det=float(2.0 * np.sum(np.log(np.maximum(s, 1e-300)))),
         size=blocks.shape[0],
-        singular_values=np.asarray(s, dtype=np.float64),
+        singular_values=s,
     )

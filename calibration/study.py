@@ -35,47 +35,15 @@ from calibration.frames import pose_covariances
 from calibration.identify import estimation_error, identify
 from calibration.model import parameter_units
 from calibration.observability import pose_set_figures
+from calibration.paper import NOISE_VARIANCES, PAPER_INITIAL, PAPER_NAI, PARAMETER_SETS, paper_row
 from calibration.poses import coordinate_exchange, factorial_poses, random_poses
 from calibration.simulate import perturbed_geometry, simulate_samples
 from calibration.validate import cramer_rao, pose_errors, rotation_angles
 from kinematics import Geometry, Tolerance, parameter_sigmas, readings_from_poses, warm_up
 
 FloatArray = NDArray[np.float64]
-PARAMETER_SETS: dict[str, float] = {"I": 0.01, "II": 0.1, "III": 1.0}  # deviation variances, mm²
-NOISE_VARIANCES: tuple[float, ...] = (0.0001, 0.001, 0.01, 0.1)  # ball-coordinate noise variances, mm²
 POSE_SETS: dict[int, tuple[str, int]] = {1: ("factorial", 64), 2: ("coordinate-exchange", 100),
                                          3: ("random", 100), 4: ("coordinate-exchange", 200)}
-PAPER_NAI: dict[int, float] = {1: 7.68e-6, 2: 6.71e-5, 3: 3.26e-6, 4: 9.57e-5}
-# Paper Tables 1–3: initial (estimation, position, orientation) rms per set, then per (pose set, noise):
-# (estimation rms, reduction %, position rms, reduction %, orientation rms, reduction %).
-PAPER_INITIAL: dict[str, tuple[float, float, float]] = {
-    "I": (0.0853, 0.3060, 0.0177), "II": (0.3137, 1.1730, 0.0746), "III": (1.0019, 1.6196, 0.1246)}
-_PAPER_ROWS = {
-    "I": """0.0162 81 0.0398 87 0.0018 90|0.0384 55 0.1040 66 0.0041 77|0.0691 19 0.2356 23 0.0101 43|
-            0.0836 2 0.2693 12 0.0150 15|0.0111 87 0.0245 92 0.0012 93|0.0350 59 0.1469 52 0.0051 71|
-            0.0640 25 0.2417 21 0.0085 52|0.0742 13 0.2785 9 0.0135 24|0.0247 71 0.0765 75 0.0021 88|
-            0.0580 32 0.1928 37 0.0050 72|0.0776 9 0.2723 11 0.0106 40|0.0845 0.9 0.3121 -2 0.0165 7|
-            0.0085 90 0.0214 93 0.0009 95|0.0316 63 0.1377 55 0.0055 69|0.0589 31 0.2540 17 0.0094 47|
-            0.0708 17 0.2876 6 0.0122 31""",
-    "II": """0.0063 98 0.0352 97 0.0015 98|0.0847 73 0.2229 81 0.0149 80|0.1914 39 0.7390 37 0.0612 18|
-             0.2761 12 0.9853 16 0.0880 -18|0.0094 97 0.0235 98 0.0007 99|0.0471 85 0.1408 88 0.0127 83|
-             0.1663 47 0.4105 65 0.0395 47|0.2478 21 0.8328 29 0.0664 11|0.0282 91 0.0704 94 0.0060 92|
-             0.1349 57 0.4809 59 0.0157 79|0.2259 28 0.8680 26 0.0380 49|0.2917 7 1.0205 13 0.0656 12|
-             0.0157 95 0.1525 87 0.0045 94|0.0596 81 0.0821 93 0.0119 84|0.1725 45 0.5161 56 0.0545 27|
-             0.2416 23 0.7859 33 0.0634 15""",
-    "III": """0.0040 99.6 0.0146 99.1 0.0009 99.3|0.0601 94 0.0486 97 0.0025 98|0.2405 76 0.2915 82 0.0199 84|
-              0.4108 59 0.9880 39 0.0511 59|0.0030 99.7 0.0049 99.7 0.0006 99.5|0.0501 95 0.0324 98 0.0012 99|
-              0.2104 79 0.2429 85 0.0137 89|0.3707 63 0.7612 53 0.0374 70|0.0080 99.2 0.0211 98.7 0.0012 99|
-              0.1102 89 0.0810 95 0.0112 91|0.3306 67 0.4859 70 0.0436 65|0.5210 48 1.1823 27 0.0586 53|
-              0.0020 99.8 0.0032 99.8 0.0004 99.7|0.0301 97 0.0162 99 0.0050 96|0.1603 84 0.1782 89 0.0237 81|
-              0.2805 72 0.8746 46 0.0523 58""",
-}
-
-
-def paper_row(parameter_set: str, pose_set: int, noise_variance: float) -> tuple[float, ...]:
-    """The paper's (est rms, reduct %, pos rms, reduct %, ori rms, reduct %) for a row of Tables 1–3."""
-    rows = [tuple(float(v) for v in r.split()) for r in _PAPER_ROWS[parameter_set].split("|")]
-    return rows[(pose_set - 1) * 4 + NOISE_VARIANCES.index(noise_variance)]
 
 
 class StudyRow(NamedTuple):

@@ -10,16 +10,12 @@ import pytest
 
 from calibration.errors import CalibrationError, IdentifiabilityError
 from calibration.frames import pose_covariances
-from calibration.identify import (
-    estimation_error,
-    forward_jacobian,
-    forward_residual,
-    identify,
-    inverse_identify,
-    inverse_residual,
-)
+from calibration.identify import estimation_error, identify
+from calibration.initial import inverse_identify
 from calibration.model import ParameterModel
 from calibration.poses import factorial_poses, random_poses
+from calibration.report import parameter_table, summary, to_dict
+from calibration.residuals import forward_jacobian, forward_residual, inverse_residual
 from calibration.samples import SampleSet
 from calibration.simulate import perturbed_geometry, simulate_samples
 from calibration.study import study_geometry
@@ -137,7 +133,7 @@ def test_robust_loss_names_and_down_weights_the_outliers(geometry: Geometry, cor
         down = sorted(o.index for o in result.outliers if o.weight < 0.5)
         assert down == bad
         assert {o.label for o in result.outliers if o.index in bad} == {f"sample {i} (pose_id=P{i})" for i in bad}
-        assert "down-weighted" in result.summary()
+        assert "down-weighted" in summary(result)
     assert set(bad) <= {o.index for o in plain.outliers} and all(o.weight == 1.0 for o in plain.outliers)
     reference = identify(geometry, clean)
 
@@ -206,6 +202,6 @@ def test_assumed_noise_without_covariances_scales_sigma_by_chi2(geometry: Geomet
     assert assumed.reduced_chi2 == pytest.approx(25.0, rel=0.3)  # (0.05 / 0.01)²
     assert known.reduced_chi2 == pytest.approx(1.0, rel=0.3)
     np.testing.assert_allclose(assumed.sigma, known.sigma, rtol=0.5)
-    report = json.loads(json.dumps(known.to_dict()))
+    report = json.loads(json.dumps(to_dict(known)))
     assert report["rank"] == 48 and len(report["sigma"]) == 48
-    assert "leg3.scale" in known.parameter_table() and "ppm" in known.parameter_table()
+    assert "leg3.scale" in parameter_table(known) and "ppm" in parameter_table(known)

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from calibration.errors import CalibrationError
-from calibration.study import PAPER_INITIAL, paper_row, run_study, study_geometry
+from calibration.paper import PAPER_INITIAL, paper_row
+from calibration.study import run_study, study_geometry
 from kinematics import Geometry, default_geometry_path, load_geometry
 
 
