@@ -86,12 +86,21 @@ def check_identifiable(model: ParameterModel, samples: SampleSet) -> Observabili
             "samples (in practice 5-10x more, well spread). Fix: measure more poses or choose a smaller --model")
     obs = observability_of(whitened_jacobian(model.nominal, model, samples), model.names, model.units(), count=n)
     if obs.rank < n:
-        described = "; ".join(c.describe(6) for c in obs.least_observable[: n - obs.rank])
-        raise IdentifiabilityError(
-            f"the samples cannot identify {n - obs.rank} combination(s) of the {n} chosen parameters "
-            f"(rank {obs.rank}): {described} does not change any measured pose. Fix: add poses that move "
-            "these legs over more of their stroke and workspace, or drop those parameters from --model")
+        raise IdentifiabilityError(rank_deficiency_message(obs, n, samples))
     return Observability(obs.singular_values, obs.rank, obs.condition, obs.least_observable[:3])
+
+
+def rank_deficiency_message(obs: Observability, n: int, samples: SampleSet, shown: int = 3) -> str:
+    """The cause first (how many distinct poses), then at most `shown` unseen combinations and a count of the rest."""
+    missing = n - obs.rank
+    distinct = len(np.unique(np.round(samples.poses, 6), axis=0))
+    cause = (f"the {len(samples)} samples hold only {distinct} distinct pose(s), and at least "
+             f"{math.ceil(n / 6)} are needed" if 6 * distinct < n else "no pose moves some of them")
+    combos = "; ".join(c.describe(4) for c in obs.least_observable[:min(shown, missing)])
+    rest = f" (and {missing - shown} more)" if missing > shown else ""
+    return (f"the samples cannot identify {missing} combination(s) of the {n} chosen parameters (rank {obs.rank}): "
+            f"{cause}. Unseen: {combos}{rest}. Fix: add poses that move the legs over more of their stroke and "
+            "workspace, or drop those parameters from --model")
 
 
 class PoseSetFigures(NamedTuple):
