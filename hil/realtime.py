@@ -5,9 +5,12 @@ from __future__ import annotations
 import gc
 import logging
 import os
+import sys
+import threading
 
 logger = logging.getLogger(__name__)
 DEFAULT_PRIORITY = 20  # below the kernel's own RT threads (50+); 0 turns it off
+SWITCH_INTERVAL_S = 0.00005  # the default 5 ms GIL hand-over is far too coarse for a 2 ms cycle
 
 
 def enable_realtime(priority: int = DEFAULT_PRIORITY) -> str:
@@ -49,3 +52,38 @@ def drop_realtime_for_this_thread() -> None:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         except OSError:
             logger.warning("could not return the thread to normal scheduling")
+
+
+class RealtimeSettings:
+    """The interpreter settings a control loop needs while it runs; `restore()` undoes `apply()`.
+
+    GIL hand-over every 50 µs instead of 5 ms (a busy log writer would otherwise delay a cycle by up to 5 ms),
+    and a frozen garbage-collector heap. Nested users share them: the last `restore()` puts them back.
+    """
+
+    _lock = threading.Lock()
+    _users = 0
+    _saved: tuple[float, tuple[int, int, int]] | None = None
+
+    def apply(self) -> None:
+        """Switch interval down, GC heap frozen."""
+        cls = type(self)
+        with cls._lock:
+            if cls._users == 0:
+                cls._saved = (sys.getswitchinterval(), gc.get_threshold())
+                sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
+            cls._users += 1
+        quiet_garbage_collector()  # the drivers' object dictionaries etc. out of reach of full collections
+
+    def restore(self) -> None:
+        """Back to the interpreter's settings from before the first `apply()`."""
+        cls = type(self)
+        with cls._lock:
+            cls._users = max(0, cls._users - 1)
+            if cls._users or cls._saved is None:
+                return
+            interval, thresholds = cls._saved
+            cls._saved = None
+            sys.setswitchinterval(interval)
+            gc.set_threshold(*thresholds)
+            gc.unfreeze()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 
@@ -22,12 +23,15 @@ class CycleTimer:
     deadlines rather than bunching cycles together to catch up.
     """
 
-    def __init__(self, rate_hz: float, spin_us: float = 300.0) -> None:
+    def __init__(self, rate_hz: float, spin_us: float = 300.0, clock: Callable[[], int] = time.monotonic_ns,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
         if not 1.0 <= rate_hz <= 2000.0:
             raise ValueError(f"cycle rate {rate_hz} Hz is outside 1..2000 Hz")
         self.period_ns = round(1e9 / rate_hz)
         self.spin_ns = round(spin_us * 1e3)
-        self._start_ns = time.monotonic_ns()
+        self._clock = clock  # ns; a test passes its own clock and sleep
+        self._sleep = sleep  # s
+        self._start_ns = clock()
         self._index = 0
         self.skipped = 0
 
@@ -35,7 +39,8 @@ class CycleTimer:
         """Block until the next deadline; returns the tick with its lateness."""
         self._index += 1
         deadline = self._start_ns + self._index * self.period_ns
-        now = time.monotonic_ns()
+        clock = self._clock
+        now = clock()
         if now >= deadline + self.period_ns:  # missed whole cycles: resynchronise to the grid
             missed = (now - deadline) // self.period_ns
             self.skipped += int(missed)
@@ -43,7 +48,7 @@ class CycleTimer:
             deadline = self._start_ns + self._index * self.period_ns
         remaining = deadline - now
         if remaining > self.spin_ns:
-            time.sleep((remaining - self.spin_ns) / 1e9)
-        while (now := time.monotonic_ns()) < deadline:
+            self._sleep((remaining - self.spin_ns) / 1e9)
+        while (now := clock()) < deadline:
             pass
         return CycleTick(self._index, deadline, now - deadline)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -59,9 +60,11 @@ class StalledStream(io.BytesIO):
     def __init__(self) -> None:
         super().__init__()
         self.release = False
+        self.blocked = threading.Event()  # a write is waiting for the release
 
     def write(self, data: Any) -> int:
         while not self.release:
+            self.blocked.set()
             time.sleep(0.001)
         return super().write(data)
 
@@ -71,10 +74,10 @@ def test_stalled_writer_never_blocks_and_drops_are_counted_and_logged() -> None:
     stream.release = True
     writer = LogWriter(stream, queue_size=100, flush_interval_s=0.01, chunk_size=64)
     stream.release = False
-    start = time.perf_counter()
+    writer.log(fmt.TOPIC_SETPOINTS, {"t_ns": -1, "setpoints_mm": [0.0] * 6})
+    assert stream.blocked.wait(5.0)  # the writer is now stuck in a write that only this thread can release
     accepted = sum(writer.log(fmt.TOPIC_SETPOINTS, {"t_ns": i, "setpoints_mm": [0.0] * 6}) for i in range(5000))
-    elapsed = time.perf_counter() - start
-    assert elapsed < 2.0  # 5000 non-blocking calls; a blocking writer would hang here forever
+    # all 5000 calls returned while the writer is stuck: a log() that waited for it would never return
     assert writer.dropped == 5000 - accepted and writer.dropped > 4000
     stream.release = True
     writer.finish()

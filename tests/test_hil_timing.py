@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import pytest
 
 from hil.timing import CycleTimer
@@ -20,13 +18,32 @@ def test_deadlines_are_absolute_and_never_start_early() -> None:
     assert indices == sorted(set(indices)) and indices[-1] == 200 + timer.skipped
 
 
+class FakeClock:
+    """A clock that advances 1 µs per reading and by the whole amount on sleep: time the test decides."""
+
+    def __init__(self) -> None:
+        self.now_ns = 0
+
+    def __call__(self) -> int:
+        self.now_ns += 1_000
+        return self.now_ns
+
+    def sleep(self, seconds: float) -> None:
+        self.now_ns += round(seconds * 1e9)
+
+
 def test_a_stall_skips_missed_deadlines_instead_of_bunching() -> None:
-    timer = CycleTimer(500.0)
-    timer.wait()
-    time.sleep(0.05)  # 25 periods
+    clock = FakeClock()
+    timer = CycleTimer(500.0, clock=clock, sleep=clock.sleep)
+    first = timer.wait()
+    assert first.index == 1 and first.deadline_ns == 2_000_000 + 1_000  # the grid starts at the first reading
+    clock.sleep(0.05)  # a stall of 25 periods while cycle 1 runs
     tick = timer.wait()
-    assert timer.skipped >= 20
-    assert tick.lateness_ns < timer.period_ns
+    assert timer.skipped == 24  # deadlines 2..25 passed during the stall: skipped, not run back to back
+    assert tick.index == 26 and tick.deadline_ns == first.deadline_ns + 25 * timer.period_ns
+    assert 0 <= tick.lateness_ns < timer.period_ns  # back on the grid at the first deadline after the stall
+    following = timer.wait()
+    assert following.index == 27 and following.deadline_ns == tick.deadline_ns + timer.period_ns
 
 
 def test_rate_out_of_range_is_refused() -> None:

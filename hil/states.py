@@ -1,0 +1,103 @@
+"""What the controller's rooms share: states, the configuration, the statistics and the hardware protocols.
+
+The rooms (DESIGN.md, after ros2_control): the hardware interface (`Legs`, drivers.legs.LegNetwork), the
+controller (hil.cycle, `update(now)`, no thread), the loop (hil.loop: thread, timer, real-time settings), the
+supervisor (hil.supervisor: decides on faults) and the recorder (hil.recorder: the log). hil.controller
+composes them into the `Controller` façade.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hil.trajectory import MotionLimits
+
+Readings = NDArray[np.float64]  # (6,) mm
+
+
+class State(enum.Enum):
+    """Controller states."""
+
+    IDLE = "IDLE"
+    ENABLED = "ENABLED"
+    MOVING = "MOVING"
+    HOLDING = "HOLDING"
+    STOPPING = "STOPPING"
+    FAULT = "FAULT"
+
+
+STOPPED = (State.FAULT, State.STOPPING, State.IDLE)  # states in which waiting for motion or samples ends
+UNDER_CONTROL = (State.ENABLED, State.MOVING, State.HOLDING)  # set-points flow in these states
+
+
+class ControllerError(Exception):
+    """A command was refused in the current state, or the controller faulted while waiting; says why."""
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Loop rate, fault thresholds and settle criteria (mm, s)."""
+
+    rate_hz: float = 500.0
+    stale_cycles: int = 5  # controlled stop after this many cycles in a row without fresh readings
+    overrun_limit: int = 10  # controlled stop after this many overruns in a row
+    heartbeat_timeout_s: float = 0.35
+    health_every: int = 5  # cycles between node-health checks
+    tracking_error_mm: float = 40.0  # |set-point − reading| bound on any leg (the servo lag at speed is ~8 mm)
+    settle_velocity_mm_s: float = 0.5
+    settle_error_mm: float = 0.01
+    settle_dwell_s: float = 0.05
+    readings_wait_fraction: float = 0.25  # of the period, waiting for late readings of the previous SYNC
+    spin_us: float = 100.0  # busy-wait before each deadline (SCHED_FIFO wakes within tens of µs)
+    limits: MotionLimits = field(default_factory=MotionLimits)
+
+    @property
+    def period_s(self) -> float:
+        """Cycle period in s."""
+        return 1.0 / self.rate_hz
+
+    @property
+    def period_ns(self) -> int:
+        """Cycle period in ns."""
+        return round(1e9 / self.rate_hz)
+
+
+@dataclass
+class LoopStats:
+    """Counters since start: the loop's timing (hil.loop) and the controller's readings (hil.cycle)."""
+
+    cycles: int = 0
+    overruns: int = 0  # cycles whose work ended after the next deadline
+    missed: int = 0  # deadlines skipped entirely
+    max_lateness_ns: int = 0
+    stale_cycles: int = 0
+    fk_failures: int = 0
+    lateness_ns: list[int] = field(default_factory=list)
+    work_ns: list[int] = field(default_factory=list)
+
+
+class Logger(Protocol):
+    """What the controller needs of a log writer (hil.logwriter.LogWriter)."""
+
+    def log(self, topic: str, payload: dict[str, Any], log_time_ns: int | None = None) -> bool: ...
+
+    def event(self, message: str, level: int = ..., time_ns: int | None = None) -> bool: ...
+
+
+class Legs(Protocol):
+    """What the controller needs of the leg network (drivers.legs.LegNetwork)."""
+
+    def send_sync(self) -> int: ...
+    def wait_fresh(self, since_ns: int, timeout_s: float) -> Any: ...
+    def latest_readings(self, max_age_s: float | None = None) -> Any: ...
+    def send_setpoints(self, readings_mm: Any) -> None: ...
+    def enable(self) -> None: ...
+    def hold(self) -> None: ...
+    def disable(self) -> None: ...
+    def reset_faults(self) -> None: ...
+    def check_health(self, max_heartbeat_age_s: float = ...) -> None: ...
