@@ -122,10 +122,12 @@ class SimProcess:
         if self.geometry:
             command += ["--geometry", self.geometry]
         if self.truth:
-            command += ["--truth", self.truth]
+            command += ["--truth", self.truth, "--force"]  # the caller's own output check has run
         with open(log, "wb") as stderr:
+            # its own session: a signal to the controller's process group (timeout, a shell's Ctrl-C) reaches
+            # the controller only, which stops the platform first and then this simulator
             self.process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                            stderr=stderr, preexec_fn=_die_with_parent)
+                                            stderr=stderr, preexec_fn=_die_with_parent, start_new_session=True)
         deadline = time.monotonic() + self.startup_timeout_s
         while not endpoints.exists():
             if self.process.poll() is not None:
