@@ -32,7 +32,7 @@ from hil.realtime import DEFAULT_PRIORITY, enable_realtime
 from hil.run import DEFAULT_POSES, load_plan, run_session
 from hil.session import Endpoints, SessionError, SimProcess
 from hil.trajectory import MotionLimits
-from kinematics import Geometry, default_geometry_path, load_geometry, save_geometry
+from kinematics import Geometry, atomic_write_text, default_geometry_path, load_geometry, save_geometry
 from kinematics.pose import Poses
 
 MODELS = ("nominal", "42", "48")
@@ -176,7 +176,5 @@ def run_demo(out: Path, poses: int = 120, seed: int = 0, validation: int = 12, p
         "position_rms_ratio_42": rows["42"].position_sum / rows["nominal"].position_sum,
         "tables": tables, "timings_s": timings, "loop": calibration.loop,
     })
-    temporary = out / ".report.json.tmp"
-    temporary.write_text(json.dumps(report, indent=2) + "\n")
-    temporary.replace(out / "report.json")
+    atomic_write_text(out / "report.json", json.dumps(report, indent=2) + "\n")
     return report
