@@ -8,7 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kinematics import GeometryError, default_geometry_path, geometry_to_toml, load_geometry, save_geometry
+from kinematics import (
+    GeometryError,
+    default_geometry_path,
+    geometry_to_toml,
+    inverse_kinematics,
+    load_geometry,
+    save_geometry,
+)
 from tests.helpers import DEFAULT_GEOMETRY
 
 
@@ -77,3 +84,37 @@ def test_written_toml_is_in_the_documented_schema() -> None:
     assert set(doc) == {"name", "leg", "workspace", "tooling_balls", "tolerance"}
     assert len(doc["leg"]) == 6 and set(doc["leg"][0]) == {"base", "platform", "offset", "scale", "stroke"}
     assert doc["workspace"]["max"][3] == pytest.approx(10.0)
+
+
+def nth_leg_replaced(text: str, leg: int, old: str, new: str) -> str:
+    """`text` with `old` replaced by `new` inside the [[leg]] table number `leg` (1-based)."""
+    blocks = text.split("[[leg]]")
+    assert old in blocks[leg]
+    blocks[leg] = blocks[leg].replace(old, new, 1)
+    return "[[leg]]".join(blocks)
+
+
+def legs_lines(text: str, leg: int, key: str) -> str:
+    return next(line for line in text.split("[[leg]]")[leg].splitlines() if line.startswith(f"{key} ="))
+
+
+@pytest.mark.parametrize(("case", "expected"), [
+    ("two identical legs", r"leg\[2\]'.*legs 1 and 2 have the same base and platform joints.*Fix:"),
+    ("home outside a stroke", r"workspace.home'.*outside the stroke: leg 3 reads {home_reading} mm, stroke \[0, 100\]"
+                              r".*Fix:"),
+    ("singular at home", r"singular at home.*Fix:"),
+])
+def test_a_geometry_that_is_not_a_mechanism_is_refused(tmp_path: Path, case: str, expected: str) -> None:
+    text = default_text()
+    if case == "two identical legs":
+        for key in ("base", "platform"):
+            text = nth_leg_replaced(text, 2, legs_lines(text, 2, key), legs_lines(text, 1, key))
+    elif case == "home outside a stroke":
+        text = nth_leg_replaced(text, 3, "stroke = [0.0, 1180.0]", "stroke = [0.0, 100.0]")
+    else:
+        for leg in range(1, 7):
+            text = nth_leg_replaced(text, leg, legs_lines(text, leg, "platform"), "platform = [0.0, 0.0, 0.0]")
+    default = load_geometry(DEFAULT_GEOMETRY)
+    home_reading = f"{inverse_kinematics(default, default.home).readings[0, 2]:.1f}".replace(".", r"\.")
+    with pytest.raises(GeometryError, match=expected.format(home_reading=home_reading)):
+        load_geometry(write(tmp_path, text))
