@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from hil import logformat as fmt
+from hil.canlog import frames_from_log, read_can_log
 from kinematics import load_geometry
 from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, stewart
 
@@ -53,6 +54,13 @@ def test_run_export_and_calibrate_from_the_log(tmp_path: Path) -> None:
         rows = list(csv.DictReader(handle))
     assert [r["pose_id"] for r in rows] == ["10", "11", "12", "13"]
     np.testing.assert_allclose([float(rows[1][k]) for k in ("x", "y", "z", "roll")], [100, -50, 1750, 3], atol=5.0)
+    frames = frames_from_log(fmt.read_log(log))
+    assert {m.arbitration_id for m in frames} >= {0x080, *range(0x181, 0x187)}  # SYNC and six encoder TPDOs
+    for suffix in (".blf", ".log"):
+        can_export = stewart("export", str(log), "--can", str(tmp_path / f"frames{suffix}"))
+        assert can_export.returncode == 0, can_export.stderr
+        back = read_can_log(tmp_path / f"frames{suffix}")
+        assert [(m.arbitration_id, bytes(m.data)) for m in back] == [(m.arbitration_id, bytes(m.data)) for m in frames]
     calibrate = stewart("calibrate", str(log), "--model", "leg*.offset", "-o", str(tmp_path / "cal.toml"))
     assert calibrate.returncode == 0, calibrate.stderr + calibrate.stdout
     assert "cross-validation skipped" in calibrate.stdout  # 4 samples: too few folds for the 42/48 tables

@@ -15,6 +15,7 @@ import can
 from calibration.errors import CalibrationError
 from drivers.errors import DriverError
 from hil.campaign import CampaignError
+from hil.canlog import CanExportError
 from hil.cli import calibrate, demo, export, ik_fk, poses, run, sim, study
 from hil.cli.options import join_negative_values, value_options
 from hil.cli.outputs import OutputError
@@ -26,7 +27,7 @@ from kinematics import KinematicsError
 COMMAND_MODULES = (ik_fk, sim, run, calibrate, export, poses, study, demo)
 # The errors a user can cause (a file, a device, a setting): one line with the fix. Anything else is a bug.
 EXPECTED_ERRORS = (KinematicsError, CalibrationError, DriverError, LogFormatError, SessionError, CampaignError,
-                   ControllerError, OutputError, can.CanError, OSError, ValueError)
+                   ControllerError, OutputError, CanExportError, can.CanError, OSError, ValueError)
 
 
 def build_parser() -> argparse.ArgumentParser:

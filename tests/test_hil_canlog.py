@@ -1,0 +1,70 @@
+"""CAN frames of an MCAP log in the files CAN tools open: written by python-can's writers, read back by its readers."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import can
+import pytest
+
+from hil import logformat as fmt
+from hil.canlog import CanExportError, frames_from_log, read_can_log, write_can_log
+from hil.cli import main
+from hil.logwriter import LogWriter
+
+READABLE = (".blf", ".asc", ".log", ".csv", ".trc")
+
+
+def write_frames_log(path: Path) -> list[tuple[int, bytes, bool]]:
+    """A real MCAP log (LogWriter) with 40 cycles of SYNC, six encoder TPDOs and six set-points; the frames."""
+    expected: list[tuple[int, bytes, bool]] = []
+    t0 = 10_000_000_000
+    with LogWriter(path) as log:
+        for cycle in range(40):
+            deadline = t0 + cycle * 2_000_000
+            rx = [{"t_ns": deadline + 300_000 + 10_000 * leg, "id": 0x181 + leg,
+                   "data": (cycle * 6 + leg).to_bytes(4, "little").hex() + "0f"} for leg in range(6)]
+            tx = [{"t_ns": deadline, "id": 0x080, "data": ""}] + [
+                {"t_ns": deadline + 900_000 + leg, "id": 0x211 + leg, "data": (cycle + leg).to_bytes(4, "little").hex()}
+                for leg in range(6)]
+            log.log(fmt.TOPIC_CAN_RX, {"t_ns": deadline, "frames": rx})
+            log.log(fmt.TOPIC_CAN_TX, {"t_ns": deadline, "frames": tx})
+            frames = [(f["t_ns"], f["id"], bytes.fromhex(f["data"]), True) for f in rx]
+            frames += [(f["t_ns"], f["id"], bytes.fromhex(f["data"]), False) for f in tx]
+            expected += [(i, d, r) for _, i, d, r in sorted(frames, key=lambda f: f[0])]
+    return expected
+
+
+@pytest.mark.parametrize("suffix", READABLE)
+def test_frames_round_trip_through_python_can_files(tmp_path: Path, suffix: str) -> None:
+    expected = write_frames_log(tmp_path / "run.mcap")
+    messages = frames_from_log(fmt.read_log(tmp_path / "run.mcap"))
+    assert [(m.arbitration_id, bytes(m.data), m.is_rx) for m in messages] == expected
+    out = tmp_path / f"frames{suffix}"
+    assert write_can_log(out, messages) == len(expected) == 40 * 13
+    back = read_can_log(out)
+    assert [(m.arbitration_id, bytes(m.data)) for m in back] == [(i, d) for i, d, _ in expected]
+    assert [m.timestamp for m in back] == sorted(m.timestamp for m in back)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["run.mcap", out.name])  # no temp file left
+
+
+def test_unknown_suffix_and_missing_writer_say_what_to_do(tmp_path: Path) -> None:
+    with pytest.raises(CanExportError, match=r"cannot write CAN frames as '\.pcap'.*Fix: .*\.blf"):
+        write_can_log(tmp_path / "frames.pcap", [])
+    try:
+        import asammdf  # noqa: F401
+    except ImportError:
+        with pytest.raises(CanExportError, match=r"\.mf4.*Fix: pip install \"python-can\[mf4\]\""):
+            write_can_log(tmp_path / "frames.mf4", [can.Message(arbitration_id=1, data=b"")])
+        assert list(tmp_path.iterdir()) == []
+    else:
+        assert write_can_log(tmp_path / "frames.mf4", [can.Message(arbitration_id=1, data=b"\x01")]) == 1
+
+
+def test_stewart_export_can_writes_the_frames(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    expected = write_frames_log(tmp_path / "run.mcap")
+    assert main(["export", str(tmp_path / "run.mcap"), "--can", str(tmp_path / "frames.blf")]) == 0
+    assert f"{len(expected)} CAN frames" in capsys.readouterr().out
+    assert len(read_can_log(tmp_path / "frames.blf")) == len(expected)
+    assert main(["export", str(tmp_path / "run.mcap"), "--can", str(tmp_path / "frames.blf")]) == 1
+    assert "already exists" in capsys.readouterr().err
