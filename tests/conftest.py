@@ -3,7 +3,8 @@
 Tiers (markers, set here so every module gets them the same way):
 - `unit`: pure functions and in-process objects; the default;
 - `rig`: a simulator behind a real transport (the `rig` fixture, a sim process, a pty);
-- `slow`: whole campaigns, the demo, lint and type checks: the tests over ~2.5 s on two cores.
+- `slow`: whole campaigns, the demo, lint and type checks: the tests over ~2.5 s on two cores; and the
+  socketcan variants, which run in a guest under emulation where the host has no vcan0.
 `python3 -m pytest -m "not slow"` is the fast tier; plain `python3 -m pytest` runs everything (CI).
 """
 
@@ -45,7 +46,8 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Give every test its tier: slow by SLOW_TESTS, rig by fixture or module, unit otherwise."""
     for item in items:
         node = item.nodeid
-        if node.startswith(SLOW_TESTS):
+        callspec = getattr(item, "callspec", None)
+        if node.startswith(SLOW_TESTS) or (callspec is not None and callspec.params.get("rig") == "socketcan"):
             item.add_marker(pytest.mark.slow)
         if "rig" in getattr(item, "fixturenames", ()) or node.startswith(RIG_MODULES):
             item.add_marker(pytest.mark.rig)
