@@ -28,6 +28,7 @@ from calibration.validate import ValidationReport, error_row
 from hil import logformat as fmt
 from hil.campaign import CampaignConfig, order_for_travel
 from hil.controller import ControllerConfig
+from hil.figures import plot_pose_errors, write_calibration_figures
 from hil.realtime import DEFAULT_PRIORITY, enable_realtime
 from hil.run import DEFAULT_POSES, load_plan, run_session
 from hil.session import Endpoints, SessionError, SimProcess
@@ -37,7 +38,7 @@ from kinematics.pose import Poses
 
 MODELS = ("nominal", "42", "48")
 OUTPUT_FILES = ("run.mcap", "truth.toml", "calibrated-42.toml", "calibrated-48.toml", "report.json",
-                "pose-errors.png", *(f"validate-{m}.mcap" for m in MODELS))
+                "pose-errors.png", "figures-42", "figures-48", *(f"validate-{m}.mcap" for m in MODELS))
 # The simulator shares two cores with the controller and whatever else runs; a stall of its process reads as
 # stale encoder data. The demo widens the stale and overrun thresholds and resets such faults itself (each is
 # logged as an event) to retry the pose; a real rig keeps the defaults and no automatic resets.
@@ -76,44 +77,6 @@ def embedded_sim(seed: int, truth: Path, realtime: int) -> Iterator[tuple[Endpoi
         yield Endpoints.from_json(sim.endpoints()), "virtual bus, in-process"
 
 
-def plot_errors(path: Path, errors: dict[str, NDArray[np.float64]]) -> None:
-    """Pose errors per validation pose for each model, like the paper's Fig. 4 (mm and degrees)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    titles = {"nominal": "nominal parameters", "42": "42 identified parameters", "48": "48 identified parameters"}
-    fig, axes = plt.subplots(2, len(errors), figsize=(4.2 * len(errors), 6.0), sharex=True, squeeze=False)
-    position_limit = max(float(np.nanmax(np.abs(e[:, :3]))) for e in errors.values()) * 1.1
-    angle_limit = max(float(np.nanmax(np.abs(np.degrees(e[:, 3:])))) for e in errors.values()) * 1.1
-    for column, (name, e) in enumerate(errors.items()):
-        index = np.arange(1, len(e) + 1)
-        top, bottom = axes[0, column], axes[1, column]
-        for k, axis in enumerate("xyz"):
-            top.plot(index, e[:, k], marker="o", markersize=3, label=f"Δ{axis}")
-        for k, axis in enumerate(("roll", "pitch", "yaw")):
-            bottom.plot(index, np.degrees(e[:, 3 + k]), marker="o", markersize=3, label=f"Δ{axis}")
-        top.set_title(titles.get(name, name))
-        top.set_ylim(-position_limit, position_limit)
-        bottom.set_ylim(-angle_limit, angle_limit)
-        bottom.set_xlabel("validation pose")
-        for ax in (top, bottom):
-            ax.grid(True, alpha=0.3)
-            ax.axhline(0.0, color="black", linewidth=0.5)
-        if column == 0:
-            top.set_ylabel("position error, mm")
-            bottom.set_ylabel("orientation error, degrees")
-            top.legend(fontsize=8)
-            bottom.legend(fontsize=8)
-    fig.suptitle("CMM-measured pose error at the validation poses")
-    fig.tight_layout()
-    temporary = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(temporary, dpi=110)
-    plt.close(fig)
-    temporary.replace(path)
-
-
 def run_demo(out: Path, poses: int = 120, seed: int = 0, validation: int = 12, progress: bool = True,
              realtime: int = DEFAULT_PRIORITY) -> dict[str, Any]:
     """The end-to-end demo into folder `out`; returns the report (also written to out/report.json)."""
@@ -144,6 +107,7 @@ def run_demo(out: Path, poses: int = 120, seed: int = 0, validation: int = 12, p
             save_geometry(result.geometry, out / f"calibrated-{model}.toml",
                           comment=f"{model}-parameter model identified by 'stewart demo' from run.mcap "
                                   f"({len(samples)} samples, seed {seed})")
+            write_calibration_figures(out / f"figures-{model}", result, samples)
             identification[model] = {"parameters": len(result.names), "reduced_chi2": result.reduced_chi2,
                                      "max_sigma_mm": float(np.max(result.sigma[~np.char.endswith(
                                          np.array(result.names), ".scale")])),
@@ -165,7 +129,8 @@ def run_demo(out: Path, poses: int = 120, seed: int = 0, validation: int = 12, p
     tables = {model: ValidationReport((rows["nominal"], rows[model]), folds=0,
                                       title=f"CMM-measured pose error at {len(checks)} validation poses, "
                                             f"{model}-parameter model (mm, degrees)").table() for model in ("48", "42")}
-    plot_errors(out / "pose-errors.png", errors)
+    plot_pose_errors(out / "pose-errors.png", errors, "validation pose",
+                     "CMM-measured pose error at the validation poses")
     timings["total_s"] = time.monotonic() - start
     report.update({
         "samples": len(samples), "skipped": calibration.result.skipped, "identification": identification,

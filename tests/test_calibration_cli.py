@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import matplotlib.image as plt_image
 import numpy as np
 import pytest
 
@@ -72,10 +73,15 @@ def test_too_few_samples_and_custom_models_in_process(geometry: Geometry, tmp_pa
     save_geometry(geometry, tmp_path / "nominal.toml")
     write_samples_csv(tmp_path / "s.csv", simulate_samples(truth, random_poses(geometry, 30, rng), 0.01, rng))
     code = main(["calibrate", str(tmp_path / "s.csv"), "--geometry", str(tmp_path / "nominal.toml"),
-                 "--model", "leg*.offset", "--robust", "--no-prior", "--folds", "3", "-o", str(tmp_path / "o.toml")])
+                 "--model", "leg*.offset", "--robust", "--no-prior", "--folds", "3", "-o", str(tmp_path / "o.toml"),
+                 "--figures", str(tmp_path / "figures")])
     out = capsys.readouterr().out
     assert code == 0 and "estimated (6 parameters)" in out and "loss soft_l1" in out
     np.testing.assert_allclose(load_geometry(tmp_path / "o.toml").offset, truth.offset, atol=0.02)
+    for name in ("pose-errors.png", "corrections.png", "singular-values.png"):
+        image = plt_image.imread(tmp_path / "figures" / name)
+        assert image.ndim == 3 and image.shape[0] > 200 and image.shape[1] > 300, name
+        assert float(image[..., :3].std()) > 0.05, f"{name} is blank"
 
 
 def test_poses_writes_corners_and_prints_figures(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import can
 import pytest
@@ -22,9 +23,9 @@ def write_frames_log(path: Path) -> list[tuple[int, bytes, bool]]:
     with LogWriter(path) as log:
         for cycle in range(40):
             deadline = t0 + cycle * 2_000_000
-            rx = [{"t_ns": deadline + 300_000 + 10_000 * leg, "id": 0x181 + leg,
+            rx: list[dict[str, Any]] = [{"t_ns": deadline + 300_000 + 10_000 * leg, "id": 0x181 + leg,
                    "data": (cycle * 6 + leg).to_bytes(4, "little").hex() + "0f"} for leg in range(6)]
-            tx = [{"t_ns": deadline, "id": 0x080, "data": ""}] + [
+            tx: list[dict[str, Any]] = [{"t_ns": deadline, "id": 0x080, "data": ""}] + [
                 {"t_ns": deadline + 900_000 + leg, "id": 0x211 + leg, "data": (cycle + leg).to_bytes(4, "little").hex()}
                 for leg in range(6)]
             log.log(fmt.TOPIC_CAN_RX, {"t_ns": deadline, "frames": rx})

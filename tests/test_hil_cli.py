@@ -16,6 +16,7 @@ import numpy as np
 
 from hil import logformat as fmt
 from hil.canlog import frames_from_log, read_can_log
+from hil.figures import CALIBRATION_FIGURES
 from kinematics import load_geometry
 from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, stewart
 
@@ -109,7 +110,7 @@ def test_demo_writes_every_promised_file(tmp_path: Path) -> None:
     result = stewart("demo", "--poses", "10", "--validation", "3", "--out", str(out), "--no-progress", timeout=400)
     assert result.returncode == 0, result.stderr[-3000:]
     for name in ("run.mcap", "truth.toml", "calibrated-42.toml", "calibrated-48.toml", "report.json",
-                 "pose-errors.png"):
+                 "pose-errors.png", *(f"figures-{m}/{f}" for m in ("42", "48") for f in CALIBRATION_FIGURES)):
         assert (out / name).stat().st_size > 0, name
     report = json.loads((out / "report.json").read_text())
     assert report["samples"] == 10 and report["transport"] == "slcan-pty, separate process"

@@ -17,7 +17,8 @@ from calibration.samples import SampleSet, read_samples_csv
 from calibration.validate import cross_validate
 from hil import logformat
 from hil.cli.options import add_force, add_geometry
-from hil.cli.outputs import OutputError, OutputPlan
+from hil.cli.outputs import OutputError, OutputPlan, check_output_folder
+from hil.figures import CALIBRATION_FIGURES, write_calibration_figures
 from kinematics import atomic_write_text, load_geometry, save_geometry
 
 SAMPLE_SUFFIXES = (".csv", ".mcap")
@@ -64,6 +65,8 @@ def add_subparser(subparsers: Any) -> None:
                      help="robust loss (default soft_l1 when given without a value)")
     cal.add_argument("-o", "--output", required=True, help="calibrated geometry TOML to write")
     cal.add_argument("--json", metavar="REPORT.json", help="also write the full report as JSON")
+    cal.add_argument("--figures", metavar="DIR", help="also write PNG figures here: pose errors before and after, "
+                                                      "corrections ±σ, singular values of the error Jacobian")
     cal.add_argument("--ball-sigma", type=float, default=DEFAULT_BALL_SIGMA_MM,
                      help="CMM ball noise in mm, used when the samples carry no pose covariance (default %(default)s)")
     cal.add_argument("--folds", type=int, default=5, help="k of the k-fold validation; 0 skips it (default 5)")
@@ -76,6 +79,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     """Identify, cross-validate, print the report and write the geometry (and JSON)."""
     OutputPlan().read(args.samples, args.geometry).write(args.output, "calibrated geometry") \
         .write(args.json, "JSON report").check(args.force)
+    if args.figures:
+        check_output_folder(Path(args.figures), CALIBRATION_FIGURES, args.force)
     geometry = load_geometry(args.geometry)
     samples = load_samples(args.samples)
     prior = not args.no_prior
@@ -104,5 +109,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     print(result.parameter_table())
     print()
     print(result.summary())
-    print(f"wrote {args.output}" + (f" and {args.json}" if args.json else ""))
+    written = [args.output, *([args.json] if args.json else [])]
+    if args.figures:
+        written += [str(p) for p in write_calibration_figures(args.figures, result, samples)]
+    print(f"wrote {', '.join(written)}")
     return 0
