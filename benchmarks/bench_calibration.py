@@ -1,12 +1,15 @@
 """Calibration figures: forward LM at 120 samples (48 and 42 parameters), against a finite-difference Jacobian
-baseline; coordinate exchange time and its noise amplification index against random pose sets.
+baseline; coordinate exchange time and its noise amplification index against random pose sets; the pose
+error / Cramér–Rao floor with the CMM noise mis-stated 10× either way, on the default and the precision rig.
 
-Groups: "calibration" (seconds) and "pose_selection" (about a minute per coordinate-exchange run).
+Groups: "calibration" (seconds), "pose_selection" (about a minute per coordinate-exchange run) and
+"noise_scale" (a few minutes; prints its Markdown table on stderr).
 """
 
 from __future__ import annotations
 
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -15,10 +18,14 @@ from scipy.optimize import least_squares
 from benchmarks.common import median_seconds
 from calibration.identify import forward_residual, identify, with_default_covariances
 from calibration.model import ParameterModel
+from calibration.noise_trials import FACTORS, noise_table, run_noise_trials
 from calibration.observability import pose_set_figures
 from calibration.poses import coordinate_exchange, random_poses
 from calibration.simulate import perturbed_geometry, simulate_samples
+from configs import shipped_path
 from kinematics import default_geometry_path, load_geometry, warm_up
+
+NOISE_RIGS = (("default", 0.01), ("precision-100", 0.001))  # rig, true CMM ball noise (mm)
 
 
 def run_calibration() -> dict[str, float]:
@@ -71,4 +78,22 @@ def run_pose_selection() -> dict[str, float]:
     }
 
 
-BENCHMARKS = {"calibration": run_calibration, "pose_selection": run_pose_selection}
+def run_noise_scale() -> dict[str, float]:
+    """Median of 10 seeded trials, position and orientation error / floor, ball noise stated 1×, 10×, 0.1×."""
+    figures: dict[str, float] = {}
+    rows = []
+    for name, noise in NOISE_RIGS:
+        geometry = load_geometry(shipped_path(f"{name}.toml"))
+        warm_up(geometry)
+        rows += run_noise_trials(geometry, noise, ("42", "48"), FACTORS, ("auto", "fixed"), trials=10)
+    for r in rows:
+        pos, ori = r.ratios()
+        key = f"noise_{r.rig}_{r.model}_x{r.factor:g}_{'estimated' if r.mode == 'auto' else 'stated'}"
+        figures[f"{key}_position_over_floor"] = pos
+        figures[f"{key}_orientation_over_floor"] = ori
+    figures["noise_estimated_worst_over_floor"] = max(max(r.ratios()) for r in rows if r.mode == "auto")
+    print(noise_table(rows), file=sys.stderr)
+    return figures
+
+
+BENCHMARKS = {"calibration": run_calibration, "pose_selection": run_pose_selection, "noise_scale": run_noise_scale}

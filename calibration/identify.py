@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,6 +21,15 @@ from calibration.errors import CalibrationError, ConvergenceError
 from calibration.frames import pose_covariances
 from calibration.initial import inverse_identify
 from calibration.model import ModelSpec, ParameterModel, parameter_units
+from calibration.noise import (
+    MAX_ROUNDS,
+    NOISE_MODES,
+    SETTLED,
+    NoiseEstimate,
+    NoiseStatistics,
+    effective_parameters,
+    update,
+)
 from calibration.observability import Observability, check_identifiable, observability_of
 from calibration.residuals import (
     FAILED_RESIDUAL,
@@ -69,7 +78,8 @@ class CalibrationResult:
     sigma: FloatArray  # (n,)
     chi2: float  # data part of the whitened cost
     dof: int
-    noise_assumed: bool  # covariances came from DEFAULT/assumed ball noise; covariance scaled by reduced chi²
+    noise_assumed: bool  # covariances came from the ball noise (given or default), not from the samples
+    noise: NoiseEstimate  # the noise scale the residuals support, and whether the fit used it
     observability: Observability
     outliers: tuple[Outlier, ...]
     evaluations: int
@@ -83,7 +93,7 @@ class CalibrationResult:
 
     @property
     def reduced_chi2(self) -> float:
-        """χ²/(6N − n): near 1 when the pose covariances describe the noise."""
+        """χ²/(6N − n) against the covariances the fit used: near 1 when they describe the noise."""
         return self.chi2 / max(self.dof, 1)
 
     # Kept only until the calibrate command calls `calibration.report` itself.
@@ -140,44 +150,90 @@ def _outliers(samples: SampleSet, data: FloatArray, weights: FloatArray) -> tupl
                  for i in np.flatnonzero((norm > OUTLIER_SIGMA) | (weight < 0.999)))
 
 
+class _Fit(NamedTuple):
+    """One MAP fit at a noise scale: the optimiser's result, all residual rows, Jacobian and robust weights."""
+
+    result: OptimizeResult
+    residual: FloatArray
+    jacobian: FloatArray
+    weights: FloatArray
+
+
+def _fit(pm: ParameterModel, samples: SampleSet, x0: FloatArray, loss: Loss | None, max_evaluations: int) -> _Fit:
+    n_data = 6 * len(samples)
+    result = least_squares(forward_residual, x0, jac=forward_jacobian, args=(pm, samples),
+                           method="lm" if loss is None else "trf", x_scale=pm.scales(),
+                           loss="linear" if loss is None else loss, xtol=1e-12, ftol=1e-12, gtol=1e-12,
+                           max_nfev=max_evaluations)
+    residual = forward_residual(result.x, pm, samples)
+    _check_converged(result, residual, n_data)
+    return _Fit(result, residual, forward_jacobian(result.x, pm, samples), row_weights(loss, residual, n_data))
+
+
+def _scaled(samples: SampleSet, base: FloatArray, log_variance: float) -> SampleSet:
+    return samples.with_covariances(base * math.exp(log_variance))
+
+
+def _settle(pm: ParameterModel, samples: SampleSet, x0: FloatArray, loss: Loss | None, estimate: bool,
+            max_evaluations: int) -> tuple[_Fit, SampleSet, NoiseStatistics, int, int]:
+    """MAP fits alternated with the noise-scale update until ln s² settles (once when only checking)."""
+    assert samples.covariances is not None
+    base, n_data = samples.covariances, 6 * len(samples)
+    prior = None if pm.prior_sigma is None else pm.prior_sigma[pm.mask]
+    u, scaled, x, rounds, evaluations = 0.0, samples, x0, 0, 0
+    while True:
+        fit = _fit(pm, scaled, x, loss, max_evaluations)
+        x, rounds, evaluations = fit.result.x, rounds + 1, evaluations + int(fit.result.nfev)
+        w = fit.weights[:n_data]
+        data = fit.jacobian[:n_data] * np.sqrt(w)[:, None]
+        stats = update(float(np.sum(w * fit.residual[:n_data] ** 2)), float(np.sum(w)),
+                       effective_parameters(data, prior), u)
+        if not estimate or abs(stats.log_variance - u) < SETTLED or rounds >= MAX_ROUNDS:
+            return fit, scaled, stats, rounds, evaluations
+        u = stats.log_variance
+        scaled = _scaled(samples, base, u)
+
+
 def identify(nominal: Geometry, samples: SampleSet, model: ModelSpec = "48", prior: bool = True,
-             robust: str | None = None, *, start: str = "inverse", ball_sigma_mm: float = DEFAULT_BALL_SIGMA_MM,
-             robust_threshold: float = 3.0, max_evaluations: int = 200) -> CalibrationResult:
+             robust: str | None = None, *, start: str = "inverse", ball_sigma_mm: float | None = None,
+             noise: str = "auto", robust_threshold: float = 3.0, max_evaluations: int = 200) -> CalibrationResult:
     """Identify the free parameters (mm, dimensionless scale) from samples (mm, rad); see module docstring.
 
     model: "48", "42" or names/globs; prior: MAP toward nominal with the geometry's [tolerance] as 1σ;
-    robust: None, "soft_l1" or "huber" (threshold in σ of the whitened residuals); start: "inverse" or "nominal".
+    robust: None, "soft_l1" or "huber" (threshold in σ of the whitened residuals); start: "inverse" or "nominal";
+    ball_sigma_mm: the CMM ball noise (mm) to start from when the samples carry no covariance (None: default);
+    noise: "auto" (estimate the scale without sample covariances, check it with them), "estimate" or "fixed".
     Raises IdentifiabilityError (too few samples, rank-deficient subset) and ConvergenceError.
     """
     n_data = 6 * len(samples)
     loss: Loss | None = None if robust is None else robust_loss(robust, robust_threshold, n_data)
     if start not in STARTS:
         raise CalibrationError(f"unknown start {start!r}. Fix: use 'inverse' or 'nominal'")
+    if noise not in NOISE_MODES:
+        raise CalibrationError(f"unknown noise mode {noise!r}. Fix: use one of {', '.join(NOISE_MODES)}")
     pm = ParameterModel.build(nominal, model, prior)
-    samples, assumed = with_default_covariances(nominal, samples, ball_sigma_mm)
+    sigma_start = DEFAULT_BALL_SIGMA_MM if ball_sigma_mm is None else ball_sigma_mm
+    samples, assumed = with_default_covariances(nominal, samples, sigma_start)
     check_identifiable(pm, samples)
-    fit = least_squares(forward_residual, _start(pm, samples, start), jac=forward_jacobian, args=(pm, samples),
-                        method="lm" if loss is None else "trf", x_scale=pm.scales(),
-                        loss="linear" if loss is None else loss, xtol=1e-12, ftol=1e-12, gtol=1e-12,
-                        max_nfev=max_evaluations)
-    residual = forward_residual(fit.x, pm, samples)
-    _check_converged(fit, residual, n_data)
-    jac = forward_jacobian(fit.x, pm, samples)
-    weights = row_weights(loss, residual, n_data)
-    weighted = jac * np.sqrt(weights)[:, None]
+    estimate = noise == "estimate" or (noise == "auto" and assumed)
+    fit, samples, stats, rounds, evaluations = _settle(pm, samples, _start(pm, samples, start), loss, estimate,
+                                                       max_evaluations)
+    x, jac = fit.result.x, fit.jacobian
+    weighted = jac * np.sqrt(fit.weights)[:, None]
     covariance = np.asarray(np.linalg.pinv(weighted.T @ weighted), dtype=np.float64)
-    data = residual[:n_data].reshape(-1, 6)
-    chi2, dof = float(np.sum(data**2)), n_data - pm.size
-    if assumed and dof > 0:
-        covariance = covariance * max(chi2 / dof, 1e-12)
+    data = fit.residual[:n_data].reshape(-1, 6)
     name = nominal.name if nominal.name.endswith("-calibrated") else f"{nominal.name}-calibrated"
     return CalibrationResult(
-        geometry=pm.geometry(fit.x, name=name), nominal=nominal, names=pm.names, mask=pm.mask, estimates=fit.x,
+        geometry=pm.geometry(x, name=name), nominal=nominal, names=pm.names, mask=pm.mask, estimates=x,
         nominal_values=pm.x0(), covariance=covariance, sigma=np.sqrt(np.maximum(np.diag(covariance), 0.0)),
-        chi2=chi2, dof=dof, noise_assumed=assumed, observability=observability_of(jac[:n_data], pm.names, pm.units()),
-        outliers=_outliers(samples, data, weights[:n_data]), evaluations=int(fit.nfev), message=str(fit.message),
+        chi2=float(np.sum(data**2)), dof=n_data - pm.size, noise_assumed=assumed,
+        noise=NoiseEstimate.from_statistics(stats, estimate, rounds, sigma_start if assumed else None,
+                                            ball_sigma_mm is not None or not assumed),
+        observability=observability_of(jac[:n_data], pm.names, pm.units()),
+        outliers=_outliers(samples, data, fit.weights[:n_data]), evaluations=evaluations,
+        message=str(fit.result.message),
         settings={"model": model if isinstance(model, str) else list(pm.names), "prior": prior,
-                  "robust": robust, "start": start, "samples": len(samples)},
+                  "robust": robust, "start": start, "samples": len(samples), "noise": noise},
     )
 
 

@@ -7,7 +7,8 @@
   each coordinate to the level (of `levels` across the box) that most improves the chosen index of the
   whole set (see `calibration.observability`), until a full pass changes nothing.
 Every pose keeps `margin_mm` between each reading and its stroke ends, so a geometry that deviates from
-nominal by its tolerance still reaches it.
+nominal by its tolerance still reaches it. The default margin follows the rig: MARGIN_FRACTION of the
+shortest stroke span (10 mm on the default rig's 1180 mm, 0.3 mm on a 36 mm precision stage).
 """
 
 from __future__ import annotations
@@ -25,19 +26,28 @@ from calibration.observability import INDEX_KINDS, contributions, index_from_eig
 from kinematics import Geometry, readings_from_poses
 
 Poses = NDArray[np.float64]  # (N, 6) mm, rad
-DEFAULT_MARGIN_MM = 10.0
+MARGIN_FRACTION = 10.0 / 1180.0  # of the stroke span
+DEFAULT_MARGIN_MM: float | None = None  # None: the rig's own, `stroke_margin`
 METHODS = ("factorial", "random", "coordinate-exchange")
 
 
-def within_stroke(geometry: Geometry, poses: ArrayLike, margin_mm: float = DEFAULT_MARGIN_MM) -> NDArray[np.bool_]:
-    """True (N,) where every reading is at least `margin_mm` inside its stroke."""
+def stroke_margin(geometry: Geometry, margin_mm: float | None = None) -> float:
+    """The stroke margin (mm): `margin_mm` when given, else MARGIN_FRACTION of the shortest stroke span."""
+    if margin_mm is not None:
+        return float(margin_mm)
+    return MARGIN_FRACTION * float(np.min(geometry.stroke[:, 1] - geometry.stroke[:, 0]))
+
+
+def within_stroke(geometry: Geometry, poses: ArrayLike, margin_mm: float | None = None) -> NDArray[np.bool_]:
+    """True (N,) where every reading is at least the margin (mm; default the rig's own) inside its stroke."""
+    margin_mm = stroke_margin(geometry, margin_mm)
     readings = readings_from_poses(geometry, poses)
     ok: NDArray[np.bool_] = np.all((readings >= geometry.stroke[:, 0] + margin_mm)
                                    & (readings <= geometry.stroke[:, 1] - margin_mm), axis=1)
     return ok
 
 
-def factorial_poses(geometry: Geometry, margin_mm: float = DEFAULT_MARGIN_MM) -> Poses:
+def factorial_poses(geometry: Geometry, margin_mm: float | None = None) -> Poses:
     """The 64 corners of the workspace box (mm, rad); corners outside the stroke are pulled toward home."""
     lo, hi = geometry.workspace_min, geometry.workspace_max
     corners = np.array([[hi[j] if bit else lo[j] for j, bit in enumerate(bits)]
@@ -58,7 +68,7 @@ def factorial_poses(geometry: Geometry, margin_mm: float = DEFAULT_MARGIN_MM) ->
 
 
 def random_poses(geometry: Geometry, count: int, rng: np.random.Generator,
-                 margin_mm: float = DEFAULT_MARGIN_MM) -> Poses:
+                 margin_mm: float | None = None) -> Poses:
     """`count` poses uniform in the workspace box (mm, rad), all inside the stroke margin."""
     if count < 1:
         raise CalibrationError(f"pose count must be at least 1, got {count}")
@@ -87,7 +97,7 @@ class ExchangeResult(NamedTuple):
 
 def coordinate_exchange(geometry: Geometry, count: int, rng: np.random.Generator, index: str = "nai",
                         model: ModelSpec = "48", levels: int = 9, max_passes: int = 30,
-                        margin_mm: float = DEFAULT_MARGIN_MM, start: ArrayLike | None = None,
+                        margin_mm: float | None = None, start: ArrayLike | None = None,
                         progress: Callable[[int, float], None] | None = None) -> ExchangeResult:
     """Maximise the index ("nai", "dopt", "condition") of `count` poses by coordinate exchange (mm, rad)."""
     if index not in INDEX_KINDS:
@@ -134,7 +144,7 @@ def coordinate_exchange(geometry: Geometry, count: int, rng: np.random.Generator
 
 
 def generate_poses(method: str, geometry: Geometry, count: int | None, rng: np.random.Generator,
-                   index: str = "nai", model: ModelSpec = "48", margin_mm: float = DEFAULT_MARGIN_MM) -> Poses:
+                   index: str = "nai", model: ModelSpec = "48", margin_mm: float | None = None) -> Poses:
     """Poses by method name: "factorial" (64, count must be None or 64), "random", "coordinate-exchange"."""
     if method == "factorial":
         if count not in (None, 64):

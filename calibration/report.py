@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from calibration.identify import CalibrationResult
+    from calibration.noise import NoiseEstimate
 
 MAX_LISTED_OUTLIERS = 10
 
@@ -32,7 +33,8 @@ def summary(result: CalibrationResult) -> str:
     lines = [f"model: {len(result.names)} parameters, prior {'on' if settings.get('prior') else 'off'}, "
              f"loss {settings.get('robust') or 'linear'}; {result.evaluations} evaluations; {result.message}",
              f"chi²/dof = {result.chi2:.4g}/{result.dof} = {result.reduced_chi2:.3g}"
-             + (" (pose noise assumed; ±σ scaled by it)" if result.noise_assumed else ""),
+             + (" (against the estimated noise)" if result.noise.applied else ""),
+             *noise_lines(result.noise),
              f"rank {obs.rank} of {len(result.names)}, condition {obs.condition:.4g} (columns in mm-equivalents)"]
     for combo in obs.least_observable:
         lines.append(f"  weakly observable (σ_s {combo.singular_value:.3g}): {combo.describe()}")
@@ -50,6 +52,34 @@ def summary(result: CalibrationResult) -> str:
     return "\n".join(lines)
 
 
+def noise_lines(noise: NoiseEstimate) -> list[str]:
+    """The noise estimate with its 95 % interval and dof, and a warning when the data resolve a different value."""
+    dof = f"95 %, {noise.dof:.0f} dof, {noise.determined:.1f} parameters from the data"
+    start = noise.start_ball_sigma_mm
+    if start is not None:
+        lines = [f"ball noise {_um(start * noise.scale)} estimated from the residuals ({_um(start * noise.low)} – "
+                 f"{_um(start * noise.high)}, {dof}); "
+                 + (f"started from {_um(start)}" if noise.applied else f"the fit kept {_um(start)} (noise fixed)")
+                 + ("" if noise.stated else " (the default)")]
+        if noise.resolved and noise.stated:
+            lines.append(f"warning: the data put the ball noise at {noise.scale:.3g}× the given {_um(start)}, outside "
+                         "their 95 % interval; " + ("the fit used the estimate" if noise.applied
+                                                    else "the fit kept the given value"))
+        return lines
+    lines = [f"pose covariances: the residuals put their scale at {noise.scale:.3g} ({noise.low:.3g} – "
+             f"{noise.high:.3g}, {dof})"]
+    if noise.resolved:
+        lines.append(f"warning: the data put the noise at {noise.scale:.3g}× the samples' own pose covariances (σ "
+                     "ratio, outside its 95 % interval): they misstate the noise, or the model cannot follow the data; "
+                     + ("the fit scaled them" if noise.applied else "the fit kept them. Fix: check how they were "
+                        "made and try the 48 model, or let the fit scale them (noise='estimate', --noise estimate)"))
+    return lines
+
+
+def _um(mm: float) -> str:
+    return f"{mm * 1000:.3g} µm" if mm < 0.1 else f"{mm:.4g} mm"
+
+
 def to_dict(result: CalibrationResult) -> dict[str, Any]:
     """A JSON-ready report (mm; scales dimensionless)."""
     obs = result.observability
@@ -62,6 +92,8 @@ def to_dict(result: CalibrationResult) -> dict[str, Any]:
         "covariance": result.covariance.tolist(),
         "chi2": result.chi2, "dof": result.dof, "reduced_chi2": result.reduced_chi2,
         "noise_assumed": result.noise_assumed,
+        "noise": {**vars(result.noise), "ball_sigma_mm": result.noise.ball_sigma_mm,
+                  "resolved": result.noise.resolved},
         "rank": obs.rank, "condition": obs.condition, "singular_values": obs.singular_values.tolist(),
         "least_observable": [{"singular_value": c.singular_value, "terms": [list(t) for t in c.terms]}
                              for c in obs.least_observable],

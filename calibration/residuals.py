@@ -4,7 +4,7 @@ Forward, per sample: U·(measured pose − FK(readings; θ)) with UᵀU = C⁻¹
 and rad are never added raw (paper eqs. 15–18 as a weighted fit); its Jacobian is −U·J_G with
 J_G = `kinematics.error_jacobian`. Inverse, per leg and sample: ‖R·a_i + p − b_i‖ − offset_i − (1 + scale_i)·s_i.
 With a prior, rows (θ − θ_nominal)/σ_tolerance follow the data rows (MAP / Tikhonov toward nominal).
-No function here changes the model or the samples.
+FK tolerances follow the rig's size (`fk_settings`). No function here changes the model or the samples.
 """
 
 from __future__ import annotations
@@ -17,10 +17,24 @@ from numpy.typing import ArrayLike, NDArray
 from calibration.errors import CalibrationError
 from calibration.model import ParameterModel
 from calibration.samples import SampleSet
-from kinematics import Geometry, error_jacobian, forward_kinematics_batch, inverse_kinematics, leg_jacobians
+from kinematics import (
+    FKSettings,
+    Geometry,
+    error_jacobian,
+    forward_kinematics_batch,
+    inverse_kinematics,
+    leg_jacobians,
+)
 
 FloatArray = NDArray[np.float64]
 FAILED_RESIDUAL = 1e6  # whitened residual of a sample whose FK fails during the search
+FK_RELATIVE_TOL = 5e-14  # FK residual tolerance per mm of leg length (0.1 nm on a 2 m leg, ~200 ulp)
+
+
+def fk_settings(geometry: Geometry) -> FKSettings:
+    """FK tolerances scaled to the rig: residual and step per mm of its mean mid-stroke leg length."""
+    length = float(np.mean(geometry.offset + np.mean(geometry.stroke, axis=1)))
+    return FKSettings(residual_tol=FK_RELATIVE_TOL * length, step_tol=0.1 * FK_RELATIVE_TOL * length)
 
 
 def wrap_angles(angles: ArrayLike) -> FloatArray:
@@ -46,7 +60,8 @@ def prior_rows(x: FloatArray, model: ParameterModel) -> FloatArray:
 def forward_residual(x: ArrayLike, model: ParameterModel, samples: SampleSet) -> FloatArray:
     """Whitened pose residuals (6N,) [+ prior rows (n,)] of the forward method; failed FK -> FAILED_RESIDUAL."""
     xv = np.asarray(x, dtype=np.float64)
-    fk = forward_kinematics_batch(model.geometry(xv), samples.readings, samples.poses)
+    geometry = model.geometry(xv)
+    fk = forward_kinematics_batch(geometry, samples.readings, samples.poses, fk_settings(geometry))
     error = pose_difference(samples.poses, fk.poses)
     error[~fk.ok] = 0.0
     data = np.einsum("nij,nj->ni", samples.whitening, error)
@@ -57,7 +72,7 @@ def forward_residual(x: ArrayLike, model: ParameterModel, samples: SampleSet) ->
 def forward_jacobian(x: ArrayLike, model: ParameterModel, samples: SampleSet) -> FloatArray:
     """Jacobian (6N [+ n], n) of `forward_residual`: −U·J_G on the free columns, 1/σ on the prior rows."""
     geometry = model.geometry(np.asarray(x, dtype=np.float64))
-    fk = forward_kinematics_batch(geometry, samples.readings, samples.poses)
+    fk = forward_kinematics_batch(geometry, samples.readings, samples.poses, fk_settings(geometry))
     poses = np.where(fk.ok[:, None], fk.poses, samples.poses)
     jg = error_jacobian(geometry, poses, samples.readings)[:, :, model.mask]
     data = -np.einsum("nij,njk->nik", samples.whitening, jg)

@@ -9,6 +9,8 @@ Reading of the paper (its "variances" in mm² give σ = √variance):
 - per trial: one true geometry per parameter set (the same truth for every row of that set, so the
   initial row is the "before" of every row), fresh validation poses drawn apart from the calibration
   set, and for each row fresh noise; identification with the 48-parameter model, prior on.
+On a rig of another size every deviation and noise σ is scaled by `level_scale` (default: the rig's mean
+stroke span / REFERENCE_STROKE_MM, 1 on the default rig), so a 36 mm precision stage sees micrometres.
 Errors: estimation = rms over the 48 parameters of (estimate − truth) in mm-equivalents; position =
 rms over validation poses and trials of ‖δp‖ (mm); orientation = rms of the rotation angle (degrees),
 where δ = FK(identified geometry; true readings) − true pose. Reduction = 1 − after/before.
@@ -42,6 +44,7 @@ from calibration.validate import cramer_rao, pose_errors, rotation_angles
 from kinematics import Geometry, Tolerance, parameter_sigmas, readings_from_poses, warm_up
 
 FloatArray = NDArray[np.float64]
+REFERENCE_STROKE_MM = 1180.0  # the default rig's stroke, the paper's size class: level scale 1
 POSE_SETS: dict[int, tuple[str, int]] = {1: ("factorial", 64), 2: ("coordinate-exchange", 100),
                                          3: ("random", 100), 4: ("coordinate-exchange", 200)}
 
@@ -124,6 +127,10 @@ class StudyResult:
                  "pose sets (noise amplification index O, ours / paper's): "
                  + ", ".join(f"{k}: {v:.3g} / {PAPER_NAI[k]:.3g}" for k, v in sorted(self.pose_set_nai.items())),
                  f"rows with reductions ≥ the paper's: {len(self.rows) - len(failing)} of {len(self.rows)}"]
+        scale = float(self.settings.get("level_scale", 1.0))
+        if scale != 1.0:
+            lines.insert(1, f"levels scaled to the rig by {scale:.4g} (its stroke / {REFERENCE_STROKE_MM:g} mm): deviation "
+                            f"and ball-noise σ are the paper's × {scale:.4g}, so the tables' mm figures are this rig's")
         for r in failing:
             lines.append(f"  below the paper: set {r.parameter_set}, pose set {r.pose_set}, noise {r.noise_variance:g}")
         return "\n".join(lines)
@@ -155,9 +162,14 @@ def machine_description() -> str:
     return f"{cpu}, {os.cpu_count()} cores, Python {sys.version.split()[0]}, {platform.system()} {platform.release()}"
 
 
-def study_geometry(nominal: Geometry, variance: float) -> Geometry:
-    """The nominal geometry with its [tolerance] set to the parameter set's σ (scales σ / stroke span)."""
-    sigma = math.sqrt(variance)
+def rig_scale(nominal: Geometry) -> float:
+    """The study's level scale for a rig: its mean stroke span / REFERENCE_STROKE_MM."""
+    return float(np.mean(parameter_units(nominal)[7::8])) / REFERENCE_STROKE_MM
+
+
+def study_geometry(nominal: Geometry, variance: float, level_scale: float = 1.0) -> Geometry:
+    """The nominal geometry with its [tolerance] set to the parameter set's σ × level_scale (scales σ / span)."""
+    sigma = math.sqrt(variance) * level_scale
     span = float(np.mean(parameter_units(nominal)[7::8]))
     return replace(nominal, tolerance=Tolerance(joint=sigma, offset=sigma, scale=sigma / span))
 
@@ -170,6 +182,7 @@ class _Context:
     models: tuple[str, ...]
     validation_poses: int
     seed: int
+    level_scale: float
 
 
 _CONTEXT: _Context | None = None
@@ -193,8 +206,9 @@ def _run_trial(parameter_set: str, trial: int) -> _TrialOutcome:
     assert ctx is not None, "study worker not initialised"
     set_index = list(PARAMETER_SETS).index(parameter_set)
     variance = PARAMETER_SETS[parameter_set]
-    prior_geometry = study_geometry(ctx.nominal, variance)
-    truth = perturbed_geometry(ctx.nominal, math.sqrt(variance), np.random.default_rng([ctx.seed, set_index, trial, 0]))
+    prior_geometry = study_geometry(ctx.nominal, variance, ctx.level_scale)
+    truth = perturbed_geometry(ctx.nominal, math.sqrt(variance) * ctx.level_scale,
+                               np.random.default_rng([ctx.seed, set_index, trial, 0]))
     validation = random_poses(ctx.nominal, ctx.validation_poses, np.random.default_rng([ctx.seed, set_index, trial, 1]))
     true_readings = readings_from_poses(truth, validation)
 
@@ -210,7 +224,7 @@ def _run_trial(parameter_set: str, trial: int) -> _TrialOutcome:
     for pose_set, poses in ctx.pose_sets.items():
         for noise_index, noise in enumerate(ctx.noise_variances):
             rng = np.random.default_rng([ctx.seed, set_index, trial, 2, pose_set, noise_index])
-            samples = simulate_samples(truth, poses, math.sqrt(noise), rng)
+            samples = simulate_samples(truth, poses, math.sqrt(noise) * ctx.level_scale, rng)
             failures = 0
             extra: dict[str, float] = {}
             result_squares = initial
@@ -261,7 +275,7 @@ def _bar(total: int | None, desc: str, enabled: bool) -> Any:
 def run_study(nominal: Geometry, trials: int = 20, seed: int = 0, jobs: int = 1,
               parameter_sets: Sequence[str] = tuple(PARAMETER_SETS), noise_variances: Sequence[float] = NOISE_VARIANCES,
               pose_sets: Sequence[int] = tuple(POSE_SETS), models: Sequence[str] = ("48",),
-              validation_poses: int = 50, progress: bool = False) -> StudyResult:
+              validation_poses: int = 50, progress: bool = False, level_scale: float | None = None) -> StudyResult:
     """Run the §5.1 study: Monte Carlo trials per (parameter set, pose set, noise) row; see module docstring."""
     if trials < 1:
         raise CalibrationError(f"trials must be at least 1, got {trials}")
@@ -272,7 +286,8 @@ def run_study(nominal: Geometry, trials: int = 20, seed: int = 0, jobs: int = 1,
     start = time.perf_counter()
     warm_up(nominal)
     poses = build_pose_sets(nominal, seed, pose_sets, progress)
-    context = _Context(nominal, poses, tuple(noise_variances), tuple(models), validation_poses, seed)
+    context = _Context(nominal, poses, tuple(noise_variances), tuple(models), validation_poses, seed,
+                       rig_scale(nominal) if level_scale is None else level_scale)
     work = [(name, t) for name in parameter_sets for t in range(trials)]
     outcomes: list[_TrialOutcome] = []
     bar = _bar(total=len(work), desc=f"study: {len(work)} trials x {len(poses) * len(noise_variances)} rows",
@@ -305,13 +320,13 @@ def _aggregate(nominal: Geometry, outcomes: list[_TrialOutcome], poses: dict[int
             continue
         init = np.sqrt(np.mean([o.initial for o in mine], axis=0))
         initial[name] = (float(init[0]), float(init[1]), float(init[2]))
-        prior_geometry = study_geometry(nominal, variance)
+        prior_geometry = study_geometry(nominal, variance, ctx.level_scale)
         for pose_set in sorted(poses):
             for noise in ctx.noise_variances:
                 values = [o.rows[(pose_set, noise)] for o in mine]
                 est, pos, ori = (float(np.sqrt(np.mean([v[i] for v in values]))) for i in range(3))
                 extra = {m: float(np.sqrt(np.mean([v[3][m] for v in values]))) for m in ctx.models[1:]}
-                cov = pose_covariances(nominal.balls_platform, poses[pose_set], math.sqrt(noise))
+                cov = pose_covariances(nominal.balls_platform, poses[pose_set], math.sqrt(noise) * ctx.level_scale)
                 floor = cramer_rao(prior_geometry, poses[pose_set], cov, cr_validation, ctx.models[0],
                                    parameter_sigmas(prior_geometry))
                 rows.append(StudyRow(name, pose_set, noise, est, pos, ori, 1 - est / init[0], 1 - pos / init[1],
@@ -319,6 +334,6 @@ def _aggregate(nominal: Geometry, outcomes: list[_TrialOutcome], poses: dict[int
                                      int(sum(v[4] for v in values))))
     nai = {k: pose_set_figures(nominal, p).nai for k, p in poses.items()}
     settings = {"trials": trials, "seed": seed, "jobs": jobs, "validation_poses": ctx.validation_poses,
-                "models": list(ctx.models), "geometry": nominal.name,
+                "models": list(ctx.models), "geometry": nominal.name, "level_scale": ctx.level_scale,
                 "noise_variances": list(ctx.noise_variances), "pose_sets": sorted(poses)}
     return StudyResult(rows, initial, nai, settings, elapsed)

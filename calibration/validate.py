@@ -17,8 +17,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from calibration.errors import CalibrationError
-from calibration.identify import DEFAULT_BALL_SIGMA_MM, identify, pose_difference, with_default_covariances
+from calibration.identify import identify
 from calibration.model import ModelSpec, model_mask
+from calibration.residuals import fk_settings, pose_difference
 from calibration.samples import SampleSet
 from kinematics import Geometry, error_jacobian, forward_kinematics_batch, readings_from_poses
 
@@ -28,7 +29,7 @@ FloatArray = NDArray[np.float64]
 def pose_errors(geometry: Geometry, readings: ArrayLike, poses: ArrayLike) -> FloatArray:
     """FK(readings) − poses (N, 6) in mm and rad; rows where FK fails are NaN."""
     p = np.asarray(poses, dtype=np.float64).reshape(-1, 6)
-    fk = forward_kinematics_batch(geometry, readings, p)
+    fk = forward_kinematics_batch(geometry, readings, p, fk_settings(geometry))
     errors = pose_difference(fk.poses, p)
     errors[~fk.ok] = np.nan
     return errors
@@ -140,9 +141,8 @@ def fold_indices(count: int, folds: int, seed: int = 0) -> list[NDArray[np.int64
 
 def cross_validate(nominal: Geometry, samples: SampleSet, models: Sequence[ModelSpec] = ("42", "48"),
                    folds: int = 5, prior: bool = True, robust: str | None = None, seed: int = 0,
-                   ball_sigma_mm: float = DEFAULT_BALL_SIGMA_MM) -> ValidationReport:
+                   ball_sigma_mm: float | None = None, noise: str = "auto") -> ValidationReport:
     """k-fold pose errors (Table 4/5 layout) of the nominal geometry and of each model identified on the rest."""
-    samples, _ = with_default_covariances(nominal, samples, ball_sigma_mm)
     parts = fold_indices(len(samples), folds, seed)
     labels = [m if isinstance(m, str) and m in ("42", "48") else "custom" for m in models]
     labels = [f"{lab} parameters" if lab != "custom" else f"{int(model_mask(m).sum())} parameters"
@@ -153,7 +153,8 @@ def cross_validate(nominal: Geometry, samples: SampleSet, models: Sequence[Model
         test = samples.subset(held)
         held_errors["nominal"].append(pose_errors(nominal, test.readings, test.poses))
         for label, model in zip(labels, models, strict=True):
-            result = identify(nominal, samples.subset(train), model, prior, robust, ball_sigma_mm=ball_sigma_mm)
+            result = identify(nominal, samples.subset(train), model, prior, robust, ball_sigma_mm=ball_sigma_mm,
+                              noise=noise)
             held_errors[label].append(pose_errors(result.geometry, test.readings, test.poses))
     rows = []
     failures = {}

@@ -191,17 +191,26 @@ def test_residuals_are_pure_and_the_jacobian_is_analytic(geometry: Geometry, cor
     np.testing.assert_allclose(jac, numeric, rtol=1e-4, atol=1e-5 * np.abs(jac).max())
 
 
-def test_assumed_noise_without_covariances_scales_sigma_by_chi2(geometry: Geometry, corners: np.ndarray) -> None:
+def test_noise_without_covariances_is_estimated_and_sigma_follows_it(geometry: Geometry, corners: np.ndarray) -> None:
     rng = np.random.default_rng(50)
     truth = perturbed_geometry(geometry, 0.5, rng)
     measured = simulate_samples(truth, corners, 0.05, rng)
     bare = SampleSet(measured.readings, measured.poses)
-    assumed = identify(geometry, bare, ball_sigma_mm=0.01)
+    estimated = identify(geometry, bare, ball_sigma_mm=0.01)
+    fixed = identify(geometry, bare, ball_sigma_mm=0.01, noise="fixed")
     known = identify(geometry, measured)
-    assert assumed.noise_assumed and not known.noise_assumed
-    assert assumed.reduced_chi2 == pytest.approx(25.0, rel=0.3)  # (0.05 / 0.01)²
-    assert known.reduced_chi2 == pytest.approx(1.0, rel=0.3)
-    np.testing.assert_allclose(assumed.sigma, known.sigma, rtol=0.5)
+    assert estimated.noise_assumed and not known.noise_assumed
+    assert estimated.noise.applied and not known.noise.applied and not fixed.noise.applied
+    assert estimated.noise.ball_sigma_mm == pytest.approx(0.05, rel=0.1)
+    assert estimated.noise.low < 5.0 < estimated.noise.high and estimated.noise.resolved
+    assert estimated.reduced_chi2 == pytest.approx(1.0, rel=0.3)
+    assert fixed.reduced_chi2 == pytest.approx(25.0, rel=0.3)  # (0.05 / 0.01)², as stated and not acted on
+    assert known.reduced_chi2 == pytest.approx(1.0, rel=0.3) and not known.noise.resolved
+    np.testing.assert_allclose(estimated.sigma, known.sigma, rtol=0.2)
+    text = summary(estimated)
+    assert "estimated from the residuals" in text and "started from 10 µm" in text
+    assert "warning: the data put the ball noise at 4." in text and "the given 10 µm" in text
+    assert "pose covariances: the residuals put their scale at" in summary(known) and "warning" not in summary(known)
     report = json.loads(json.dumps(to_dict(known)))
-    assert report["rank"] == 48 and len(report["sigma"]) == 48
+    assert report["rank"] == 48 and len(report["sigma"]) == 48 and report["noise"]["resolved"] is False
     assert "leg3.scale" in parameter_table(known) and "ppm" in parameter_table(known)
