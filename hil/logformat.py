@@ -26,6 +26,7 @@ PROFILE = "stewart-hil"
 FORMAT_VERSION = "1"
 BASE_FRAME = "base"
 PLATFORM_FRAME = "platform"
+COMMANDED_FRAME = "platform_commanded"
 
 # Topics and the schema name each one carries.
 TOPIC_CAN_RX = "/can/rx"
@@ -41,6 +42,7 @@ TOPIC_CMM_POSE = "/cmm/pose"
 TOPIC_SAMPLES = "/calibration/sample"
 TOPIC_EVENTS = "/events"
 TOPIC_STATE = "/controller/state"
+TOPIC_SCENE = "/scene"
 
 LOG_DEBUG, LOG_INFO, LOG_WARNING, LOG_ERROR, LOG_FATAL = 1, 2, 3, 4, 5
 
@@ -58,7 +60,26 @@ def _object(title: str, properties: Mapping[str, Any], required: Sequence[str] |
             "required": list(properties if required is None else required)}
 
 
+_POSE = _object("foxglove.Pose", {"position": _VEC3, "orientation": _QUAT})
+_COLOR = _object("foxglove.Color", {k: {"type": "number", "minimum": 0, "maximum": 1} for k in "rgba"})
+_PRIMITIVES = {"arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models"}
+_SCENE_ENTITY = _object("foxglove.SceneEntity", {
+    "timestamp": _TIME, "frame_id": {"type": "string"}, "id": {"type": "string"},
+    "lifetime": _TIME, "frame_locked": {"type": "boolean"}, "metadata": {"type": "array"},
+    "spheres": {"type": "array", "items": _object("foxglove.SpherePrimitive",
+                                                  {"pose": _POSE, "size": _VEC3, "color": _COLOR})},
+    "lines": {"type": "array", "items": _object("foxglove.LinePrimitive", {
+        "type": {"type": "integer", "minimum": 0, "maximum": 2}, "pose": _POSE, "thickness": {"type": "number"},
+        "scale_invariant": {"type": "boolean"}, "points": {"type": "array", "items": _VEC3}, "color": _COLOR,
+        "colors": {"type": "array", "items": _COLOR}, "indices": {"type": "array", "items": {"type": "integer"}}})},
+    "texts": {"type": "array", "items": _object("foxglove.TextPrimitive", {
+        "pose": _POSE, "billboard": {"type": "boolean"}, "font_size": {"type": "number"},
+        "scale_invariant": {"type": "boolean"}, "color": _COLOR, "text": {"type": "string"}})},
+    **{k: {"type": "array"} for k in sorted(_PRIMITIVES - {"spheres", "lines", "texts"})}})
+
 SCHEMAS: dict[str, dict[str, Any]] = {
+    "foxglove.SceneUpdate": _object("foxglove.SceneUpdate", {
+        "deletions": {"type": "array"}, "entities": {"type": "array", "items": _SCENE_ENTITY}}),
     "foxglove.PoseInFrame": _object("foxglove.PoseInFrame", {
         "timestamp": _TIME, "frame_id": {"type": "string"},
         "pose": _object("foxglove.Pose", {"position": _VEC3, "orientation": _QUAT})}),
@@ -103,7 +124,7 @@ TOPIC_SCHEMAS: dict[str, str] = {
     TOPIC_TF: "foxglove.FrameTransform", TOPIC_TIMING: "stewart.LoopTiming",
     TOPIC_CMM_BALLS: "stewart.CmmMeasurement", TOPIC_CMM_POSE: "foxglove.PoseInFrame",
     TOPIC_SAMPLES: "stewart.CalibrationSample", TOPIC_EVENTS: "foxglove.Log",
-    TOPIC_STATE: "stewart.ControllerState",
+    TOPIC_STATE: "stewart.ControllerState", TOPIC_SCENE: "foxglove.SceneUpdate",
 }
 
 # Metadata record names.
@@ -131,10 +152,10 @@ def pose_in_frame(pose: Pose, time_ns: int, frame_id: str = BASE_FRAME) -> dict[
         "orientation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}}}
 
 
-def frame_transform(pose: Pose, time_ns: int) -> dict[str, Any]:
-    """A foxglove.FrameTransform base -> platform (metres, quaternion) for a pose in mm and rad."""
+def frame_transform(pose: Pose, time_ns: int, child_frame: str = PLATFORM_FRAME) -> dict[str, Any]:
+    """A foxglove.FrameTransform base -> `child_frame` (metres, quaternion) for a pose in mm and rad."""
     q = quaternion_from_euler(pose[3:])
-    return {"timestamp": stamp(time_ns), "parent_frame_id": BASE_FRAME, "child_frame_id": PLATFORM_FRAME,
+    return {"timestamp": stamp(time_ns), "parent_frame_id": BASE_FRAME, "child_frame_id": child_frame,
             "translation": {"x": pose[0] / 1000.0, "y": pose[1] / 1000.0, "z": pose[2] / 1000.0},
             "rotation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}}
 

@@ -1,0 +1,91 @@
+"""The rig in Foxglove's 3D panel: SceneUpdate messages built from the geometry in use, valid by Foxglove's schemas."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import numpy as np
+import pytest
+
+from hil import logformat as fmt
+from hil.scene import COLOURS, RigSnapshot, leg_states, platform_points, scene_update
+from kinematics import load_geometry, readings_from_poses
+from tests.helpers import DEFAULT_GEOMETRY
+
+SCHEMA_DIR = Path(__file__).parent / "schemas" / "foxglove"
+GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
+POSE = np.array([40.0, -25.0, 1830.0, 0.03, -0.02, 0.05])
+
+
+def official_schema(name: str) -> dict[str, Any]:
+    """Foxglove's own JSON schema for `foxglove.NAME` (vendored, see schemas/foxglove/README.md)."""
+    loaded: dict[str, Any] = json.loads((SCHEMA_DIR / f"{name.removeprefix('foxglove.')}.json").read_text())
+    return loaded
+
+
+def validate_foxglove(schema_name: str, payload: dict[str, Any]) -> None:
+    jsonschema.validate(payload, official_schema(schema_name))
+
+
+def entity(update: dict[str, Any], entity_id: str) -> dict[str, Any]:
+    found: dict[str, Any] = next(e for e in update["entities"] if e["id"] == entity_id)
+    return found
+
+
+def test_the_scene_draws_six_legs_between_the_joints_in_metres() -> None:
+    snapshot = RigSnapshot(1_000_000_123, POSE, POSE + 1.0, ["ENABLED"] * 6, GEOMETRY.balls_base)
+    update = scene_update(GEOMETRY, snapshot)
+    validate_foxglove("foxglove.SceneUpdate", update)
+    legs = entity(update, "legs")["lines"][0]
+    assert legs["type"] == 2 and len(legs["points"]) == 12  # LINE_LIST: six segments
+    points = np.array([[p["x"], p["y"], p["z"]] for p in legs["points"]]) * 1000.0
+    np.testing.assert_allclose(points[0::2], GEOMETRY.base, atol=1e-9)
+    np.testing.assert_allclose(points[1::2], platform_points(GEOMETRY.platform, POSE), atol=1e-9)
+    lengths = np.linalg.norm(points[1::2] - points[0::2], axis=1)
+    np.testing.assert_allclose(lengths - GEOMETRY.offset, readings_from_poses(GEOMETRY, POSE[None])[0], atol=1e-6)
+    assert {e["id"] for e in update["entities"]} == {"base", "platform", "legs", "balls/predicted", "balls/measured",
+                                                      "commanded"}
+    assert all(e["frame_id"] == fmt.BASE_FRAME for e in update["entities"])
+
+
+def test_legs_are_coloured_by_drive_state_and_stroke_limit() -> None:
+    states = ["ENABLED", "HOLD", "FAULT", None, "ENABLED", "ENABLED"]
+    at_limit = POSE.copy()
+    assert leg_states(GEOMETRY, POSE, states) == ["active", "hold", "fault", "unknown", "active", "active"]
+    # a pose that drives every leg to its upper stroke end: all legs at limit, but a fault still shows as fault
+    readings = readings_from_poses(GEOMETRY, at_limit[None])[0]
+    stretched = dataclasses.replace(GEOMETRY, stroke=np.c_[GEOMETRY.stroke[:, 0], readings + 1.0])
+    assert leg_states(stretched, POSE, states) == ["limit", "limit", "fault", "limit", "limit", "limit"]
+    colours = entity(scene_update(GEOMETRY, RigSnapshot(0, POSE, None, states)), "legs")["lines"][0]["colors"]
+    assert [tuple(c.values()) for c in colours[0::2]] == [COLOURS[s] for s in
+                                                          ("active", "hold", "fault", "unknown", "active", "active")]
+
+
+def test_a_calibrated_geometry_draws_the_calibrated_rig() -> None:
+    calibrated = dataclasses.replace(GEOMETRY, base=GEOMETRY.base + [[1.5, -0.5, 0.25]] * 6)
+    snapshot = RigSnapshot(0, POSE, None, ["ENABLED"] * 6)
+    nominal = np.array([[p["x"], p["y"], p["z"]] for p in entity(scene_update(GEOMETRY, snapshot),
+                                                                   "base")["lines"][0]["points"]])
+    shifted = np.array([[p["x"], p["y"], p["z"]] for p in entity(scene_update(calibrated, snapshot),
+                                                                   "base")["lines"][0]["points"]])
+    np.testing.assert_allclose((shifted - nominal) * 1000.0, [[1.5, -0.5, 0.25]] * 6, atol=1e-9)
+
+
+def test_before_the_first_reading_only_the_base_and_the_balls_show() -> None:
+    update = scene_update(GEOMETRY, RigSnapshot(5, None, None, [None] * 6, np.zeros((0, 3))))
+    validate_foxglove("foxglove.SceneUpdate", update)
+    assert [e["id"] for e in update["entities"]] == ["base"]
+
+
+@pytest.mark.parametrize("name", ["foxglove.SceneUpdate", "foxglove.FrameTransform", "foxglove.PoseInFrame",
+                                  "foxglove.Log"])
+def test_our_stored_schemas_accept_what_the_official_ones_accept(name: str) -> None:
+    examples = {"foxglove.SceneUpdate": scene_update(GEOMETRY, RigSnapshot(7, POSE, POSE, ["HOLD"] * 6)),
+                "foxglove.FrameTransform": fmt.frame_transform(POSE, 7, fmt.COMMANDED_FRAME),
+                "foxglove.PoseInFrame": fmt.pose_in_frame(POSE, 7), "foxglove.Log": fmt.log_event("hello", 7)}
+    validate_foxglove(name, examples[name])
+    jsonschema.validate(examples[name], fmt.SCHEMAS[name])
