@@ -12,11 +12,18 @@ class ProtocolError(DriverError):
 
 
 class StaleReadingError(DriverError):
-    """Some legs have no fresh encoder reading; `legs` are 1-based, `ages_s` their reading ages."""
+    """Some legs have no fresh encoder reading.
 
-    def __init__(self, legs: tuple[int, ...], ages_s: tuple[float, ...], detail: str = "") -> None:
+    `legs` are the stale legs (1-based) and `ages_s` their reading ages (s); `all_ages_s` holds the ages of
+    legs 1..6 in order (inf if never read), so a supervisor can tell "all six late together" (a host or bus
+    pause) from "one leg stale while the others are fresh" (that encoder).
+    """
+
+    def __init__(self, legs: tuple[int, ...], ages_s: tuple[float, ...], detail: str = "",
+                 all_ages_s: tuple[float, ...] = ()) -> None:
         self.legs = legs
         self.ages_s = ages_s
+        self.all_ages_s = all_ages_s
         ages = ", ".join(f"leg {leg}: {age * 1e3:.1f} ms" for leg, age in zip(legs, ages_s, strict=True))
         super().__init__(f"no fresh encoder reading from {ages}{'; ' + detail if detail else ''}; "
                          "check the encoder's heartbeat and NMT state (is it OPERATIONAL?) and the CAN wiring")

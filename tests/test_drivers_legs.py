@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import time
 import tty
@@ -13,9 +14,11 @@ import can
 import numpy as np
 import pytest
 
-from drivers import LegNetwork, StaleReadingError
+from drivers import LegNetwork, NodeFault, StaleReadingError
 from drivers import can_protocol as cp
+from drivers.network import Network
 from drivers.slcan import FastSlcanBus
+from sim_backend.network import SimNetwork
 
 
 @pytest.fixture
@@ -85,6 +88,34 @@ def test_heartbeat_and_emcy_make_the_health(net: LegNetwork) -> None:
     assert any("leg 5" in p and "0x8611" in p for p in problems)
     net.notify(cp.EMCY_BASE + 0x15, cp.encode_emcy(cp.Emcy(0, 0)), 0.0)
     assert not {n.node_id: n for n in net.health().nodes}[0x15].emcy_active
+
+
+def test_problems_list_exactly_what_check_health_raises(net: LegNetwork) -> None:
+    net.notify(cp.EMCY_BASE + 0x15, cp.encode_emcy(cp.Emcy(0x8611, 0x21)), 0.0)
+    net.notify(cp.drive_status_id(1), cp.encode_drive_status(int(cp.DriveState.FAULT), 1.0), 0.0)
+    problems = net.health().problems(math.inf)
+    with pytest.raises(NodeFault) as err:
+        net.check_health(math.inf)
+    assert err.value.node_id == 0x12 and problems == [str(err.value), "drive of leg 5 (node 0x15): EMCY 0x8611 "
+                                                      "register 0x21; fix the cause, then reset_faults()"]
+
+
+def test_host_and_simulator_share_one_network_shim(caplog: pytest.LogCaptureFixture) -> None:
+    sent: list[tuple[int, bytes]] = []
+    sim = SimNetwork(lambda can_id, data: sent.append((can_id, data)), lambda: 0)
+    assert isinstance(sim, Network) and issubclass(LegNetwork, Network)
+    got: list[tuple[int, bytes]] = []
+    sim.subscribe(0x123, lambda can_id, data, _t: got.append((can_id, bytes(data))))
+
+    def broken(can_id: int, data: bytearray, timestamp: float) -> None:
+        raise ZeroDivisionError("injected")
+
+    sim.subscribe(0x123, broken)
+    with caplog.at_level(logging.ERROR):
+        sim.notify(0x123, b"\x01", 0.0)
+    sim.send_message(0x321, [2, 3])
+    assert got == [(0x123, b"\x01")] and sent == [(0x321, b"\x02\x03")]
+    assert "ZeroDivisionError" in caplog.text and "Traceback" in caplog.text
 
 
 def test_setpoints_and_control_words_on_the_wire() -> None:

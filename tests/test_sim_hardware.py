@@ -4,6 +4,7 @@ they would to the real ones."""
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Iterator
 
@@ -14,6 +15,8 @@ import pytest
 from drivers import CMM, HeartbeatLost, LegNetwork, NodeFault, StaleReadingError
 from drivers import can_protocol as cp
 from tests.transports import Rig
+
+LIVE_S = 5.0  # how long a wait that must succeed may take: a liveness bound, not a timing figure
 
 
 @pytest.fixture
@@ -28,6 +31,48 @@ def legs(rig: Rig) -> Iterator[LegNetwork]:
         yield net
         net.disable()
     rig.call("clear_faults")
+
+
+class Arrivals:
+    """Which encoders sent a TPDO since it was made; subscribed after LegNetwork's own handler, so it sees a frame
+    only once the freshness bookkeeping has taken it."""
+
+    def __init__(self, legs: LegNetwork) -> None:
+        self._legs = legs
+        self._seen: set[int] = set()
+        self._cond = threading.Condition()
+        for leg in range(cp.LEGS):
+            legs.subscribe(cp.encoder_tpdo_id(leg), self._on_frame)
+
+    def close(self) -> None:
+        """Unsubscribe."""
+        for leg in range(cp.LEGS):
+            self._legs.unsubscribe(cp.encoder_tpdo_id(leg), self._on_frame)
+
+    def _on_frame(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        with self._cond:
+            self._seen.add(can_id - cp.TPDO1_BASE)
+            self._cond.notify_all()
+
+    def wait(self, legs: set[int]) -> None:
+        """Until the encoders of `legs` (1-based) sent a frame."""
+        ids = {cp.ENCODER_NODE_IDS[leg - 1] for leg in legs}
+        with self._cond:
+            assert self._cond.wait_for(lambda: ids <= self._seen, LIVE_S), f"no TPDO from {ids - self._seen}"
+
+
+def stale_after_answers(legs: LegNetwork, answering: set[int]) -> StaleReadingError:
+    """SYNC; once the encoders of `answering` (1-based) have sent their frame for it, the readings of that
+    SYNC are complete, so waiting for all six ends at once: ordering and causality, no millisecond bound."""
+    arrivals = Arrivals(legs)  # the caller waited for the answers of every earlier SYNC: none is on the way
+    try:
+        t = legs.send_sync()
+        arrivals.wait(answering)
+    finally:
+        arrivals.close()
+    with pytest.raises(StaleReadingError) as err:
+        legs.wait_fresh(t, timeout_s=0.0)
+    return err.value
 
 
 def run_cycles(legs: LegNetwork, setpoints: np.ndarray, seconds: float, hz: float = 500.0) -> np.ndarray:
@@ -48,10 +93,11 @@ def test_sdo_nmt_and_readings_match_the_true_legs(rig: Rig, legs: LegNetwork) ->
     assert "servo-valve drive" in legs.device_name(cp.DRIVE_NODE_IDS[5])
     legs.set_heartbeat_time(50)
     legs.set_heartbeat_time(cp.HEARTBEAT_MS)
-    readings = legs.sync_and_wait(timeout_s=0.05)
+    t = legs.send_sync()
+    readings = legs.wait_fresh(t, timeout_s=LIVE_S)
     truth = np.array(rig.call("true_readings"))
     np.testing.assert_allclose(readings.readings_mm, truth, atol=0.005)  # encoder noise 0.5 µm
-    assert np.all(readings.age_s < 0.05)
+    assert np.all(readings.timestamps_ns >= t)  # all six were sampled on this SYNC, none is older
     assert legs.health().problems(0.35) == []
 
 
@@ -73,21 +119,22 @@ def test_enable_setpoints_and_encoders_follow_the_leg_dynamics(rig: Rig, legs: L
 
 
 def test_dropped_and_frozen_encoders_are_stale(rig: Rig, legs: LegNetwork) -> None:
-    legs.sync_and_wait(timeout_s=0.05)
+    legs.sync_and_wait(timeout_s=LIVE_S)
     rig.call("drop_encoder", 3)
-    with pytest.raises(StaleReadingError) as err:
-        legs.sync_and_wait(timeout_s=0.02)
-    assert err.value.legs == (3,)
+    err = stale_after_answers(legs, {1, 2, 4, 5, 6})  # the five others answered: leg 3 is the one missing
+    assert err.legs == (3,)
+    assert len(err.all_ages_s) == 6 and max(err.all_ages_s) == err.ages_s[0]  # the others are fresher
     rig.call("drop_encoder", 3, False)
     rig.call("freeze_encoder", 2)
-    with pytest.raises(StaleReadingError, match="counter frozen") as err:
-        legs.sync_and_wait(timeout_s=0.02)
-    assert err.value.legs == (2,)
+    err = stale_after_answers(legs, {1, 2, 3, 4, 5, 6})  # leg 2 answers too, with its frozen frame
+    assert err.legs == (2,) and "counter frozen" in str(err)
     rig.call("freeze_encoder", 2, False)
-    time.sleep(0.03)
-    with pytest.raises(StaleReadingError):
+    time.sleep(0.03)  # no SYNC meanwhile: every reading is at least 30 ms old
+    with pytest.raises(StaleReadingError) as stale:
         legs.latest_readings(max_age_s=0.02)
-    assert np.all(legs.sync_and_wait(timeout_s=0.05).age_s < 0.05)
+    assert stale.value.legs == (1, 2, 3, 4, 5, 6)  # all six late together: the host paused, not an encoder
+    t = legs.send_sync()
+    assert np.all(legs.wait_fresh(t, timeout_s=LIVE_S).timestamps_ns >= t)  # all six fresh again
 
 
 def test_heartbeat_loss_is_reported(rig: Rig, legs: LegNetwork) -> None:
@@ -122,10 +169,10 @@ def test_emcy_faults_a_drive_until_reset(rig: Rig, legs: LegNetwork) -> None:
 
 
 def test_encoder_alarm_sends_emcy_and_is_not_fresh(rig: Rig, legs: LegNetwork) -> None:
+    legs.sync_and_wait(timeout_s=LIVE_S)
     rig.call("encoder_alarm", 6)
-    with pytest.raises(StaleReadingError, match="alarm") as err:
-        legs.sync_and_wait(timeout_s=0.02)
-    assert err.value.legs == (6,)
+    err = stale_after_answers(legs, {1, 2, 3, 4, 5, 6})  # leg 6 answers, with its alarm bit set
+    assert err.legs == (6,) and "alarm" in str(err)
     health = {n.node_id: n for n in legs.health().nodes}
     assert health[6].emcy_active and health[6].last_emcy is not None
     assert health[6].last_emcy.code == cp.EMCY_POSITION_SENSOR
