@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from hil import logformat as fmt
+from hil.layout import layout_json
 from hil.scene import COLOURS, RigSnapshot, leg_states, platform_points, scene_update
 from kinematics import load_geometry, readings_from_poses
 from tests.helpers import DEFAULT_GEOMETRY
@@ -89,3 +90,18 @@ def test_our_stored_schemas_accept_what_the_official_ones_accept(name: str) -> N
                 "foxglove.PoseInFrame": fmt.pose_in_frame(POSE, 7), "foxglove.Log": fmt.log_event("hello", 7)}
     validate_foxglove(name, examples[name])
     jsonschema.validate(examples[name], fmt.SCHEMAS[name])
+
+
+def test_the_shipped_layout_is_the_generated_one_and_names_only_logged_fields() -> None:
+    shipped = (Path(__file__).parents[1] / "docs" / "foxglove-layout.json").read_text()
+    assert shipped == layout_json(), "regenerate it: python -m hil.layout > docs/foxglove-layout.json"
+    document = json.loads(shipped)
+    assert {k.split("!")[0] for k in document["configById"]} == {"3D", "Plot", "StateTransitions", "RosOut"}
+    paths = [p["value"] for c in document["configById"].values() for p in c.get("paths", [])]
+    assert len(paths) == 12 + 2 + 1
+    for path in paths:
+        topic, _, field = path.partition(".")
+        schema = fmt.SCHEMAS[fmt.TOPIC_SCHEMAS[topic]]
+        assert field.split("[")[0] in schema["properties"], path
+    scene_topics = document["configById"]["3D!0000001"]["topics"]
+    assert fmt.TOPIC_SCENE in scene_topics and all(t in fmt.TOPIC_SCHEMAS for t in scene_topics)
