@@ -3,7 +3,8 @@
 - `plot_pose_errors`: pose error per pose for each model, the paper's Fig. 4 (mm, degrees);
 - `plot_corrections`: the identified parameter corrections with ±σ;
 - `plot_singular_values`: the singular values of the scaled error Jacobian (observability);
-- `write_calibration_figures`: the three for one `stewart calibrate` run.
+- `write_calibration_figures`: the three for one `stewart calibrate` run;
+- `plot_scene`: a SceneUpdate of hil.scene drawn in 3D (the README's picture of the rig).
 """
 
 from __future__ import annotations
@@ -120,3 +121,43 @@ def write_calibration_figures(folder: str | os.PathLike[str], result: Calibratio
     plot_corrections(out / CALIBRATION_FIGURES[1], result)
     plot_singular_values(out / CALIBRATION_FIGURES[2], result)
     return [out / name for name in CALIBRATION_FIGURES]
+
+
+def plot_scene(path: str | os.PathLike[str], update: Mapping[str, Any], title: str = "") -> None:
+    """Render a foxglove.SceneUpdate of hil.scene (lines, spheres, labels; metres) in 3D, for people without Foxglove."""
+    plt = _pyplot()
+    fig = plt.figure(figsize=(7.5, 7.0))
+    ax = fig.add_subplot(projection="3d")
+    everything = []
+    for entity in update["entities"]:
+        for line in entity["lines"]:
+            points = np.array([[p["x"], p["y"], p["z"]] for p in line["points"]])
+            colours = [(c["r"], c["g"], c["b"], c["a"]) for c in line["colors"]] or \
+                [tuple(line["color"].values())] * len(points)
+            if line["type"] == 2:  # LINE_LIST: segments 0-1, 2-3, ...
+                pairs = [(k, k + 1) for k in range(0, len(points) - 1, 2)]
+            else:  # LINE_STRIP, or LINE_LOOP closed
+                pairs = [(k, k + 1) for k in range(len(points) - 1)] + ([(len(points) - 1, 0)] if line["type"] == 1 else [])
+            for a, b in pairs:
+                ax.plot(*points[[a, b]].T, color=colours[a], linewidth=2.5 if entity["id"] == "legs" else 1.5)
+            everything.append(points)
+        if entity["spheres"]:
+            centres = np.array([[s["pose"]["position"][k] for k in "xyz"] for s in entity["spheres"]])
+            colour = tuple(entity["spheres"][0]["color"].values())
+            ax.scatter(*centres.T, color=colour, s=18, depthshade=False, label=entity["id"])
+            everything.append(centres)
+        for text in entity["texts"]:
+            where = text["pose"]["position"]
+            ax.text(where["x"], where["y"], where["z"], text["text"], fontsize=7, color=tuple(text["color"].values()))
+    cloud = np.vstack(everything)
+    centre, half = cloud.mean(axis=0), float(np.ptp(cloud, axis=0).max()) / 2 * 1.05
+    for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre, strict=True):
+        setter(c - half, c + half)
+    ax.set_xlabel("x, m")
+    ax.set_ylabel("y, m")
+    ax.set_zlabel("z, m")
+    ax.view_init(elev=18, azim=-60)
+    ax.legend(fontsize=7, loc="upper left")
+    ax.set_title(title or "the rig (foxglove.SceneUpdate on /scene)", fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)

@@ -3,7 +3,8 @@
 Drawn from the geometry in use (a calibrated geometry draws the calibrated rig):
 - the base and platform plates (joint circles as line loops, joints as spheres);
 - six legs from base joint to platform joint, coloured by drive state (active, hold, fault, at a stroke limit);
-- the tooling balls: measured by the CMM, and predicted by the geometry at the measured pose, side by side;
+- the tooling balls of the last CMM sample: measured, and predicted by the geometry from that sample's leg
+  readings (FK), side by side; their gap is the geometry's error at that pose;
 - the commanded pose as a translucent ghost platform.
 """
 
@@ -17,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil import logformat as fmt
-from kinematics import Geometry, readings_from_poses, rotation_matrices
+from kinematics import FKError, Geometry, forward_kinematics, readings_from_poses, rotation_matrices
 
 Points = NDArray[np.float64]  # (M, 3) mm
 
@@ -39,7 +40,8 @@ class RigSnapshot:
     measured: NDArray[np.float64] | None  # FK pose, or None before the first reading
     commanded: NDArray[np.float64] | None
     drive_states: Sequence[str | None]  # per leg: a DriveState name ("ENABLED", "HOLD", "FAULT", ...) or None
-    balls_measured: Points | None = None  # base frame, mm
+    balls_measured: Points | None = None  # last CMM sample's balls, base frame, mm
+    sample_readings: NDArray[np.float64] | None = None  # the leg readings of that sample, mm
 
 
 def leg_states(geometry: Geometry, pose: NDArray[np.float64] | None, drive_states: Sequence[str | None]) -> list[str]:
@@ -114,10 +116,16 @@ def scene_update(geometry: Geometry, snapshot: RigSnapshot) -> dict[str, Any]:
                                                                                     strict=True))]
         entities.append(_entity("legs", t, [_line(ends, segments, "unknown", [s for s in states for _ in (0, 1)])],
                                 texts=labels))
-        predicted = platform_points(geometry.balls_platform, snapshot.measured)
-        entities.append(_entity("balls/predicted", t, spheres=_spheres(predicted, BALL_MM, "predicted")))
     if snapshot.balls_measured is not None and len(snapshot.balls_measured):
         entities.append(_entity("balls/measured", t, spheres=_spheres(snapshot.balls_measured, BALL_MM, "measured")))
+        if snapshot.sample_readings is not None:
+            try:
+                pose = forward_kinematics(geometry, snapshot.sample_readings, snapshot.measured)
+            except FKError:
+                pose = None
+            if pose is not None:
+                predicted = platform_points(geometry.balls_platform, pose)
+                entities.append(_entity("balls/predicted", t, spheres=_spheres(predicted, BALL_MM, "predicted")))
     if snapshot.commanded is not None:
         ghost = platform_points(geometry.platform, snapshot.commanded)
         ends = np.empty((12, 3))

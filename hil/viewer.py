@@ -127,6 +127,7 @@ class LogFanout:
         self.writer = writer
         self.live = live
         self.balls_base_mm: np.ndarray | None = None
+        self.sample_readings_mm: np.ndarray | None = None
 
     def log(self, topic: str, payload: Mapping[str, Any], log_time_ns: int | None = None,
             wait_s: float = 0.0) -> bool:
@@ -135,6 +136,7 @@ class LogFanout:
         accepted: bool = self.writer.log(topic, payload, t, wait_s)
         if topic == fmt.TOPIC_SAMPLES and payload.get("balls_base_mm"):
             self.balls_base_mm = np.asarray(payload["balls_base_mm"], dtype=np.float64)
+            self.sample_readings_mm = np.asarray(payload["readings_mm"], dtype=np.float64)
         if self.live is not None:
             self.live.offer(topic, payload, t)
         return accepted
@@ -173,7 +175,8 @@ class ScenePublisher:
         states = [getattr(s, "name", None) for s in self.drive_states()]
         commanded = self.controller.commanded_pose
         return RigSnapshot(time.time_ns(), self.controller.measured_pose,
-                           None if commanded is None else np.asarray(commanded), states, self.log.balls_base_mm)
+                           None if commanded is None else np.asarray(commanded), states, self.log.balls_base_mm,
+                           self.log.sample_readings_mm)
 
     def _run(self) -> None:
         next_t = time.monotonic()

@@ -38,7 +38,10 @@ def entity(update: dict[str, Any], entity_id: str) -> dict[str, Any]:
 
 
 def test_the_scene_draws_six_legs_between_the_joints_in_metres() -> None:
-    snapshot = RigSnapshot(1_000_000_123, POSE, POSE + 1.0, ["ENABLED"] * 6, GEOMETRY.balls_base)
+    sample = np.array([20.0, 10.0, 1810.0, 0.01, 0.0, -0.02])
+    balls = platform_points(GEOMETRY.balls_platform, sample)
+    snapshot = RigSnapshot(1_000_000_123, POSE, POSE + 1.0, ["ENABLED"] * 6, balls,
+                           readings_from_poses(GEOMETRY, sample[None])[0])
     update = scene_update(GEOMETRY, snapshot)
     validate_foxglove("foxglove.SceneUpdate", update)
     legs = entity(update, "legs")["lines"][0]
@@ -51,6 +54,9 @@ def test_the_scene_draws_six_legs_between_the_joints_in_metres() -> None:
     assert {e["id"] for e in update["entities"]} == {"base", "platform", "legs", "balls/predicted", "balls/measured",
                                                       "commanded"}
     assert all(e["frame_id"] == fmt.BASE_FRAME for e in update["entities"])
+    predicted, measured = (np.array([[b["pose"]["position"][k] for k in "xyz"] for b in entity(update, n)["spheres"]])
+                           for n in ("balls/predicted", "balls/measured"))
+    np.testing.assert_allclose(predicted, measured, atol=1e-9)  # the geometry that made the readings: no gap
 
 
 def test_legs_are_coloured_by_drive_state_and_stroke_limit() -> None:
