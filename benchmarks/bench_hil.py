@@ -1,9 +1,12 @@
-"""HIL figures: the 500 Hz loop against a separate sim process with logging on, and the MCAP writer rate."""
+"""HIL figures: the loop against a separate sim process with logging on (500 Hz and 1 kHz), the MCAP writer
+rate, and campaign_completion: default `stewart run --sim` campaigns in a row, how many completed."""
 
 from __future__ import annotations
 
 import io
+import math
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -25,15 +28,18 @@ LOOP_SECONDS = float(os.environ.get("STEWART_BENCH_LOOP_S", "60"))
 BARE_SECONDS = float(os.environ.get("STEWART_BENCH_BARE_S", "30"))
 LOOP_REPEATS = int(os.environ.get("STEWART_BENCH_LOOP_REPEATS", "3"))
 RATE_HZ = 500.0  # of the loop and of the empty loops that measure the machine
+CAMPAIGNS = int(os.environ.get("STEWART_BENCH_CAMPAIGNS", "10"))
+BUSY_BESIDE = os.environ.get("STEWART_BENCH_BUSY", "") not in ("", "0")  # a busy loop beside the campaigns
+REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-def bare_loop(seconds: float) -> tuple[float, float]:
-    """The machine's own floor: an empty 500 Hz sleep/spin loop on this thread (no I/O, no other threads).
+def bare_loop(seconds: float, rate_hz: float = RATE_HZ) -> tuple[float, float]:
+    """The machine's own floor: an empty sleep/spin loop at `rate_hz` on this thread (no I/O, no other threads).
 
     Returns (p99 lateness µs, % of cycles more than a period late).
     """
-    timer = CycleTimer(RATE_HZ, ControllerConfig.spin_us)
-    late = np.array([timer.wait().lateness_ns for _ in range(int(seconds * RATE_HZ))]) / 1e3
+    timer = CycleTimer(rate_hz, ControllerConfig.spin_us)
+    late = np.array([timer.wait().lateness_ns for _ in range(int(seconds * rate_hz))]) / 1e3
     over = np.sum(late > timer.period_ns / 1e3) + timer.skipped
     return float(np.percentile(late, 99)), float(100.0 * over / (len(late) + timer.skipped))
 
@@ -80,18 +86,18 @@ def machine_floor() -> dict[str, float]:
     return figures
 
 
-def loop_once() -> dict[str, float]:
-    """One run: 30 s of the empty loop (the machine's own floor), then 60 s of the 500 Hz loop, moving, logging
-    everything, sim over slcan-pty in its own process."""
+def loop_once(rate_hz: float = RATE_HZ) -> dict[str, float]:
+    """One run: 30 s of the empty loop (the machine's own floor), then 60 s of the loop at `rate_hz`, moving,
+    logging everything, sim over slcan-pty in its own process. Keys for 500 Hz; `loop_1khz` renames them."""
     geometry = load_geometry(default_geometry_path())
     scheduling = enable_realtime(DEFAULT_PRIORITY)
-    bare_p99, bare_overrun = bare_loop(BARE_SECONDS)
+    bare_p99, bare_overrun = bare_loop(BARE_SECONDS, rate_hz)
     with tempfile.TemporaryDirectory() as folder, \
             SimProcess(seed=0, extra_args=("--realtime", str(DEFAULT_PRIORITY))) as endpoints, \
             open_hardware(endpoints) as (_bus, legs, _cmm), \
             LogWriter(Path(folder) / "loop.mcap") as log:
-        config = ControllerConfig(rate_hz=RATE_HZ, stale_cycles=10**9, overrun_limit=10**9,  # measure only
-                                  tracking_error_mm=1e9)
+        config = ControllerConfig(rate_hz=rate_hz, stale_cycles=10**9, tracking_error_mm=1e9,  # measure only
+                                  heartbeat_timeout_s=math.inf, max_stalls_per_min=10**9, max_stall_s=math.inf)
         with Controller(legs, geometry, log, config, keep_timing=True) as controller:
             controller.enable()
             time.sleep(1.0)
@@ -129,18 +135,63 @@ def loop_once() -> dict[str, float]:
     return figures
 
 
-def loop() -> dict[str, float]:
+def loop(rate_hz: float = RATE_HZ) -> dict[str, float]:
     """Medians over `STEWART_BENCH_LOOP_REPEATS` runs (default 3) of `loop_once`; the overrun range too.
 
     Overruns are cycles whose work ended after the next deadline plus deadlines skipped whole (a stall of the
-    process). The empty loop's figure, measured in the same run, is the machine's own floor.
+    process). The empty loop's figure, measured in the same run, is the machine's own floor; the two ratios
+    against it are per run, then their median.
     """
-    runs = [loop_once() for _ in range(LOOP_REPEATS)]
+    runs = [loop_once(rate_hz) for _ in range(LOOP_REPEATS)]
+    for run in runs:
+        run["loop_overrun_ratio_vs_bare"] = run["loop_overrun_pct"] / max(run["loop_bare_overrun_pct"], 1e-9)
+        run["loop_p99_ratio_vs_bare"] = run["loop_500hz_p99_late_us"] / max(run["loop_bare_p99_late_us"], 1e-9)
     figures = {key: float(np.median([run[key] for run in runs])) for key in runs[0]}
     overruns = [run["loop_overrun_pct"] for run in runs]
     figures.update(loop_overrun_min_pct=min(overruns), loop_overrun_max_pct=max(overruns),
                    loop_runs=float(len(runs)))
     return figures
+
+
+def loop_1khz() -> dict[str, float]:
+    """`loop` at 1 kHz (empty loop at 1 kHz too); the same figures, named loop_1khz_*."""
+    return {"loop_1khz_" + key.replace("loop_500hz_", "loop_").removeprefix("loop_"): value
+            for key, value in loop(1000.0).items()}
+
+
+def campaign_completion() -> dict[str, float]:
+    """`STEWART_BENCH_CAMPAIGNS` (10) default `stewart run --sim` campaigns in a row, each in its own process:
+    how many completed, the host stalls ridden through, the longest, and the poses measured again (from each
+    run's log). `STEWART_BENCH_BUSY=1` runs a busy loop beside them."""
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if BUSY_BESIDE else None
+    completed, stalls, repeated, longest_ms, seconds = 0, 0, 0, 0.0, []
+    try:
+        with tempfile.TemporaryDirectory() as folder:
+            for k in range(CAMPAIGNS):
+                log = Path(folder) / f"run{k}.mcap"
+                start = time.monotonic()
+                result = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--sim", "-o", str(log),
+                                         "--no-progress"], capture_output=True, text=True, cwd=REPO_ROOT)
+                seconds.append(time.monotonic() - start)
+                completed += result.returncode == 0
+                events = [m.payload.get("message", "") for m in fmt.read_log(log).topic(fmt.TOPIC_EVENTS)] \
+                    if log.exists() else []
+                lengths = [float(m.group(1)) for e in events
+                           if (m := re.match(r"host stall ridden through: ([0-9.]+) ms", e))]
+                stalls += len(lengths)
+                longest_ms = max([longest_ms, *lengths])
+                repeated += sum(1 for e in events if "a host stall fell into its settle or measurement" in e)
+                tail = (result.stderr.strip().splitlines() or [""])[-1]
+                print(f"[campaign {k + 1}: exit {result.returncode}, {seconds[-1]:.0f} s, {len(lengths)} stalls "
+                      f"ridden, longest {max(lengths, default=0.0):.1f} ms; {tail[:160]}]", file=sys.stderr)
+    finally:
+        if busy is not None:
+            busy.kill()
+            busy.wait()
+    return {"campaigns_run": float(CAMPAIGNS), "campaigns_completed": float(completed),
+            "campaign_stalls_ridden": float(stalls), "campaign_longest_stall_ms": longest_ms,
+            "campaign_poses_repeated": float(repeated), "campaign_seconds_p50": float(np.median(seconds)),
+            "campaign_busy_loop_beside": float(BUSY_BESIDE)}
 
 
 def mcap_write() -> dict[str, float]:
@@ -169,7 +220,8 @@ def mcap_write() -> dict[str, float]:
             "mcap_write_ratio_vs_bare": float(np.median(rates) / np.median(bare))}
 
 
-BENCHMARKS = {"loop": loop, "machine_floor": machine_floor, "mcap_write": mcap_write}
+BENCHMARKS = {"loop": loop, "loop_1khz": loop_1khz, "machine_floor": machine_floor, "mcap_write": mcap_write,
+              "campaign_completion": campaign_completion}
 
 if __name__ == "__main__" and sys.argv[1:2] == ["--stall-probe"]:  # one process of `machine_floor`
     for stall_start, stall_end in stall_probe(int(sys.argv[2]), float(sys.argv[3])):

@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("names", nargs="*", help="benchmark groups: " + ", ".join(sorted(groups)))
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     args = parser.parse_args(argv)
-    long_running = {"soak"}
+    long_running = {"soak", "campaign_completion"}  # 10 and ~16 minutes
     names = args.names or [n for n in sorted(groups) if n not in long_running]
     unknown = [n for n in names if n not in groups]
     if unknown:

@@ -3,7 +3,10 @@
 `run_campaign` drives a running `Controller` and a `drivers.cmm.CMM`; every sample goes to the MCAP log as a
 `stewart.CalibrationSample` (see hil.logformat) the moment it is taken, so a killed run keeps it. A failed CMM
 measurement is retried, then the pose is skipped with the reason logged; an unreachable pose is refused and
-skipped. `resume_log` prepares `--resume`: it keeps the samples already taken and says which poses are left.
+skipped. A host stall of the loop during a pose's settle or measurement does not end the campaign: the
+controller rides it through, and the pose is settled and measured again (a sample is only taken after a
+settle window with no stall in it). `resume_log` prepares `--resume`: it keeps the samples already taken and
+says which poses are left.
 """
 
 from __future__ import annotations
@@ -49,7 +52,8 @@ class CampaignConfig:
     ball_sigma_mm: float = 0.005  # the CMM's 1-sigma per coordinate, for the pose covariances
     registration_measurements: int = 3
     reset_pause_s: float = 0.5
-    fault_resets: int = 0  # faults the campaign may reset on its own (then it retries the pose); 0 on a real rig
+    fault_resets: int = 0  # device faults the campaign may reset on its own, retrying the pose; 0 on a real rig
+    max_pose_repeats: int = 10  # a pose whose measurement host stalls spoil more often than this is skipped
 
 
 @dataclass
@@ -60,6 +64,7 @@ class CampaignResult:
     skipped: dict[int, str] = field(default_factory=dict)
     interrupted: str = ""
     measured: dict[int, Pose] = field(default_factory=dict)  # pose id -> CMM-fitted pose (mm, rad)
+    repeated: int = 0  # settle-and-measure rounds done again because a host stall fell into them
 
 
 def ball_array(measured: dict[str, NDArray[np.float64]], prefix: str, count: int) -> tuple[NDArray[np.float64],
@@ -148,11 +153,12 @@ def run_campaign(controller: Controller, cmm: CMM, registration: FrameFit, poses
                 result.interrupted = "stop requested"
                 return result
             try:
-                outcome = _visit(controller, cmm, registration, target, pose_id, log, config)
+                outcome = _visit(controller, cmm, registration, target, pose_id, log, config, result)
                 break
             except ControllerError as exc:
                 controller.wait_stopped(1.0)
-                if controller.state != State.FAULT or resets >= config.fault_resets or (stop and stop.is_set()):
+                if (controller.state != State.FAULT or controller.host_fault or resets >= config.fault_resets
+                        or (stop and stop.is_set())):  # the host's timing is no device fault to reset
                     result.interrupted = str(exc)
                     if log is not None:
                         log.event(f"campaign stopped at pose {pose_id}: {exc}", fmt.LOG_ERROR)
@@ -195,22 +201,33 @@ def run_campaign(controller: Controller, cmm: CMM, registration: FrameFit, poses
 
 
 def _visit(controller: Controller, cmm: CMM, registration: FrameFit, target: Pose, pose_id: int,
-           log: LogWriter | None, config: CampaignConfig) -> tuple[FrameFit, NDArray[np.float64],
-                                                                   NDArray[np.float64]] | str:
-    """Move, settle, measure one pose: (fit, mean readings, balls), or the reason it was skipped."""
+           log: LogWriter | None, config: CampaignConfig, result: CampaignResult
+           ) -> tuple[FrameFit, NDArray[np.float64], NDArray[np.float64]] | str:
+    """Move, settle, measure one pose: (fit, mean readings, balls), or the reason it was skipped.
+
+    Settle and measurement are done again when a host stall fell into them (`controller.stalls` changed).
+    """
     try:
         controller.move_to(target)
     except LimitError as exc:
         return str(exc)
-    controller.wait_settled(config.settle_timeout_s)
-    controller.begin_average()  # the readings are averaged over the CMM's own measuring time
-    try:
-        fit, balls, _ = measure_pose(controller, cmm, registration, config, log, pose_id)
-    except (CMMError, CalibrationError) as exc:  # no or unusable balls: the pose is skipped
-        controller.end_average(0)
-        return str(exc)
-    mean, _, _ = controller.end_average(config.min_average_cycles)
-    return fit, mean, balls
+    for _ in range(config.max_pose_repeats + 1):
+        stalls = controller.wait_settled(config.settle_timeout_s)  # a settle window after the last stall
+        controller.begin_average()  # the readings are averaged over the CMM's own measuring time
+        try:
+            fit, balls, _ = measure_pose(controller, cmm, registration, config, log, pose_id)
+        except (CMMError, CalibrationError) as exc:  # no or unusable balls: the pose is skipped
+            controller.end_average(0)
+            return str(exc)
+        mean, _, _ = controller.end_average(config.min_average_cycles)
+        if controller.stalls == stalls:
+            return fit, mean, balls
+        result.repeated += 1
+        if log is not None:
+            log.event(f"pose {pose_id}: a host stall fell into its settle or measurement; settling and "
+                      "measuring it again", fmt.LOG_WARNING)
+    return (f"host stalls spoiled {config.max_pose_repeats + 1} measurements in a row; lower --rate or the "
+            "machine's load")
 
 
 def order_for_travel(poses: Poses, start: Pose, speeds: NDArray[np.float64]) -> NDArray[np.int64]:

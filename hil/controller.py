@@ -74,6 +74,16 @@ class Controller:
         return self.core.fault_reason
 
     @property
+    def stalls(self) -> int:
+        """Host stalls ridden through since start."""
+        return self.core.stalls
+
+    @property
+    def host_fault(self) -> bool:
+        """Whether the latched fault is the host's timing (the stall budget), not a device's."""
+        return self.core.host_fault
+
+    @property
     def measured_pose(self) -> Pose | None:
         """The latest FK pose (mm, rad), or None before the first readings."""
         return self.core.measured_pose
@@ -116,8 +126,12 @@ class Controller:
         """Start a move to `target` (mm, rad); LimitError (nothing sent) if it is unreachable."""
         return self.core.move_to(target)
 
-    def wait_settled(self, timeout_s: float) -> None:
-        """Wait until the move is done and the legs settled for the dwell time; ControllerError on fault/timeout."""
+    def wait_settled(self, timeout_s: float) -> int:
+        """Wait until the move is done and the legs settled for the dwell time; ControllerError on fault/timeout.
+
+        Returns the count of host stalls so far: the settle window lies after the last of them, so a sample
+        is good if the count is the same when it has been taken.
+        """
         core = self.core
         deadline = time.monotonic() + timeout_s
         dwell_ns = round(self.config.settle_dwell_s * 1e9)
@@ -127,7 +141,7 @@ class Controller:
                     raise ControllerError(f"controller stopped while settling: {core.stop_reason}")
                 since = core.settled_since_ns()
                 if since is not None and time.monotonic_ns() - since >= dwell_ns:
-                    return
+                    return core.stalls
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     raise ControllerError(f"platform did not settle within {timeout_s} s "

@@ -3,231 +3,46 @@
 Each cycle, pipelined on the SYNC: take the six readings sampled on the previous cycle's SYNC (waiting at
 most `readings_wait_fraction` of a period for late ones) → SYNC → trajectory set-point at `now_ns` → IK →
 guarded leg set-points → FK (warm start) → measured pose → supervision, settle detection → recorder.
-
-States: IDLE → ENABLED → MOVING ⇄ HOLDING, and STOPPING → FAULT on any fault. A controlled stop
-(IEC 60204-1 category 2) commands the drives to HOLD with power on and sends no more set-points; the fault is
-latched until `reset_fault()`. An operator's stop (`stop(fault=False)`) ends in IDLE with the drives
-holding. Commands may come from any thread (they take `lock`); `update` comes from one (hil.loop, or a test
-with its own clock).
+The states and commands are hil.commands; `update` comes from one thread (hil.loop, or a test with its own
+clock), the commands from any.
 """
 
 from __future__ import annotations
 
-import logging
 import math
-import threading
-from collections import deque
 
 import numpy as np
 
 from drivers.errors import DriverError, StaleReadingError
-from hil.recorder import Recorder
-from hil.states import (
-    STOPPED,
-    UNDER_CONTROL,
-    ControllerConfig,
-    ControllerError,
-    Legs,
-    Logger,
-    LoopStats,
-    Readings,
-    State,
-)
-from hil.supervisor import Supervisor
-from hil.trajectory import PoseMove, plan_move
-from kinematics import FKError, Geometry, forward_kinematics, readings_for_pose, warm_up
+from hil import logformat as fmt
+from hil.commands import VELOCITY_WINDOW, StateMachine, logger
+from hil.states import UNDER_CONTROL, Readings, State
+from hil.trajectory import plan_move
+from kinematics import FKError, LimitError, forward_kinematics, readings_for_pose, warm_up
 from kinematics.pose import Pose, pose_to_display
 
-logger = logging.getLogger("hil.controller")
-VELOCITY_WINDOW = 10  # cycles over which leg velocity is estimated for settling (filters encoder noise)
+RESYNC_TIMEOUT_S = 0.25  # after a stall, at most this long for the platform to reach the held set-point
 
 
-class CycleController:
-    """State machine, trajectory, guards and supervision of one cycle at a time (see the module docstring)."""
-
-    def __init__(self, legs: Legs, geometry: Geometry, log: Logger | None = None,
-                 config: ControllerConfig | None = None, stats: LoopStats | None = None) -> None:
-        self.legs = legs
-        self.geometry = geometry
-        self.log = log
-        self.config = config or ControllerConfig()
-        self.stats = stats or LoopStats()
-        self.recorder = Recorder(log)
-        self.supervisor = Supervisor(self.config)
-        self.lock = threading.Condition()
-        self._state = State.IDLE
-        self._fault_reason = ""
-        self._stop_reason = ""
-        self._stop_fault = False
-        self._move: PoseMove | None = None
-        self._move_start_ns = 0
-        self._commanded: Pose = np.array(geometry.home, dtype=np.float64)
-        self._measured: Pose | None = None
-        self._setpoints: Readings | None = None
-        self._setpoint_deadline_ns = 0
-        self._settled_since_ns: int | None = None
-        self._collector: list[Readings] | None = None
-        self._collect_target = 0
-        self._history: deque[Readings] = deque(maxlen=VELOCITY_WINDOW + 1)
-        self._cycle = 0
-        self._last_sync_ns = 0
-        self._last_deadline_ns = 0
+class CycleController(StateMachine):
+    """One cycle at a time: readings, SYNC, set-points, FK, supervision (see the module docstring)."""
 
     def prepare(self) -> None:
         """Before the first cycle: compile the kinematics and attach the recorder to the bus."""
         warm_up(self.geometry)
         self.recorder.attach(self.legs)
 
-    # --- what the commands and the waits read ------------------------------------------------------------
-
-    @property
-    def state(self) -> State:
-        """The current state."""
-        return self._state
-
-    @property
-    def fault_reason(self) -> str:
-        """Why the controller is in FAULT ('' otherwise)."""
-        return self._fault_reason
-
-    @property
-    def stop_reason(self) -> str:
-        """Why the last controlled stop happened."""
-        return self._stop_reason
-
-    @property
-    def measured_pose(self) -> Pose | None:
-        """The latest FK pose (mm, rad), or None before the first readings."""
-        return None if self._measured is None else self._measured.copy()
-
-    @property
-    def commanded_pose(self) -> Pose:
-        """The current set-point pose (mm, rad)."""
-        return self._commanded.copy()
-
-    @property
-    def last_sync_ns(self) -> int:
-        """`time.monotonic_ns()` of the last SYNC sent (its readings are taken by the next cycle)."""
-        return self._last_sync_ns
-
-    def settled_since_ns(self) -> int | None:
-        """Cycle time (ns) since which the platform has been settled while HOLDING, or None."""
-        return self._settled_since_ns if self._state == State.HOLDING else None
-
-    # --- commands (any thread) -----------------------------------------------------------------------
-
-    def _set_state(self, state: State, reason: str = "", only_from: tuple[State, ...] | None = None) -> bool:
-        """Change state (atomically with the `only_from` check); False when the current state is not allowed."""
-        with self.lock:
-            if only_from is not None and self._state not in only_from:
-                return False
-            previous, self._state = self._state, state
-            if previous != state:  # logged before anyone waiting on the state change wakes up
-                text = f"state {previous.value} -> {state.value}" + (f": {reason}" if reason else "")
-                logger.log(logging.ERROR if state == State.FAULT else logging.INFO, text)
-                self.recorder.state(state.value, previous.value, reason, text, state == State.FAULT)
-            self.lock.notify_all()
-        return True
-
-    def take_over(self) -> None:
-        """IDLE → ENABLED at the measured pose: the drives must already be enabled (Controller.enable)."""
-        with self.lock:
-            if self._measured is None:
-                raise ControllerError("no measured pose yet: run cycles until the readings arrive")
-            self._commanded = self._measured.copy()
-            self._move = None
-            self._setpoints = None
-            self.supervisor.enabled()
-            if not self._set_state(State.ENABLED, "holding the measured pose", only_from=(State.IDLE,)):
-                raise ControllerError(f"enable() interrupted: the controller went to {self._state.value} "
-                                      f"({self._stop_reason})")
-
-    def move_to(self, target: Pose) -> PoseMove:
-        """Start a move to `target` (mm, rad); LimitError (nothing sent) if it is unreachable."""
-        with self.lock:
-            # Not while MOVING: a new move starts at rest, so re-targeting mid-move would step the leg velocity.
-            if self._state not in (State.ENABLED, State.HOLDING):
-                raise ControllerError(f"move_to() needs ENABLED or HOLDING, not {self._state.value}"
-                                      + (f" ({self._fault_reason})" if self._fault_reason else "")
-                                      + ("; wait_settled() first" if self._state == State.MOVING else ""))
-            move = plan_move(self.geometry, self._commanded, np.asarray(target, dtype=np.float64), self.config.limits)
-            self._move = move
-            self._move_start_ns = 0  # the first cycle that sees the move starts it on its deadline
-            self._settled_since_ns = None
-            self._set_state(State.MOVING, f"to {pose_to_display(move.target).round(3).tolist()} "
-                                          f"in {move.duration:.2f} s")
-        return move
-
-    def begin_average(self, max_cycles: int = 100_000) -> None:
-        """Start collecting the fresh readings of every cycle (at most `max_cycles`) while holding."""
-        with self.lock:
-            self._collector = []
-            self._collect_target = max_cycles
-
-    def end_average(self, min_cycles: int = 1) -> tuple[Readings, Readings, int]:
-        """Stop collecting: mean and standard deviation (mm) of the readings and their count."""
-        with self.lock:
-            values = np.array(self._collector or [])
-            self._collector = None
-            state, reason = self._state, self._stop_reason
-        if state in STOPPED:
-            raise ControllerError(f"controller stopped while sampling: {reason}")
-        if len(values) < min_cycles:
-            raise ControllerError(f"only {len(values)} fresh readings while sampling, {min_cycles} needed")
-        return values.mean(axis=0), values.std(axis=0), len(values)
-
-    def stop(self, reason: str, fault: bool = True) -> None:
-        """Controlled stop (category 2): drives HOLD, no more set-points; then FAULT (latched) or IDLE."""
-        with self.lock:
-            if self._state in (State.FAULT, State.IDLE):
-                return
-            if self._state == State.STOPPING:  # a stop is under way: a fault still makes it end in FAULT
-                if fault and not self._stop_fault:
-                    self._stop_fault, self._fault_reason = True, reason
-                return
-            self._move = None
-            self._setpoints = None
-            if self._measured is not None:
-                self._commanded = self._measured.copy()
-            self._stop_reason = reason
-            self._stop_fault = fault
-            if fault:
-                self._fault_reason = reason
-            self._set_state(State.STOPPING, reason)
-        try:
-            self.legs.hold()
-        except Exception:  # the bus may be the fault; the drives also hold on heartbeat loss
-            logger.exception("could not send HOLD to the drives")
-        with self.lock:
-            fault, reason = self._stop_fault, self._fault_reason if self._stop_fault else reason
-            self._set_state(State.FAULT if fault else State.IDLE, reason if fault else f"{reason}; drives holding")
-
-    def reset_fault(self) -> None:
-        """Clear a latched fault: drives reset and disabled, state IDLE (enable() again to move)."""
-        if self._state != State.FAULT:
-            return
-        self.legs.reset_faults()
-        with self.lock:
-            self._fault_reason = ""
-            self._measured = None  # enable() waits for a fresh pose after the reset
-            self.supervisor.reset()
-        self._set_state(State.IDLE, "fault reset")
-
-    def disable(self) -> None:
-        """Drives disabled (valves closed); state IDLE, or FAULT stays latched. Not while moving."""
-        if self._state in (State.MOVING, State.STOPPING):
-            raise ControllerError(f"disable() while {self._state.value}: stop() first")
-        self.legs.disable()
-        if self._state != State.FAULT:
-            self._set_state(State.IDLE, "disabled")
 
     # --- the cycle -------------------------------------------------------------------------------------
 
-    def update(self, now_ns: int) -> None:
-        """One cycle at cycle time `now_ns` (the deadline, ns); never raises: a failure is a controlled stop."""
+    def update(self, now_ns: int, late_ns: int = 0) -> None:
+        """One cycle at cycle time `now_ns` (its deadline, ns), started `late_ns` after it; never raises: a
+        failure is a controlled stop."""
         self._cycle += 1
         try:
+            self._timing(now_ns, late_ns)
             self._update(now_ns)
+            self._stall_ended()
         except Exception as error:  # never let the loop die: stop the platform and keep cycling
             if self._state not in (State.FAULT, State.STOPPING):  # one traceback, not 500 a second
                 logger.exception("control cycle failed")
@@ -235,11 +50,40 @@ class CycleController:
         self._last_deadline_ns = now_ns
 
     def cycle_done(self, deadline_ns: int, index: int, lateness_ns: int, work_ns: int, overrun: bool) -> None:
-        """The loop's report on the cycle just run: timing to the log, overruns to the supervisor."""
-        reason = self.supervisor.cycle_timing(overrun)
+        """The loop's report on the cycle just run: timing to the log, overruns counted (ridden through)."""
+        self.supervisor.cycle_timing(overrun)
         self.recorder.cycle(deadline_ns, index, lateness_ns, work_ns, self.supervisor.overruns_in_a_row)
+
+    def _timing(self, now_ns: int, late_ns: int) -> None:
+        """Host stalls of the loop: ridden through; over the budget, a stop."""
+        last = self._last_deadline_ns
+        behind_ns = (now_ns - last - self.config.period_ns if last else 0) + late_ns
+        self._host_event(self.supervisor.timing(self._cycle, behind_ns, now_ns))
+
+    def _host_event(self, reason: str | None) -> None:
+        """While a stall goes on: hold the set-point, restart the settle window; over the budget, a stop."""
+        if self.supervisor.stalled_now:
+            with self.lock:  # a settle window or a velocity estimate must not span a stall
+                self._settled_since_ns = None
+                self._history.clear()
+                if self._state in UNDER_CONTROL:
+                    self._resync_cycle = self._cycle  # hold the set-point; re-plan once it is over
+                self.lock.notify_all()
         if reason is not None and self._state in UNDER_CONTROL:
+            self._host_fault = True
             self.stop(reason)
+
+    def _stall_ended(self) -> None:
+        supervisor = self.supervisor
+        stall = supervisor.end_cycle()
+        if stall is None:
+            return
+        self.stats.stalls, self.stats.longest_stall_ns = supervisor.stalls, supervisor.longest_stall_ns
+        what = (f"the loop {stall.missed} deadlines behind" if stall.behind_ns else "")
+        if stall.readings_cycles:
+            what += (" and " if what else "") + f"{stall.readings_cycles} cycles without readings"
+        self.recorder.event(f"host stall ridden through: {stall.length_ns(self.config.period_ns) / 1e6:.1f} ms "
+                            f"({what}); {supervisor.stalls} stalls so far", fmt.LOG_WARNING)
 
     def _update(self, now_ns: int) -> None:
         config = self.config
@@ -250,17 +94,19 @@ class CycleController:
         except StaleReadingError as error:
             snapshot = None
             self.stats.stale_cycles += 1
-            reason = self.supervisor.stale(error)
-            if reason is not None and self._state not in (State.FAULT, State.STOPPING):
+            reason, host = self.supervisor.stale(error, self._cycle, now_ns)
+            self._host_event(reason if host else None)
+            if reason is not None and not host and self._state not in (State.FAULT, State.STOPPING):
                 self.stop(reason)
         else:
             self.supervisor.fresh()
         self._last_sync_ns = self.legs.send_sync()
         if self._state in UNDER_CONTROL:
             self._command(now_ns)
-        if self.supervisor.health_due(self._cycle) and self._state != State.FAULT:
+        heartbeat_s = self.supervisor.heartbeat_limit(self._cycle)
+        if heartbeat_s is not None and self._state != State.FAULT:
             try:
-                self.legs.check_health(config.heartbeat_timeout_s)
+                self.legs.check_health(heartbeat_s)
             except DriverError as error:
                 if self._state != State.IDLE:
                     self.stop(f"node fault: {error}")
@@ -282,11 +128,48 @@ class CycleController:
             if self._collector is not None and len(self._collector) < self._collect_target:
                 self._collector.append(readings)
             self.lock.notify_all()
+        if self._resync_cycle is not None and self._cycle > self._resync_cycle:  # readings from after the stall
+            self._resync(pose, readings)
         self._supervise(readings, previous, sync_deadline_ns)
         self.recorder.readings(previous_sync_ns, readings, snapshot.age_s, pose)
 
+    def _resync(self, pose: Pose, readings: Readings) -> None:
+        """After a stall, once the readings show the platform at the set-point held meanwhile: the move goes
+        on, re-planned from rest at the measured pose (bumpless: the next set-point is where the legs are)."""
+        held, since = self._setpoints, self._resync_cycle or 0
+        converged = held is None or float(np.abs(held - readings).max()) <= self.config.settle_error_mm
+        if not converged and self._cycle - since < RESYNC_TIMEOUT_S * self.config.rate_hz:
+            return
+        tripped = getattr(self.legs, "watchdog_tripped", None)  # drivers with the drive-side watchdog
+        if tripped is not None and tripped():
+            self.recorder.event("the drives' watchdog held them during the stall; enabling them again",
+                                fmt.LOG_WARNING)
+            self.legs.enable()
+        with self.lock:
+            self._resync_cycle = None
+            move = self._move
+            if move is None or self._state != State.MOVING:
+                return
+            start = pose if converged else self._commanded  # not there in time: go on from the held set-point
+            try:
+                self._move = plan_move(self.geometry, start, move.target, self.config.limits)
+            except LimitError as error:
+                self._move = None
+                reason = f"the move could not be re-planned after a host stall: {error}"
+            else:
+                self._move_start_ns = 0
+                self._commanded = start.copy()
+                return
+        self.stop(reason)
+
     def _command(self, deadline_ns: int) -> None:
         """Set-point of this cycle's deadline from the trajectory, through IK and the guards, to the drives."""
+        if self._resync_cycle is not None:  # after a stall the drives keep the set-point they hold
+            if self._setpoints is not None:
+                self.legs.send_setpoints(self._setpoints)
+                self._setpoint_deadline_ns = deadline_ns
+                self.recorder.setpoints(deadline_ns, self._setpoints, self._commanded)
+            return
         with self.lock:
             move = self._move
             if move is not None:

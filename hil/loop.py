@@ -24,7 +24,7 @@ logger = logging.getLogger(__name__)
 class Cycle(Protocol):
     """What the loop drives (hil.cycle.CycleController)."""
 
-    def update(self, now_ns: int) -> None: ...
+    def update(self, now_ns: int, late_ns: int = ...) -> None: ...
 
     def cycle_done(self, deadline_ns: int, index: int, lateness_ns: int, work_ns: int, overrun: bool) -> None: ...
 
@@ -71,7 +71,7 @@ class ControlLoop:
         stats, cycle = self.stats, self.cycle
         while not self._stop.is_set():
             tick = timer.wait()
-            cycle.update(tick.deadline_ns)
+            cycle.update(tick.deadline_ns, tick.lateness_ns)
             work_ns = time.monotonic_ns() - tick.deadline_ns
             overrun = work_ns > period_ns
             stats.cycles += 1

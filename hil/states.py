@@ -45,7 +45,7 @@ class ControllerConfig:
 
     rate_hz: float = 500.0
     stale_cycles: int = 5  # controlled stop after this many cycles in a row without fresh readings
-    overrun_limit: int = 10  # controlled stop after this many overruns in a row
+    overrun_limit: int = 10  # deprecated, ignored: overruns are host-timing events, ridden through
     heartbeat_timeout_s: float = 0.35
     health_every: int = 5  # cycles between node-health checks
     tracking_error_mm: float = 40.0  # |set-point − reading| bound on any leg (the servo lag at speed is ~8 mm)
@@ -54,6 +54,12 @@ class ControllerConfig:
     settle_dwell_s: float = 0.05
     readings_wait_fraction: float = 0.25  # of the period, waiting for late readings of the previous SYNC
     spin_us: float = 100.0  # busy-wait before each deadline (SCHED_FIFO wakes within tens of µs)
+    late_fraction: float = 0.5  # a cycle this late (of a period, skipped deadlines included) is late
+    stall_periods: float = 5.0  # a cycle this many periods late is a host stall: hold, re-plan, measure again
+    stall_recovery_cycles: int = 10  # after a late cycle: six late readings are the host's, health checks wait
+    all_stale_timeout_s: float = 0.2  # all six readings late while on time: a stall this long, then a fault
+    max_stalls_per_min: int = 30  # more stalls than this in a minute stop the platform (host timing)
+    max_stall_s: float = 2.0  # a loop behind its deadlines this long without a break stops it (host timing)
     limits: MotionLimits = field(default_factory=MotionLimits)
 
     @property
@@ -77,6 +83,8 @@ class LoopStats:
     max_lateness_ns: int = 0
     stale_cycles: int = 0
     fk_failures: int = 0
+    stalls: int = 0  # host stalls ridden through (hil.supervisor)
+    longest_stall_ns: int = 0
     lateness_ns: list[int] = field(default_factory=list)
     work_ns: list[int] = field(default_factory=list)
 

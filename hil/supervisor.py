@@ -1,4 +1,12 @@
-"""The supervisor: decides, cycle by cycle, whether what the controller saw is a fault (and says why).
+"""The supervisor: decides, cycle by cycle, what is a device fault and what is a host-timing event.
+
+Device faults end in a latched controlled stop: EMCY, a lost heartbeat, one encoder stale or in alarm while
+the others are fresh, tracking error, FK failure, a limit. Host-timing events do not: a late cycle
+(`late_fraction` of a period or more behind, skipped deadlines included), a stall (`stall_periods` periods
+or more behind, or as many cycles with no reading from any of the six encoders while the loop is on time,
+for up to `all_stale_timeout_s`), and all six readings late together within `stall_recovery_cycles` after a late
+cycle. They are counted, a stall's length is logged, and the controller rides them through; more than
+`max_stalls_per_min` stalls in a minute, or one that lasts `max_stall_s`, stop it.
 
 It holds no thread, sends nothing and never stops the platform itself: each check returns the reason for a
 controlled stop, or None. The controller (hil.cycle) acts on it.
@@ -6,38 +14,147 @@ controlled stop, or None. The controller (hil.cycle) acts on it.
 
 from __future__ import annotations
 
+import math
+from collections import deque
+from dataclasses import dataclass
+
 import numpy as np
 
 from drivers.errors import StaleReadingError
 from hil.states import ControllerConfig, Readings
 
+LEGS = 6
+MINUTE_NS = 60_000_000_000
+
+
+@dataclass
+class Stall:
+    """One host stall: when it began (cycle time, ns), how far behind the loop fell (ns, summed), the deadlines
+    it missed, and the cycles with no reading from any encoder while the loop was on time."""
+
+    start_ns: int
+    behind_ns: int = 0
+    missed: int = 0
+    readings_cycles: int = 0
+    ended: bool = False
+
+    def length_ns(self, period_ns: int) -> int:
+        """How long the stall held the platform up (ns)."""
+        return self.behind_ns + self.readings_cycles * period_ns
+
 
 class Supervisor:
-    """Fault decisions on stale readings, overruns and tracking error, with their counters."""
+    """Fault decisions and host-stall bookkeeping (see the module docstring)."""
 
     def __init__(self, config: ControllerConfig) -> None:
         self.config = config
         self.stale_in_a_row = 0
+        self.all_stale_in_a_row = 0  # cycles without any of the six readings while the loop was on time
         self.overruns_in_a_row = 0
+        self.stalls = 0  # host stalls ridden through since start
+        self.longest_stall_ns = 0
+        self.host_stale_cycles = 0  # cycles whose six readings were all late right after a late cycle
+        self.stall: Stall | None = None  # the stall in progress, or the last one
+        self.stalled_now = False  # a stall goes on in this cycle
+        self._recover_until = 0  # cycle number up to which late readings count as the host's
+        self._health_cycle = 0  # the last cycle whose heartbeats were checked
+        self._recent: deque[int] = deque()  # start times of the stalls of the last minute (ns)
+
+    # --- host timing -----------------------------------------------------------------------------------
+
+    def timing(self, cycle: int, behind_ns: int, now_ns: int) -> str | None:
+        """This cycle started `behind_ns` after its due time; a stop reason if that breaks the stall budget."""
+        config = self.config
+        if behind_ns >= config.late_fraction * config.period_ns:
+            self._recover_until = cycle + config.stall_recovery_cycles
+        if behind_ns >= config.stall_periods * config.period_ns:
+            return self._stalled(now_ns, behind_ns=behind_ns)
+        return None
+
+    def _stalled(self, now_ns: int, behind_ns: int = 0, readings: bool = False) -> str | None:
+        """A stall begins or goes on in this cycle; the budget is checked when one begins."""
+        config, period = self.config, self.config.period_ns
+        self.stalled_now = True
+        stall, reason = self.stall, None
+        if stall is None or stall.ended:
+            stall = self.stall = Stall(now_ns)
+            self.stalls += 1
+            self._recent.append(now_ns)
+            while self._recent and self._recent[0] <= now_ns - MINUTE_NS:
+                self._recent.popleft()
+            reason = self._over_budget()
+        stall.behind_ns += behind_ns
+        stall.missed += behind_ns // period
+        stall.readings_cycles += readings
+        if reason is None and now_ns - stall.start_ns > config.max_stall_s * 1e9:
+            reason = self._host_message(f"the control loop has been held up for "
+                                        f"{(now_ns - stall.start_ns) / 1e9:.1f} s without a break")
+        return reason
+
+    def end_cycle(self) -> Stall | None:
+        """At the end of every cycle: the stall that ended (no stall went on in this cycle), or None."""
+        stalled, self.stalled_now = self.stalled_now, False
+        stall = self.stall
+        if stalled or stall is None or stall.ended:
+            return None
+        stall.ended = True
+        self.longest_stall_ns = max(self.longest_stall_ns, stall.length_ns(self.config.period_ns))
+        return stall
+
+    def recovering(self, cycle: int) -> bool:
+        """Whether `cycle` is within `stall_recovery_cycles` of a late cycle (or in one)."""
+        return cycle <= self._recover_until
+
+    def _over_budget(self) -> str | None:
+        budget, count = self.config.max_stalls_per_min, len(self._recent)
+        if count <= budget:
+            return None
+        return self._host_message(f"{count} stalls of the control loop in the last minute (budget {budget}; "
+                                  f"the longest so far {self.longest_stall_ns / 1e6:.1f} ms)")
+
+    def _host_message(self, what: str) -> str:
+        return (f"host timing: {what}: this machine could not hold {self.config.rate_hz:g} Hz. Try a lower "
+                "--rate, real-time priority (--realtime, as root or with CAP_SYS_NICE), or fewer other loads on "
+                "this machine; then --resume")
+
+    # --- readings --------------------------------------------------------------------------------------
 
     def fresh(self) -> None:
         """All six readings of the last SYNC arrived."""
         self.stale_in_a_row = 0
+        self.all_stale_in_a_row = 0
 
-    def stale(self, error: StaleReadingError) -> str | None:
-        """No fresh readings this cycle: a stop after `stale_cycles` cycles in a row."""
+    def stale(self, error: StaleReadingError, cycle: int, now_ns: int) -> tuple[str | None, bool]:
+        """No fresh readings this cycle: (a stop reason or None, whether it is the host's timing).
+
+        All six late right after a late cycle: the host's, ridden through. All six late while the loop is on
+        time: a stall of the link (the simulator, the adapter, the receive thread), ridden through for up to
+        `all_stale_timeout_s`, then a device fault. Any other stale set: `stale_cycles` in a row, a fault.
+        """
+        config = self.config
+        if len(error.legs) == LEGS:
+            if self.recovering(cycle):
+                self.host_stale_cycles += 1  # neither counted nor forgiven
+                return None, False
+            self.all_stale_in_a_row += 1
+            count, first = self.all_stale_in_a_row, round(config.stall_periods)
+            if count >= config.all_stale_timeout_s * config.rate_hz:
+                return (f"stale encoder data from all six encoders for {count} cycles while the loop was on "
+                        f"time: the bus, the adapter or the encoders' supply: {error}"), False
+            if count < first:  # late readings, as any bus has now and then: not yet a stall
+                return None, False
+            reason = self._stalled(now_ns, readings=True)
+            if count == first and self.stall is not None:
+                self.stall.readings_cycles += first - 1  # the cycles before it became a stall
+            return reason, reason is not None
         self.stale_in_a_row += 1
-        if self.stale_in_a_row >= self.config.stale_cycles:
-            return f"stale encoder data for {self.stale_in_a_row} cycles: {error}"
-        return None
+        if self.stale_in_a_row >= config.stale_cycles:
+            return f"stale encoder data for {self.stale_in_a_row} cycles: {error}", False
+        return None, False
 
-    def cycle_timing(self, overrun: bool) -> str | None:
-        """A cycle ended; `overrun`: its work ended after the next deadline. A stop after `overrun_limit`."""
+    def cycle_timing(self, overrun: bool) -> None:
+        """A cycle ended; `overrun`: its work ended after the next deadline (counted and logged, ridden)."""
         self.overruns_in_a_row = self.overruns_in_a_row + 1 if overrun else 0
-        if self.overruns_in_a_row >= self.config.overrun_limit:
-            return (f"{self.overruns_in_a_row} cycle overruns in a row "
-                    f"(period {self.config.period_ns / 1e6:.2f} ms)")
-        return None
 
     def tracking(self, setpoints: Readings, readings: Readings) -> tuple[float, str | None]:
         """The worst |set-point − reading| (mm), and a stop reason when it exceeds the bound."""
@@ -48,12 +165,23 @@ class Supervisor:
             return worst, f"tracking error {worst:.2f} mm on leg {leg} exceeds {self.config.tracking_error_mm} mm"
         return worst, None
 
-    def health_due(self, cycle: int) -> bool:
-        """Whether node health is checked on this cycle (every `health_every` cycles)."""
-        return cycle % self.config.health_every == 0
+    def heartbeat_limit(self, cycle: int) -> float | None:
+        """On every `health_every`-th cycle, the heartbeat age (s) to check node health with; None otherwise.
+
+        Right after a late cycle the receive thread is still catching up with the heartbeats that came
+        meanwhile: their age is not checked (EMCY, drive faults and bus errors are), unless it went unchecked
+        for twice the recovery window (a heartbeat loss is then found at most that much later).
+        """
+        config = self.config
+        if cycle % config.health_every:
+            return None
+        if self.recovering(cycle) and cycle - self._health_cycle < 2 * config.stall_recovery_cycles:
+            return math.inf
+        self._health_cycle = cycle
+        return config.heartbeat_timeout_s
 
     def enabled(self) -> None:
-        """The platform is taken over: start-up transients of the IDLE cycles do not count."""
+        """The platform is taken over."""
         self.overruns_in_a_row = 0
 
     def reset(self) -> None:

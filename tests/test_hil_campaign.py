@@ -1,11 +1,15 @@
 """Campaigns on the simulator, in-process on the virtual bus and as a separate process over slcan-pty:
-the samples in the log identify the hidden true geometry within the noise."""
+the samples in the log identify the hidden true geometry within the noise; a stall of the loop during a
+measurement is ridden through and that pose measured again. Default thresholds, no fault resets: the
+campaigns complete because the controller rides host stalls through, not because they try again."""
 
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import jsonschema
 import numpy as np
@@ -13,12 +17,15 @@ import pytest
 from mcap.reader import make_reader
 
 from calibration.identify import identify
+from drivers.cmm import CMMMeasurement
 from hil import logformat as fmt
-from hil.campaign import CampaignConfig, CampaignError
-from hil.controller import ControllerConfig
+from hil.campaign import CampaignConfig, CampaignError, register_cmm, run_campaign
+from hil.controller import Controller, ControllerConfig, State
+from hil.cycle import CycleController
 from hil.demo import calibration_poses
+from hil.logwriter import LogWriter
 from hil.run import run_session
-from hil.session import Endpoints, SimProcess
+from hil.session import Endpoints, SimProcess, open_hardware
 from kinematics import Geometry, forward_kinematics_batch, load_geometry, readings_from_poses
 from sim_backend.plant import PlantConfig
 from sim_backend.simulator import SimConfig, Simulator
@@ -26,8 +33,8 @@ from tests.helpers import DEFAULT_GEOMETRY
 
 NOMINAL = load_geometry(DEFAULT_GEOMETRY)
 POSES = calibration_poses(NOMINAL, 12, seed=4)
-CONFIG = ControllerConfig(stale_cycles=25, overrun_limit=50)
-CAMPAIGN = CampaignConfig(fault_resets=3)
+CONFIG = ControllerConfig()
+CAMPAIGN = CampaignConfig()
 
 
 @pytest.fixture(params=["virtual", "slcan-process"])
@@ -112,3 +119,62 @@ def load_geometry_text(text: str, folder: Path) -> Geometry:
     path = folder / "from-log.toml"
     path.write_text(text)
     return load_geometry(path)
+
+
+class StallingCycle:
+    """The controller's cycle, with one pause of the loop thread on demand: a host stall, made on purpose."""
+
+    def __init__(self, core: CycleController) -> None:
+        self.core = core
+        self.pause_s = 0.0
+
+    def update(self, now_ns: int, late_ns: int = 0) -> None:
+        """The cycle; first the pause, if one was asked for (the next cycle then starts that much late)."""
+        if self.pause_s:
+            pause, self.pause_s = self.pause_s, 0.0
+            time.sleep(pause)
+        self.core.update(now_ns, late_ns)
+
+    def cycle_done(self, *args: Any) -> None:
+        """As the controller's."""
+        self.core.cycle_done(*args)
+
+
+class StallDuringMeasurement:
+    """A CMM whose `stall_at`-th measurement (1-based) pauses the loop as it starts."""
+
+    def __init__(self, cmm: Any, cycle: StallingCycle, stall_at: int) -> None:
+        self.cmm, self.cycle, self.stall_at, self.calls = cmm, cycle, stall_at, 0
+
+    def measure(self) -> CMMMeasurement:
+        """The real measurement, with the loop paused for 60 ms at its start on the chosen call."""
+        self.calls += 1
+        if self.calls == self.stall_at:
+            self.cycle.pause_s = 0.06
+        result: CMMMeasurement = self.cmm.measure()
+        return result
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.cmm, name)
+
+
+def test_a_loop_stall_during_a_measurement_is_ridden_through_and_the_pose_measured_again(tmp_path: Path) -> None:
+    with Simulator(SimConfig(transport="virtual", channel="stall-test", seed=6,
+                             plant=PlantConfig(cmm_time_s=0.1))) as sim, \
+            open_hardware(Endpoints.from_json(sim.endpoints())) as (_bus, legs, cmm), \
+            LogWriter(tmp_path / "run.mcap") as log:
+        controller = Controller(legs, NOMINAL, log, CONFIG)
+        cycle = StallingCycle(controller.core)
+        controller.loop.cycle = cycle
+        with controller:
+            controller.enable()
+            registration = register_cmm(cmm, NOMINAL, CAMPAIGN, log)
+            stalling = StallDuringMeasurement(cmm, cycle, stall_at=2)  # the first measurement of pose 1
+            result = run_campaign(controller, stalling, registration, POSES[:3], [0, 1, 2], log, CAMPAIGN)  # type: ignore[arg-type]
+            assert controller.state == State.HOLDING and controller.stalls >= 1
+    assert result.taken == [0, 1, 2] and not result.interrupted and not result.skipped
+    assert result.repeated >= 1 and stalling.calls == 3 + result.repeated  # pose 1 measured again, at least
+    events = [m.payload["message"] for m in fmt.read_log(tmp_path / "run.mcap").topic(fmt.TOPIC_EVENTS)]
+    assert any("a host stall fell into its settle or measurement; settling and measuring it again" in e
+               for e in events)
+    assert any(e.startswith("host stall ridden through: ") for e in events), events

@@ -24,8 +24,7 @@ from tests.helpers import DEFAULT_GEOMETRY
 from tests.transports import Rig, VirtualRig
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
-# Generous stale/overrun limits: the tests share two cores with the simulator; the fault tests set their own.
-CONFIG = ControllerConfig(stale_cycles=25, overrun_limit=50)
+CONFIG = ControllerConfig()  # the defaults: stalls of this shared machine are ridden through, not tolerated
 
 
 @pytest.fixture
@@ -87,7 +86,7 @@ def test_unreachable_target_is_refused_and_nothing_is_sent(session: tuple[Contro
 FAULTS = {
     "stale encoder": (("drop_encoder", 3), "stale encoder data"),
     "frozen encoder": (("freeze_encoder", 2), "stale encoder data"),
-    "encoder alarm": (("encoder_alarm", 5), "EMCY"),
+    "encoder alarm": (("encoder_alarm", 5), "leg 5"),  # its EMCY, or its alarmed readings: whichever first
     "heartbeat loss": (("stop_heartbeat", cp.DRIVE_NODE_IDS[4]), "heartbeat"),
     "EMCY": (("send_emcy", cp.ENCODER_NODE_IDS[1]), "EMCY"),
 }
@@ -149,7 +148,8 @@ def test_stuck_leg_trips_the_tracking_bound_or_the_drive(rig: Rig, session: tupl
 
 # --- the controller cycle by cycle: `update(now)` with the test's own clock, no loop thread -----------------
 
-PERIOD_NS = CONFIG.period_ns
+PERIOD_NS = ControllerConfig().period_ns
+ALL_LEGS = {1, 2, 3, 4, 5, 6}
 
 
 class Stepper:
@@ -159,10 +159,18 @@ class Stepper:
         self.core, self.legs = core, legs
         self.now_ns = time.monotonic_ns()
         self.silent: set[int] = set()  # legs (1-based) that are not expected to answer a SYNC
+        self.setpoints: list[tuple[int, np.ndarray]] = []  # (cycle time, set-points) of every set-point sent
+        send = legs.send_setpoints
+
+        def record(values: Any) -> None:
+            self.setpoints.append((self.now_ns, np.array(values, dtype=np.float64)))
+            send(values)
+
+        legs.send_setpoints = record  # type: ignore[method-assign,assignment]
 
     def answers_arrived(self, timeout_s: float = 2.0) -> bool:
         """Wait until every leg that should answer the last SYNC has answered (an event, not a pause)."""
-        since, expected = self.core.last_sync_ns, [leg - 1 for leg in range(1, 7) if leg not in self.silent]
+        since, expected = self.core.last_sync_ns, [leg - 1 for leg in ALL_LEGS - self.silent]
         deadline = time.monotonic() + timeout_s
         while since and not all(self.legs.latest_readings().timestamps_ns[expected] >= since):
             if time.monotonic() > deadline:
@@ -171,46 +179,56 @@ class Stepper:
         return True
 
     def step(self, cycles: int = 1, gap_ns: int = 0) -> None:
-        """`cycles` cycles; the first comes `gap_ns` later than its deadline (a stall of the host)."""
+        """`cycles` cycles; the first comes `gap_ns` late (a stall of the host: the loop did not run)."""
         for k in range(cycles):
             assert self.answers_arrived(), "the simulator did not answer the SYNC"
             self.now_ns += PERIOD_NS + (gap_ns if k == 0 else 0)
             self.core.update(self.now_ns)
 
+    def until(self, state: State, most: int = 5000) -> None:
+        """Step until `state` (at most `most` cycles)."""
+        for _ in range(most):
+            if self.core.state == state:
+                return
+            self.step()
+        raise AssertionError(f"not {state.value} after {most} cycles: {self.core.state.value} "
+                             f"({self.core.fault_reason})")
+
+    def silence(self, rig: VirtualRig, legs: set[int], on: bool = True) -> None:
+        """Encoders of `legs` stop (or resume) answering SYNC, from the next SYNC on."""
+        assert self.answers_arrived()
+        for leg in legs:
+            rig.call("drop_encoder", leg, on)
+        self.silent = self.silent | legs if on else self.silent - legs
+
 
 @pytest.fixture
-def stepped() -> Iterator[tuple[Stepper, VirtualRig, list[tuple[int, int]]]]:
-    """An enabled CycleController on the in-process simulator (virtual bus), the rig, and the set-points sent."""
+def cycle_rig() -> Iterator[tuple[VirtualRig, LegNetwork]]:
+    """The in-process simulator (virtual bus) and a leg network on it."""
     rig = VirtualRig(channel="cycle-by-cycle")
-    sent: list[tuple[int, int]] = []  # (CAN id, time.monotonic_ns()) of every frame sent
     try:
         with open_hardware(Endpoints.from_json(rig.endpoints)) as (_bus, legs, _cmm):
             legs.reset_faults()
-            legs.add_frame_tap(lambda direction, can_id, _data, t: sent.append((can_id, t)) if direction == "tx"
-                               else None)
-            core = CycleController(legs, GEOMETRY, None, ControllerConfig())  # the default thresholds
-            core.prepare()
-            stepper = Stepper(core, legs)
-            stepper.step(3)  # IDLE: SYNC, readings, FK
-            assert core.state == State.IDLE and core.measured_pose is not None
-            legs.enable()
-            core.take_over()
-            assert core.state == State.ENABLED
-            yield stepper, rig, sent
-            if core.state in (State.ENABLED, State.HOLDING):
-                core.disable()
+            yield rig, legs
     finally:
         rig.close()
 
 
-def setpoint_frames(sent: list[tuple[int, int]], after_ns: int = 0) -> int:
-    """How many set-point frames (leg 1's RPDO) were sent after `after_ns`."""
-    return sum(1 for can_id, t in sent if can_id == cp.RPDO1_BASE + cp.DRIVE_NODE_IDS[0] and t > after_ns)
+def enabled(legs: LegNetwork, config: ControllerConfig | None = None) -> Stepper:
+    """A CycleController (default thresholds unless `config`) stepped to ENABLED at the measured pose."""
+    core = CycleController(legs, GEOMETRY, None, config or ControllerConfig())
+    core.prepare()
+    stepper = Stepper(core, legs)
+    stepper.step(3)  # IDLE: SYNC, readings, FK
+    assert core.state == State.IDLE and core.measured_pose is not None
+    legs.enable()
+    core.take_over()
+    assert core.state == State.ENABLED
+    return stepper
 
 
-def test_cycle_by_cycle_a_move_ends_on_its_planned_cycle(
-        stepped: tuple[Stepper, VirtualRig, list[tuple[int, int]]]) -> None:
-    stepper, _, sent = stepped
+def test_cycle_by_cycle_a_move_ends_on_its_planned_cycle(cycle_rig: tuple[VirtualRig, LegNetwork]) -> None:
+    stepper = enabled(cycle_rig[1])
     core = stepper.core
     target = GEOMETRY.home + np.array([0.0, 0.0, 10.0, 0.0, 0.0, 0.01])
     move = core.move_to(target)
@@ -220,9 +238,9 @@ def test_cycle_by_cycle_a_move_ends_on_its_planned_cycle(
     stepper.step()
     assert core.state == State.HOLDING
     np.testing.assert_allclose(core.commanded_pose, target, atol=1e-12)
-    before = setpoint_frames(sent)
+    before = len(stepper.setpoints)
     stepper.step(5)
-    assert setpoint_frames(sent) - before == 5  # one set-point per cycle, holding the target
+    assert len(stepper.setpoints) - before == 5  # one set-point per cycle, holding the target
     for _ in range(3000):  # the plant follows in real time; the controller waits for it cycle by cycle
         if (since := core.settled_since_ns()) is not None and stepper.now_ns - since >= 50_000_000:
             break
@@ -233,21 +251,98 @@ def test_cycle_by_cycle_a_move_ends_on_its_planned_cycle(
 
 
 def test_cycle_by_cycle_a_silent_encoder_stops_on_the_kth_stale_cycle(
-        stepped: tuple[Stepper, VirtualRig, list[tuple[int, int]]]) -> None:
-    stepper, rig, sent = stepped
+        cycle_rig: tuple[VirtualRig, LegNetwork]) -> None:
+    rig, legs = cycle_rig
+    stepper = enabled(legs)
     core = stepper.core
     stepper.step(5)
-    assert stepper.answers_arrived()
-    rig.call("drop_encoder", 3)
-    stepper.silent = {3}
+    stepper.silence(rig, {3})
     stepper.step()  # takes the last full set of readings; its SYNC goes unanswered by leg 3
     k = core.config.stale_cycles
     stepper.step(k - 1)
     assert core.state == State.ENABLED and core.supervisor.stale_in_a_row == k - 1
-    stopped_after = time.monotonic_ns()
+    sent = len(stepper.setpoints)
     stepper.step()  # the k-th cycle in a row without leg 3
     assert core.state == State.FAULT and f"stale encoder data for {k} cycles" in core.fault_reason
-    assert "3" in core.fault_reason
+    assert "leg 3" in core.fault_reason and not core.host_fault
     stepper.step(3)
-    assert setpoint_frames(sent, stopped_after) == 0  # latched: nothing after the stop
+    assert len(stepper.setpoints) == sent  # latched: nothing after the stop
     rig.call("clear_faults")
+
+
+def test_cycle_by_cycle_a_host_stall_mid_move_is_ridden_through_and_the_move_resumes_bumplessly(
+        cycle_rig: tuple[VirtualRig, LegNetwork]) -> None:
+    rig, legs = cycle_rig
+    stepper = enabled(legs)
+    core = stepper.core
+    target = GEOMETRY.home + np.array([0.0, 0.0, 30.0, 0.0, 0.0, 0.0])
+    core.move_to(target)
+    stepper.step(40)
+    assert core.state == State.MOVING
+    held = stepper.setpoints[-1][1]
+    stepper.silence(rig, ALL_LEGS)  # the whole machine paused: the simulator does not answer either
+    stepper.step(gap_ns=100_000_000)  # the loop wakes 100 ms late
+    stepper.step()  # all six readings late, right after the loop was late: the host's, not a device's
+    stepper.silence(rig, ALL_LEGS, on=False)
+    assert core.state == State.MOVING and core.supervisor.stale_in_a_row == 0
+    assert core.supervisor.host_stale_cycles == 1 and core.stalls == 1
+    first = len(stepper.setpoints)
+    stepper.until(State.HOLDING)
+    np.testing.assert_allclose(core.commanded_pose, target, atol=1e-12)
+    times = np.array([t for t, _ in stepper.setpoints])
+    sent = np.array([v for _, v in stepper.setpoints])
+    resumed = first + next(k for k, v in enumerate(sent[first:]) if np.abs(v - held).max() > 0)
+    assert np.abs(sent[first - 2:resumed] - held).max() == 0  # the drives kept the set-point they held
+    assert np.abs(sent[resumed] - held).max() <= core.config.settle_error_mm + 1e-6  # no jump on resuming
+    steps = np.abs(np.diff(sent, axis=0)).max(axis=1) / (np.diff(times) / 1e9)
+    assert steps.max() <= core.config.limits.leg_velocity * 1.05  # within the leg rate limit throughout
+    assert core.stats.stalls == 1 and core.stats.longest_stall_ns >= 100_000_000
+
+
+def test_cycle_by_cycle_one_silent_encoder_right_after_a_stall_is_still_a_device_fault(
+        cycle_rig: tuple[VirtualRig, LegNetwork]) -> None:
+    rig, legs = cycle_rig
+    stepper = enabled(legs)
+    core = stepper.core
+    stepper.step(5)
+    stepper.silence(rig, {4})
+    stepper.step(gap_ns=50_000_000)  # a stall, and encoder 4 falls silent at the same time
+    stepper.step(core.config.stale_cycles)  # the other five answer: leg 4 is that encoder, not the host
+    assert core.state == State.FAULT and "stale encoder data" in core.fault_reason and "leg 4" in core.fault_reason
+    assert core.supervisor.host_stale_cycles == 0 and not core.host_fault
+    rig.call("clear_faults")
+
+
+def test_cycle_by_cycle_six_silent_encoders_while_on_time_are_held_through_then_a_device_fault(
+        cycle_rig: tuple[VirtualRig, LegNetwork]) -> None:
+    rig, legs = cycle_rig
+    stepper = enabled(legs)
+    core = stepper.core
+    stepper.step(30)  # well past any recovery window
+    stepper.silence(rig, ALL_LEGS)  # a stall of the link (the simulator's process, the adapter): all six at once
+    stepper.step(20)
+    stepper.silence(rig, ALL_LEGS, on=False)
+    stepper.step(3)
+    assert core.state == State.ENABLED and core.stalls == 1  # ridden through, counted as a stall
+    limit = round(core.config.all_stale_timeout_s * core.config.rate_hz)
+    stepper.silence(rig, ALL_LEGS)  # silent for good: the bus or the encoders' supply
+    stepper.step(limit)
+    assert core.state == State.ENABLED
+    stepper.step()
+    assert core.state == State.FAULT and "stale encoder data from all six encoders" in core.fault_reason
+    assert not core.host_fault
+    rig.call("clear_faults")
+
+
+def test_cycle_by_cycle_more_stalls_than_the_budget_stop_and_say_what_to_try(
+        cycle_rig: tuple[VirtualRig, LegNetwork]) -> None:
+    stepper = enabled(cycle_rig[1], ControllerConfig(max_stalls_per_min=2))
+    core = stepper.core
+    for _ in range(2):
+        stepper.step(gap_ns=10_000_000)
+        stepper.step(20)
+    assert core.state == State.ENABLED and core.stalls == 2  # within the budget: ridden through
+    stepper.step(gap_ns=10_000_000)
+    assert core.state == State.FAULT and core.host_fault
+    assert "3 stalls of the control loop in the last minute (budget 2" in core.fault_reason
+    assert "--rate" in core.fault_reason and "--realtime" in core.fault_reason

@@ -40,7 +40,7 @@ from tests.transports import Rig, VirtualRig
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
 STALE_CYCLES = 5  # k: the default ControllerConfig.stale_cycles
-CONFIG = ControllerConfig(stale_cycles=STALE_CYCLES, overrun_limit=50)
+CONFIG = ControllerConfig(stale_cycles=STALE_CYCLES)
 HOLD = cp.encode_control(cp.CONTROL_HOLD).hex()
 DRIVE_STATUS_IDS = {cp.drive_status_id(leg) for leg in range(cp.LEGS)}
 CONTROL_IDS = {cp.drive_control_id(leg) for leg in range(cp.LEGS)}
@@ -160,42 +160,38 @@ def _analyse(fault: str, buffer: io.BytesIO, inject_ns: int, reference: Referenc
     return FaultFigures(fault, reason, reference_ns, hold_ns, stopped_ns, len(setpoints))
 
 
-def run_fault(rig: Rig, fault: str, config: ControllerConfig = CONFIG, tries: int = 3) -> FaultFigures:
+def run_fault(rig: Rig, fault: str, config: ControllerConfig = CONFIG) -> FaultFigures:
     """Enable the controller on `rig`, inject `fault` while holding, wait for the latched stop, measure it.
 
-    A stop that happened before the injection (a stall of this 2-core machine read as stale data) is not
-    the injected fault: the run is repeated, at most `tries` times.
+    Once, with no retry: a stall of this shared machine before the injection is the host's, ridden through.
     """
     inject, reference, expected = EXTRA_FAULTS.get(fault) or FAULTS[fault]
-    for _ in range(tries):
-        rig.call("clear_faults")
-        buffer = io.BytesIO()
-        with open_hardware(Endpoints.from_json(rig.endpoints)) as (_bus, legs, _cmm):
-            legs.reset_faults()
-            log = LogWriter(buffer)
-            controller = Controller(legs, GEOMETRY, log, config)
-            with controller:
-                controller.enable()
-                controller.move_to(GEOMETRY.home + np.array([0.0, 0.0, 20.0, 0.0, 0.0, 0.0]))
-                controller.wait_settled(5.0)
-                time.sleep(0.05)
-                before = controller.state
-                inject_ns = inject(rig, legs)
-                deadline = time.monotonic() + 3.0
-                while controller.state != State.FAULT and time.monotonic() < deadline:
-                    time.sleep(0.005)
-                reason = controller.fault_reason
-                state = controller.state
-                time.sleep(0.1)  # the drives' HOLD status frames reach the log
-            log.finish()
-            legs.reset_faults()
-        rig.call("clear_faults")
-        if before != State.HOLDING:
-            continue
-        assert state == State.FAULT, f"{fault}: no controlled stop within 3 s (state {state.value})"
-        assert expected in reason, f"{fault}: stopped for another reason: {reason}"
-        return _analyse(fault, buffer, inject_ns, reference, reason)
-    raise AssertionError(f"{fault}: the controller faulted before the injection in all {tries} tries")
+    rig.call("clear_faults")
+    buffer = io.BytesIO()
+    with open_hardware(Endpoints.from_json(rig.endpoints)) as (_bus, legs, _cmm):
+        legs.reset_faults()
+        log = LogWriter(buffer)
+        controller = Controller(legs, GEOMETRY, log, config)
+        with controller:
+            controller.enable()
+            controller.move_to(GEOMETRY.home + np.array([0.0, 0.0, 20.0, 0.0, 0.0, 0.0]))
+            controller.wait_settled(5.0)
+            time.sleep(0.05)
+            before, early = controller.state, controller.fault_reason
+            inject_ns = inject(rig, legs)
+            deadline = time.monotonic() + 3.0
+            while controller.state != State.FAULT and time.monotonic() < deadline:
+                time.sleep(0.005)
+            reason = controller.fault_reason
+            state = controller.state
+            time.sleep(0.1)  # the drives' HOLD status frames reach the log
+        log.finish()
+        legs.reset_faults()
+    rig.call("clear_faults")
+    assert before == State.HOLDING, f"{fault}: {before.value} before the injection: {early}"
+    assert state == State.FAULT, f"{fault}: no controlled stop within 3 s (state {state.value})"
+    assert expected in reason, f"{fault}: stopped for another reason: {reason}"
+    return _analyse(fault, buffer, inject_ns, reference, reason)
 
 
 def check_and_show(rig_name: str, figures: FaultFigures, capsys: pytest.CaptureFixture[str]) -> None:

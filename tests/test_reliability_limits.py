@@ -143,8 +143,7 @@ def drive_targets(rig: VirtualRig, commands: Sequence[tuple[NDArray[np.float64],
     counts = {"accepted": 0, "refused": 0, "busy": 0}
     with open_hardware(Endpoints.from_json(rig.endpoints)) as (_bus, legs, _cmm):
         legs.reset_faults()
-        with LogWriter(buffer) as log, Controller(legs, GEOMETRY, log, config or ControllerConfig(
-                stale_cycles=25, overrun_limit=50)) as controller:
+        with LogWriter(buffer) as log, Controller(legs, GEOMETRY, log, config or ControllerConfig()) as controller:
             controller.enable()
             time.sleep(0.05)
             for target, delay in commands:

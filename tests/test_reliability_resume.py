@@ -20,7 +20,7 @@ from pathlib import Path
 from hil import logformat as fmt
 from tests.helpers import REPO_ROOT
 
-TOLERANT = ("--stale-cycles", "50", "--overrun-limit", "1000", "--fault-resets", "3", "--realtime", "0")
+OPTIONS = ("--realtime", "0")  # default thresholds and no fault resets: host stalls are ridden through
 POSES = [[0, 0, 1800, 0, 0, 0], [60, -30, 1770, 2, -1, 3], [-60, 40, 1830, -2, 3, -2], [30, 80, 1760, 3, 1, -3],
          [-40, -70, 1850, -3, -2, 2], [80, 20, 1790, 1, 2, 1], [-20, 60, 1740, -1, -3, 3], [10, -50, 1820, 2, 3, -1]]
 
@@ -64,7 +64,7 @@ def kill_mid_campaign(poses: Path, log: Path, stderr_path: Path, after_samples: 
     """Run the campaign, SIGKILL it once the log shows `after_samples` samples; the loss figures."""
     with open(stderr_path, "w") as stderr:
         process = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--sim", "--poses", str(poses), "-o",
-                                    str(log), *TOLERANT], stdout=subprocess.DEVNULL, stderr=stderr, cwd=REPO_ROOT)
+                                    str(log), *OPTIONS], stdout=subprocess.DEVNULL, stderr=stderr, cwd=REPO_ROOT)
     try:
         deadline = time.monotonic() + 120
         sim: list[int] = []
@@ -102,7 +102,7 @@ def test_sigkill_mid_campaign_then_resume_gives_every_pose_exactly_once(tmp_path
     assert figures["recovered"] >= 3 and figures["samples_lost"] <= 1, figures
     assert figures["orphan_gone"], "the embedded simulator outlived its SIGKILLed parent"
     result = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--sim", "--resume", str(log), "--poses",
-                             str(poses), "--no-progress", *TOLERANT], capture_output=True, text=True, timeout=240,
+                             str(poses), "--no-progress", *OPTIONS], capture_output=True, text=True, timeout=240,
                             cwd=REPO_ROOT)
     assert result.returncode == 0, result.stderr[-3000:]
     assert f"({figures['recovered']} carried over)" in result.stdout
