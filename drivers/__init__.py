@@ -9,6 +9,7 @@ from drivers.errors import (
     BusError,
     CMMError,
     CMMTimeout,
+    ConfigMismatch,
     DriverError,
     HeartbeatLost,
     NodeFault,
@@ -19,7 +20,7 @@ from drivers.errors import (
 from drivers.legs import LegNetwork, LegReadings, NetworkHealth, NodeHealth
 
 __all__ = [
-    "CMM", "BusError", "CMMError", "CMMMeasurement", "CMMTimeout", "DriverError", "HeartbeatLost", "LegNetwork",
+    "CMM", "BusError", "CMMError", "CMMMeasurement", "CMMTimeout", "ConfigMismatch", "DriverError", "HeartbeatLost", "LegNetwork",
     "LegReadings", "NetworkHealth", "NodeFault", "NodeHealth", "NodeStateError", "ProtocolError",
     "StaleReadingError",
 ]

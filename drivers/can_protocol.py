@@ -12,6 +12,9 @@ See docs/can-protocol.md for the rationale and the bus-load computation.
   TPDO1 (0x180 + id), 6 bytes: status word 0x6041 (UNSIGNED16) + actual value 0x6301 (INTEGER32 counts),
   sent on every DRIVE_STATUS_EVERY-th SYNC and at once when the status word changes.
 - NMT 0x000, SYNC 0x080 (no data), EMCY 0x080 + id, SDO 0x600/0x580 + id, heartbeat 0x700 + id (100 ms).
+- The controller is node CONTROLLER_NODE_ID (0x7F) for its own heartbeat (0x77F, state OPERATIONAL); each drive
+  consumes it (0x1016:1, CiA 301 layout) and, when it stops, goes to HOLD at its actual position and sets
+  status bit 8 (SW_WATCHDOG) until the next control word (docs/can-protocol.md, "Drive watchdog").
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ DRIVE_NODE_IDS: tuple[int, ...] = (0x11, 0x12, 0x13, 0x14, 0x15, 0x16)
 BITRATE = 1_000_000
 CYCLE_HZ = 500.0
 HEARTBEAT_MS = 100
+CONTROLLER_NODE_ID = 0x7F  # the host's own heartbeat producer: highest id, lowest-priority heartbeat (0x77F)
 DRIVE_STATUS_EVERY = 10  # drive TPDO1 on every 10th SYNC (50 Hz at 500 Hz)
 
 RESOLUTION_MM = 1e-4  # one count = 0.1 µm, for positions and set-points
@@ -58,6 +62,7 @@ OD_SETPOINT = 0x6300
 OD_ACTUAL_VALUE = 0x6301
 OD_FOLLOWING_LIMIT = 0x6302
 OD_HEARTBEAT_TIME = 0x1017
+OD_CONSUMER_HEARTBEAT = 0x1016  # sub 1: bits 16-23 producer node id, bits 0-15 time ms (0 = off)
 OD_DEVICE_NAME = 0x1008
 
 # encoder status byte
@@ -80,6 +85,7 @@ SW_STATE_MASK = 0x0007
 SW_AT_LIMIT = 0x0010  # set-point clamped to the stroke, or leg at an end stop
 SW_IN_POSITION = 0x0020  # |set-point - actual| < in-position window
 SW_FOLLOWING_ERROR = 0x0040
+SW_WATCHDOG = 0x0100  # controller heartbeat lost: the drive went to HOLD by itself; cleared by a control word
 
 
 class DriveState(IntEnum):
@@ -250,6 +256,18 @@ def decode_emcy(data: bytes | bytearray) -> Emcy:
 def encode_nmt(command: int, node_id: int = 0) -> bytes:
     """NMT payload (2 bytes); node_id 0 addresses all nodes."""
     return bytes((command & 0xFF, node_id & 0x7F))
+
+
+def encode_consumer_heartbeat(node_id: int, time_ms: int) -> int:
+    """The UNSIGNED32 of a consumer heartbeat entry (0x1016:n): producer node id, time in ms (0 = off)."""
+    if not 1 <= node_id <= 0x7F or not 0 <= time_ms <= 0xFFFF:
+        raise ValueError(f"consumer heartbeat needs node id 1..127 and time 0..65535 ms, got {node_id}, {time_ms}")
+    return (node_id << 16) | time_ms
+
+
+def decode_consumer_heartbeat(value: int) -> tuple[int, int]:
+    """(producer node id, time ms) from a consumer heartbeat entry (0x1016:n)."""
+    return (value >> 16) & 0xFF, value & 0xFFFF
 
 
 def frame_bits(dlc: int, worst_case_stuffing: bool = True) -> int:

@@ -45,6 +45,20 @@ class BusError(DriverError):
     """The CAN link itself is in trouble: error frames, failing receives or handlers, no receive thread."""
 
 
+class ConfigMismatch(DriverError):
+    """A node kept another value than the one written over SDO; names node, object, expected and found."""
+
+    def __init__(self, node_id: int, index: int, subindex: int, expected: int, found: int, what: str) -> None:
+        self.node_id = node_id
+        self.index = index
+        self.subindex = subindex
+        self.expected = expected
+        self.found = found
+        super().__init__(f"node 0x{node_id:02X} object 0x{index:04X}:{subindex}: {what} was written as "
+                         f"0x{expected:08X} but reads back 0x{found:08X}; check that the node supports it "
+                         "(its EDS) and is not write-protected, then configure it again")
+
+
 class NodeStateError(DriverError):
     """Nodes did not reach the requested NMT or drive state in time."""
 

@@ -7,13 +7,15 @@ over five rooms, each with its own lock:
   `RemoteNode`/`NmtMaster` need one network object, and a pushed frame stays one call deep in `notify`);
 - `encoders` (`drivers.encoders.EncoderBank`): readings, freshness, stale errors;
 - `drives` (`drivers.drives.DriveBank`): set-points, control words, drive states;
-- `management` (`drivers.nmt.NodeManager`): NMT, SDO, node heartbeats;
+- `management` (`drivers.nmt.NodeManager`): NMT, SDO, node heartbeats, the controller's heartbeat, the
+  drives' watchdog configuration;
 - `emcy` and `drivers.health`: EMCY bookkeeping, `health()` and `check_health()`.
 
 Typical loop (the HIL controller)::
 
     with can.Bus(interface="slcan", channel=port, bitrate=1_000_000) as bus, LegNetwork(bus) as legs:
         legs.start_nodes(); legs.wait_nmt_state(NMTState.OPERATIONAL, 1.0)
+        legs.configure_drive_watchdog(300); legs.start_heartbeat(0.1)   # drives HOLD if the host falls silent
         legs.enable(); legs.wait_drive_state(DriveState.ACTIVE, 1.0)
         while running:
             t = legs.send_sync()                         # time.monotonic_ns() of the SYNC
@@ -86,7 +88,8 @@ class LegNetwork(BusNetwork):
         return self
 
     def close(self) -> None:
-        """Stop and join the receive thread; the bus stays open (it belongs to the caller)."""
+        """Stop the controller heartbeat and the receive thread; the bus stays open (it belongs to the caller)."""
+        self.management.stop_heartbeat()
         self.stop_receiving()
         self.management.close()
 
@@ -154,7 +157,12 @@ class LegNetwork(BusNetwork):
         """
         self.drives.wait_state(state, timeout_s, legs)
 
-    # --- NMT, SDO ---------------------------------------------------------------------------------------
+    def watchdog_tripped(self) -> list[int]:
+        """Legs (1-based) whose drive reports SW_WATCHDOG: it went to HOLD because the controller fell silent."""
+        words = self.drives.status_words()
+        return [leg for leg, word in enumerate(words, 1) if word is not None and word & cp.SW_WATCHDOG]
+
+    # --- NMT, SDO, heartbeats, watchdog -------------------------------------------------------------------
 
     def start_nodes(self) -> None:
         """NMT start all nodes (OPERATIONAL: PDOs flow)."""
@@ -169,7 +177,7 @@ class LegNetwork(BusNetwork):
         self.management.set_state("PRE-OPERATIONAL")
 
     def reset_nodes(self) -> None:
-        """NMT reset all nodes; they boot up to PRE-OPERATIONAL."""
+        """NMT reset all nodes; they boot up to PRE-OPERATIONAL (and forget their watchdog: 0x1016 off)."""
         self.management.set_state("RESET")
 
     def wait_nmt_state(self, state: cp.NMTState, timeout_s: float) -> None:
@@ -192,6 +200,22 @@ class LegNetwork(BusNetwork):
     def device_name(self, node_id: int) -> str:
         """The manufacturer device name (0x1008) of a node, over SDO."""
         return self.management.sdo_read(node_id, cp.OD_DEVICE_NAME).decode("ascii", "replace")
+
+    def start_heartbeat(self, period_s: float = cp.HEARTBEAT_MS / 1000) -> None:
+        """Send the controller heartbeat (0x77F, OPERATIONAL) every `period_s` s from a thread; close() stops it."""
+        self.management.start_heartbeat(period_s)
+
+    def stop_heartbeat(self) -> None:
+        """Stop the controller heartbeat: drives with a watchdog go to HOLD after its timeout."""
+        self.management.stop_heartbeat()
+
+    def configure_drive_watchdog(self, timeout_ms: int) -> None:
+        """Six drives consume the controller heartbeat with `timeout_ms` ms (0x1016:1; 0 = off), read back.
+
+        ConfigMismatch (node, index:subindex, expected, found) if a drive kept another value, NodeFault if one
+        does not answer. Call it after every NMT reset (a reset turns the watchdog off) and before enable().
+        """
+        self.management.configure_watchdog(self.drive_ids, timeout_ms)
 
     # --- health -------------------------------------------------------------------------------------------
 

@@ -1,22 +1,29 @@
-"""`NodeManager`: NMT and SDO of the twelve leg nodes, and their heartbeats.
+"""`NodeManager`: NMT and SDO of the twelve leg nodes, their heartbeats, and the controller's own heartbeat.
 
 NMT commands and SDO go through the canopen library (`NmtMaster`, one `RemoteNode` per node with the object
 dictionaries of drivers/eds/), on the `BusNetwork` as their network object. Heartbeats of the nodes give
-their NMT state and age.
+their NMT state and age. The controller's heartbeat (`start_heartbeat`) is sent by a thread of this process
+through the network's send lock: it stops when the process hangs or dies, which is what the drives' watchdog
+(0x1016, `configure_drive_watchdog`) must see. Not `bus.send_periodic`: on socketcan that is the kernel's
+BCM, which beats on for a hung process, and python-can's thread would bypass the send lock of a serial adapter.
 """
 
 from __future__ import annotations
 
+import logging
+import struct
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import canopen
 
 from drivers import can_protocol as cp
 from drivers.bus_network import BusNetwork
 from drivers.encoders import NEVER
-from drivers.errors import NodeFault, NodeStateError, ProtocolError
+from drivers.errors import ConfigMismatch, NodeFault, NodeStateError, ProtocolError
+
+logger = logging.getLogger(__name__)
 
 
 class NodeManager:
@@ -39,9 +46,13 @@ class NodeManager:
                 node = canopen.RemoteNode(nid, str(cp.eds_path(role)))
                 node.associate_network(network)  # type: ignore[arg-type]
                 self.nodes[nid] = node
+        self._beat: threading.Thread | None = None
+        self._beat_stop = threading.Event()
+        self.heartbeat_failures = 0
 
     def close(self) -> None:
-        """Detach the canopen nodes."""
+        """Stop the controller heartbeat and detach the canopen nodes."""
+        self.stop_heartbeat()
         for node in self.nodes.values():
             node.remove_network()
         self.nodes = {}
@@ -102,6 +113,63 @@ class NodeManager:
         except (canopen.sdo.SdoAbortedError, canopen.sdo.SdoCommunicationError) as exc:
             raise NodeFault(node_id, f"SDO write 0x{index:04X}:{subindex} to node 0x{node_id:02X} failed: "
                             f"{exc}; is the node powered and not STOPPED?") from exc
+
+    def write_u32_checked(self, node_id: int, index: int, subindex: int, value: int, what: str) -> None:
+        """SDO-write an UNSIGNED32 and read it back; ConfigMismatch if the node kept another value."""
+        self.sdo_write(node_id, index, subindex, struct.pack("<I", value))
+        raw = self.sdo_read(node_id, index, subindex)
+        found = int.from_bytes(raw[:4].ljust(4, b"\x00"), "little")
+        if len(raw) != 4 or found != value:
+            raise ConfigMismatch(node_id, index, subindex, value, found, what)
+
+    def configure_watchdog(self, drive_ids: Sequence[int], timeout_ms: int,
+                           producer_id: int = cp.CONTROLLER_NODE_ID) -> None:
+        """Make each drive consume the controller heartbeat with `timeout_ms` (0x1016:1; 0 = off), read back."""
+        value = cp.encode_consumer_heartbeat(producer_id, timeout_ms)
+        for nid in drive_ids:
+            self.write_u32_checked(nid, cp.OD_CONSUMER_HEARTBEAT, 1, value,
+                                   f"consumer heartbeat (node 0x{producer_id:02X}, {timeout_ms} ms)")
+
+    # --- the controller's own heartbeat ------------------------------------------------------------------
+
+    def start_heartbeat(self, period_s: float = cp.HEARTBEAT_MS / 1000, node_id: int = cp.CONTROLLER_NODE_ID) -> None:
+        """Send the controller heartbeat (0x700 + node_id, OPERATIONAL) every `period_s` s (idempotent)."""
+        if not 0.001 <= period_s <= 65.535:
+            raise ValueError(f"heartbeat period must be 1 ms .. 65.535 s, got {period_s} s")
+        if self._beat is not None and self._beat.is_alive():
+            return
+        self._beat_stop.clear()
+        self._beat = threading.Thread(target=self._beat_loop, args=(period_s, node_id),
+                                      name="can-heartbeat", daemon=True)
+        self._beat.start()
+
+    def stop_heartbeat(self) -> None:
+        """Stop the controller heartbeat (the drives' watchdog then fires); idempotent."""
+        self._beat_stop.set()
+        if self._beat is not None:
+            self._beat.join(timeout=5.0)
+            self._beat = None
+
+    def heartbeat_running(self) -> bool:
+        """True while the controller heartbeat thread runs."""
+        return self._beat is not None and self._beat.is_alive()
+
+    def _beat_loop(self, period_s: float, node_id: int) -> None:
+        can_id, data = cp.HEARTBEAT_BASE + node_id, bytes([cp.NMTState.OPERATIONAL])
+        next_t = time.monotonic()
+        while True:
+            try:
+                self._network.send_message(can_id, data)
+            except Exception:  # the bus is in trouble: the loop's own sends say so; keep beating
+                self.heartbeat_failures += 1
+                if self.heartbeat_failures == 1 or self.heartbeat_failures % 100 == 0:
+                    logger.exception("sending the controller heartbeat failed (%d times)", self.heartbeat_failures)
+            next_t += period_s
+            now = time.monotonic()
+            if next_t < now:  # late by more than a period (a pause): beat on from now, no burst
+                next_t = now
+            if self._beat_stop.wait(next_t - now):
+                return
 
 
 def _state_name(code: int | None) -> str:

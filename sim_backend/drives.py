@@ -1,6 +1,6 @@
-"""The six emulated servo-valve drives: state machine, set-points, following-error monitor.
+"""The six emulated servo-valve drives: state machine, set-points, following-error monitor, heartbeat watchdog.
 
-Device side of docs/can-protocol.md ("Drive"). `Drives` owns no lock and no thread: `LegNodes`
+Device side of docs/can-protocol.md ("Drive", "Drive watchdog"). `Drives` owns no lock and no thread: `LegNodes`
 calls it under its lock and flushes what it queued with `emit`.
 """
 
@@ -27,7 +27,7 @@ IN_POSITION_MM = 0.05
 
 @dataclass
 class SimDrive:
-    """One drive's state."""
+    """One drive's state; `heartbeat_*` is its consumer entry 0x1016:1 and when the producer was last heard."""
 
     leg: int
     node: canopen.LocalNode
@@ -39,7 +39,11 @@ class SimDrive:
     following_error: bool = False
     stall_s: float = 0.0
     following_limit_mm: float = 5.0
-    sent_key: int = -1  # state bits + following-error bit last sent
+    sent_key: int = -1  # state bits + following-error and watchdog bits last sent
+    heartbeat_node: int = 0
+    heartbeat_ms: int = 0  # 0: the watchdog is off
+    heartbeat_seen_ns: int | None = None  # None: not armed (no heartbeat since configuring or tripping)
+    watchdog: bool = False  # tripped since the last control word (status bit SW_WATCHDOG)
 
 
 class Drives:
@@ -50,6 +54,7 @@ class Drives:
         self.network = network
         self._emit = emit
         self.drives: list[SimDrive] = []
+        self._consumed: set[int] = set()  # heartbeat COB-IDs subscribed for the watchdog
 
     def add(self, leg: int, node_id: int, node: canopen.LocalNode) -> SimDrive:
         """A drive for leg `leg` (0-based) on its canopen node."""
@@ -83,6 +88,34 @@ class Drives:
                     drv.stall_s = 0.0
             self.send_status_if_changed(drv)
 
+    def check_watchdog(self, now_ns: int) -> None:
+        """Heartbeat consumers: a drive whose producer is silent for its time goes from ACTIVE to HOLD."""
+        for drv in self.drives:
+            seen = drv.heartbeat_seen_ns
+            if drv.heartbeat_ms and seen is not None and now_ns - seen > drv.heartbeat_ms * 1_000_000:
+                drv.heartbeat_seen_ns = None  # one event per loss; re-armed by the next heartbeat
+                drv.watchdog = True
+                if drv.state == cp.DriveState.ACTIVE:
+                    self.set_state(drv, cp.DriveState.HOLD)  # bumpless: holds the ACTUAL position
+                logger.info("sim drive of leg %d: no heartbeat of node 0x%02X for %d ms, %s", drv.leg + 1,
+                            drv.heartbeat_node, drv.heartbeat_ms, drv.state.name)
+                self.send_status_if_changed(drv)
+
+    def on_heartbeat(self, can_id: int, data: bytearray, timestamp: float, now_ns: int) -> None:
+        """A heartbeat of some producer: arm or feed the consumers that watch it."""
+        for drv in self.drives:
+            if drv.heartbeat_ms and cp.HEARTBEAT_BASE + drv.heartbeat_node == can_id:
+                drv.heartbeat_seen_ns = now_ns
+
+    def consume(self, drv: SimDrive, value: int, subscribe: Callable[[int], None]) -> None:
+        """SDO write of 0x1016:1: watch node (bits 16-23) with time ms (bits 0-15); armed by its next heartbeat."""
+        drv.heartbeat_node, drv.heartbeat_ms = cp.decode_consumer_heartbeat(value)
+        drv.heartbeat_seen_ns = None
+        can_id = cp.HEARTBEAT_BASE + drv.heartbeat_node
+        if drv.heartbeat_ms and can_id not in self._consumed:
+            self._consumed.add(can_id)
+            subscribe(can_id)
+
     # --- status -----------------------------------------------------------------------------------------
 
     def status_word(self, drv: SimDrive) -> int:
@@ -95,17 +128,20 @@ class Drives:
             word |= cp.SW_IN_POSITION
         if drv.following_error:
             word |= cp.SW_FOLLOWING_ERROR
+        if drv.watchdog:
+            word |= cp.SW_WATCHDOG
         return word
 
     def status_frame(self, drv: SimDrive) -> Frame:
         """The status TPDO1 now (and remember what it said)."""
         word = self.status_word(drv)
-        drv.sent_key = word & (cp.SW_STATE_MASK | cp.SW_FOLLOWING_ERROR)
+        drv.sent_key = word & (cp.SW_STATE_MASK | cp.SW_FOLLOWING_ERROR | cp.SW_WATCHDOG)
         return drv.status_id, cp.encode_drive_status(word, self.plant.encoder_reading(drv.leg))
 
     def send_status_if_changed(self, drv: SimDrive) -> None:
-        """A status TPDO at once when state or following error changed (in OPERATIONAL)."""
-        key = int(drv.state) | (cp.SW_FOLLOWING_ERROR if drv.following_error else 0)
+        """A status TPDO at once when state, following error or watchdog changed (in OPERATIONAL)."""
+        key = (int(drv.state) | (cp.SW_FOLLOWING_ERROR if drv.following_error else 0)
+               | (cp.SW_WATCHDOG if drv.watchdog else 0))
         if key != drv.sent_key and self.operational(drv):
             self._emit(self.status_frame(drv))
 
@@ -142,13 +178,15 @@ class Drives:
             self.plant.target[drv.leg], drv.at_limit = self.plant.clamp_to_stroke(drv.leg, value)
 
     def apply_control(self, drv: SimDrive, word: int) -> None:
-        """RPDO2: the control word."""
+        """RPDO2: the control word; any control word also clears the watchdog bit (the controller is back)."""
         rising_reset = word & cp.CW_RESET_FAULT and not drv.control_word & cp.CW_RESET_FAULT
         drv.control_word = word
+        drv.watchdog = False
         if drv.state == cp.DriveState.FAULT:
             if rising_reset:
                 drv.node.emcy.reset()
                 self.set_state(drv, cp.DriveState.DISABLED)
+            self.send_status_if_changed(drv)
             return
         if word & cp.CW_ENABLE and word & cp.CW_ACTIVE:
             self.set_state(drv, cp.DriveState.ACTIVE)
@@ -158,6 +196,7 @@ class Drives:
             self.set_state(drv, cp.DriveState.DISABLED)
 
     def reboot(self, drv: SimDrive) -> None:
-        """NMT reset: DISABLED."""
+        """NMT reset: DISABLED, and the communication objects back to their defaults (0x1016 off)."""
+        drv.heartbeat_node, drv.heartbeat_ms, drv.heartbeat_seen_ns, drv.watchdog = 0, 0, None, False
         self.set_state(drv, cp.DriveState.DISABLED)
         drv.control_word = 0

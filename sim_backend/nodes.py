@@ -8,8 +8,7 @@ TPDOs) is subscribed on the same network and handled by `SimEncoder` and `Drives
 
 `LegNodes.deliver(frames)` takes frames from the bus hub; everything the nodes send goes to `send(frames)`.
 `tick()` (called every few ms by the simulator's timer) advances the plant, runs the drives' following-error
-monitor and sends due heartbeats. Thread safe: one lock around all node state and the
-plant.
+monitor and heartbeat watchdog, and sends due heartbeats. Thread safe: one lock around node state and plant.
 """
 
 from __future__ import annotations
@@ -96,10 +95,11 @@ class LegNodes:
             self._flush()
 
     def tick(self) -> None:
-        """Advance the plant, run the drive monitors, send due heartbeats."""
+        """Advance the plant, run the drive monitors and watchdogs, send due heartbeats."""
         with self.lock:
             now = self._clock()
             self._advance(now)
+            self.drive_logic.check_watchdog(now)
             for task in self.network.due(now):
                 if task.can_id - cp.HEARTBEAT_BASE not in self.silent_heartbeats:
                     self._outbox.append((task.can_id, task.data))
@@ -148,6 +148,9 @@ class LegNodes:
         self._advance(self._clock())
         self.drive_logic.apply_control(drv, word)
 
+    def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        self.drive_logic.on_heartbeat(can_id, data, timestamp, self._clock())
+
     # --- NMT and SDO --------------------------------------------------------------------------------------
 
     def _reboot(self, node: canopen.LocalNode) -> None:
@@ -188,6 +191,8 @@ class LegNodes:
                 return cp.mm_to_counts(self.plant.encoder_reading(leg))
             if index == cp.OD_FOLLOWING_LIMIT:
                 return cp.mm_to_counts(drv.following_limit_mm)
+            if index == cp.OD_CONSUMER_HEARTBEAT and subindex == 1:
+                return (drv.heartbeat_node << 16) | drv.heartbeat_ms
         return None
 
     def _sdo_write(self, node_id: int, index: int, subindex: int, data: bytes) -> None:
@@ -197,6 +202,9 @@ class LegNodes:
         drv = self.drives[(node_id & 0x0F) - 1]
         if index == cp.OD_FOLLOWING_LIMIT:
             drv.following_limit_mm = cp.counts_to_mm(int.from_bytes(bytes(data[:4]), "little", signed=True))
+        elif index == cp.OD_CONSUMER_HEARTBEAT and subindex == 1:
+            value = int.from_bytes(bytes(data[:4]), "little")
+            self.drive_logic.consume(drv, value, lambda i: self.network.subscribe(i, self._on_heartbeat))
 
     # --- fault injection ----------------------------------------------------------------------------------
 

@@ -1,0 +1,194 @@
+"""The drives' own watchdog: the controller heartbeat (0x77F), the drives' consumer (0x1016) and its SDO setup.
+
+First the emulated drive on an explicit clock (no threads, no wall-clock bound), then the driver API on every
+rig transport (virtual bus, slcan over a pty to a separate sim process, socketcan where there is vcan).
+"""
+
+from __future__ import annotations
+
+import struct
+import time
+from collections.abc import Iterator
+
+import can
+import numpy as np
+import pytest
+
+import kinematics
+from drivers import ConfigMismatch, LegNetwork
+from drivers import can_protocol as cp
+from sim_backend.nodes import Frame, LegNodes
+from sim_backend.plant import Plant
+from tests.transports import Rig
+
+LIVE_S = 5.0  # how long a wait that must succeed may take: a liveness bound, not a timing figure
+MS = 1_000_000  # ns
+
+
+class Clock:
+    """A hand-driven time.monotonic_ns()."""
+
+    def __init__(self) -> None:
+        self.ns = 1_000 * MS
+
+    def __call__(self) -> int:
+        return self.ns
+
+
+@pytest.fixture
+def sim() -> tuple[LegNodes, Clock, list[Frame]]:
+    """Twelve emulated nodes on an explicit clock, OPERATIONAL, drive watchdogs at 100 ms on node 0x7F."""
+    clock, sent = Clock(), list[Frame]()
+    plant = Plant(kinematics.load_geometry(kinematics.default_geometry_path()), seed=3, now_ns=clock.ns)
+    nodes = LegNodes(plant, sent.extend, clock=clock)
+    nodes.boot()
+    nodes.deliver([(cp.NMT_ID, cp.encode_nmt(cp.NMTCommand.START))])
+    for drive in nodes.drives:
+        drive.node.sdo.download(cp.OD_CONSUMER_HEARTBEAT, 1,
+                                struct.pack("<I", cp.encode_consumer_heartbeat(cp.CONTROLLER_NODE_ID, 100)))
+    return nodes, clock, sent
+
+
+def beat(nodes: LegNodes) -> None:
+    """One controller heartbeat reaches the drives."""
+    nodes.deliver([(cp.HEARTBEAT_BASE + cp.CONTROLLER_NODE_ID, bytes([cp.NMTState.OPERATIONAL]))])
+
+
+def run(nodes: LegNodes, clock: Clock, ms: int, heartbeat_every_ms: int | None) -> None:
+    """Let `ms` pass in 5 ms ticks (the simulator's timer), with or without the controller heartbeat."""
+    for t in range(5, ms + 1, 5):
+        clock.ns += 5 * MS
+        if heartbeat_every_ms and t % heartbeat_every_ms == 0:
+            beat(nodes)
+        nodes.tick()
+
+
+def test_the_drive_holds_its_actual_position_when_the_heartbeat_stops(sim: tuple[LegNodes, Clock, list[Frame]]) -> None:
+    nodes, clock, sent = sim
+    plant = nodes.plant
+    beat(nodes)
+    start = list(plant.position)
+    nodes.deliver([(cp.drive_control_id(leg), cp.encode_control(cp.CONTROL_ACTIVE)) for leg in range(cp.LEGS)])
+    nodes.deliver([(cp.drive_setpoint_id(leg), cp.encode_setpoint(start[leg] + 300.0)) for leg in range(cp.LEGS)])
+    run(nodes, clock, 300, heartbeat_every_ms=50)  # 3 consumer times: the heartbeat keeps it ACTIVE
+    assert all(d.state == cp.DriveState.ACTIVE and not d.watchdog for d in nodes.drives)
+    moving = [p - s for p, s in zip(plant.position, start, strict=True)]
+    assert all(0 < m < 300.0 for m in moving), moving  # under way to a far set-point
+    sent.clear()
+    run(nodes, clock, 100, heartbeat_every_ms=None)  # the consumer time itself: not yet
+    assert all(d.state == cp.DriveState.ACTIVE for d in nodes.drives)
+    run(nodes, clock, 5, heartbeat_every_ms=None)  # just over it
+    assert all(d.state == cp.DriveState.HOLD and d.watchdog for d in nodes.drives)
+    held = list(plant.position)
+    assert plant.target == held  # the actual position when it fired, not the last set-point
+    status = {can_id: cp.decode_drive_status(data)[0] for can_id, data in sent if can_id in
+              {cp.drive_status_id(leg) for leg in range(cp.LEGS)}}
+    assert len(status) == 6 and all(cp.status_state(w) == cp.DriveState.HOLD and w & cp.SW_WATCHDOG
+                                    for w in status.values())  # said so at once
+    run(nodes, clock, 300, heartbeat_every_ms=50)  # the heartbeat is back: the drive stays in HOLD
+    np.testing.assert_allclose(plant.position, held, atol=0.2)  # settling of the last 5 ms of motion
+    assert all(d.state == cp.DriveState.HOLD and d.watchdog for d in nodes.drives)
+    nodes.deliver([(cp.drive_setpoint_id(0), cp.encode_setpoint(start[0]))])  # ignored in HOLD
+    assert plant.target[0] == held[0]
+    nodes.deliver([(cp.drive_control_id(leg), cp.encode_control(cp.CONTROL_ACTIVE)) for leg in range(cp.LEGS)])
+    assert all(d.state == cp.DriveState.ACTIVE and not d.watchdog for d in nodes.drives)  # commanded again
+
+
+def test_no_watchdog_before_the_first_heartbeat_nor_after_a_reset(sim: tuple[LegNodes, Clock, list[Frame]]) -> None:
+    nodes, clock, _ = sim
+    nodes.deliver([(cp.drive_control_id(leg), cp.encode_control(cp.CONTROL_ACTIVE)) for leg in range(cp.LEGS)])
+    run(nodes, clock, 500, heartbeat_every_ms=None)  # CiA 301: monitoring starts with the first heartbeat
+    assert all(d.state == cp.DriveState.ACTIVE for d in nodes.drives)
+    nodes.deliver([(cp.NMT_ID, cp.encode_nmt(cp.NMTCommand.RESET_NODE))])  # 0x1016 back to its default: off
+    assert all(d.heartbeat_ms == 0 for d in nodes.drives)
+    value = nodes.nodes[0x11].sdo.upload(cp.OD_CONSUMER_HEARTBEAT, 1)
+    assert struct.unpack("<I", value)[0] == 0
+
+
+# --- the driver API on every transport ------------------------------------------------------------------
+
+
+@pytest.fixture
+def legs(rig: Rig) -> Iterator[LegNetwork]:
+    """A LegNetwork on a fresh bus, nodes reset (watchdogs off), all OPERATIONAL."""
+    rig.call("clear_faults")
+    with rig.open_bus() as bus, LegNetwork(bus) as net:
+        net.reset_nodes()
+        net.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, LIVE_S)
+        net.start_nodes()
+        net.wait_nmt_state(cp.NMTState.OPERATIONAL, LIVE_S)
+        yield net
+        net.disable()
+
+
+def test_configure_reads_back_and_refuses_a_mismatch(legs: LegNetwork, monkeypatch: pytest.MonkeyPatch) -> None:
+    legs.configure_drive_watchdog(250)
+    expected = (cp.CONTROLLER_NODE_ID << 16) | 250
+    for nid in cp.DRIVE_NODE_IDS:
+        assert struct.unpack("<I", legs.sdo_read(nid, cp.OD_CONSUMER_HEARTBEAT, 1))[0] == expected
+    real = legs.management.sdo_read
+
+    def keeps_its_old_value(node_id: int, index: int, subindex: int = 0) -> bytes:
+        raw = real(node_id, index, subindex)
+        return struct.pack("<I", 100) if node_id == 0x13 else raw
+
+    monkeypatch.setattr(legs.management, "sdo_read", keeps_its_old_value)
+    with pytest.raises(ConfigMismatch, match=r"node 0x13 object 0x1016:1") as err:
+        legs.configure_drive_watchdog(300)
+    assert (err.value.node_id, err.value.index, err.value.subindex) == (0x13, 0x1016, 1)
+    assert (err.value.expected, err.value.found) == ((cp.CONTROLLER_NODE_ID << 16) | 300, 100)
+    with pytest.raises(ValueError, match=r"0\.\.65535"):
+        legs.configure_drive_watchdog(70_000)
+
+
+def test_the_watchdog_holds_the_drives_when_the_controller_falls_silent(rig: Rig, legs: LegNetwork) -> None:
+    legs.configure_drive_watchdog(400)
+    legs.start_heartbeat(0.05)
+    start = legs.sync_and_wait(timeout_s=LIVE_S).readings_mm
+    legs.enable()
+    legs.wait_drive_state(cp.DriveState.ACTIVE, LIVE_S)
+    time.sleep(1.0)  # 2.5 consumer times with the heartbeat running: nothing happens
+    assert legs.drive_states() == [cp.DriveState.ACTIVE] * 6 and legs.watchdog_tripped() == []
+    target = start + 450.0  # 0.75 s away at the legs' 600 mm/s: still under way when the watchdog fires
+    tripped: dict[int, float] = {}  # leg -> actual value in its first status with the watchdog bit
+
+    def on_status(can_id: int, data: bytearray, timestamp: float) -> None:
+        word, actual = cp.decode_drive_status(data)
+        if word & cp.SW_WATCHDOG:
+            tripped.setdefault(can_id - cp.TPDO1_BASE - 0x10, actual)
+
+    for leg in range(cp.LEGS):
+        legs.subscribe(cp.drive_status_id(leg), on_status)
+    legs.send_setpoints(target)
+    legs.stop_heartbeat()  # the controller falls silent (and sends nothing else)
+    legs.wait_drive_state(cp.DriveState.HOLD, LIVE_S)
+    assert legs.watchdog_tripped() == [1, 2, 3, 4, 5, 6] and sorted(tripped) == [1, 2, 3, 4, 5, 6]
+    time.sleep(0.3)  # the servo brakes the motion it had when the watchdog fired (~13 ms time constant)
+    held = legs.sync_and_wait(timeout_s=LIVE_S).readings_mm
+    time.sleep(0.2)
+    np.testing.assert_allclose(legs.sync_and_wait(timeout_s=LIVE_S).readings_mm, held, atol=0.01)  # held
+    at_trip = np.array([tripped[leg] for leg in range(1, cp.LEGS + 1)])
+    np.testing.assert_allclose(held, at_trip, atol=0.05)  # the actual position when it fired ...
+    assert np.all(held > start + 10.0) and np.all(held < target - 50.0)  # ... not the set-point
+    legs.start_heartbeat(0.05)
+    time.sleep(0.2)  # the heartbeat is back: still HOLD until commanded
+    assert legs.drive_states() == [cp.DriveState.HOLD] * 6 and legs.watchdog_tripped() == [1, 2, 3, 4, 5, 6]
+    legs.enable()
+    legs.wait_drive_state(cp.DriveState.ACTIVE, LIVE_S)
+    assert legs.watchdog_tripped() == []
+
+
+def test_the_controller_heartbeat_on_the_wire() -> None:
+    with can.Bus(interface="virtual", channel="watchdog-wire") as host, \
+            can.Bus(interface="virtual", channel="watchdog-wire") as drive:
+        with LegNetwork(host, use_canopen_nodes=False) as net:
+            net.start_heartbeat(0.01)
+            net.start_heartbeat(0.01)  # idempotent: one thread
+            beats = [drive.recv(LIVE_S) for _ in range(3)]
+        assert all(m is not None and m.arbitration_id == 0x77F and bytes(m.data) == b"\x05" for m in beats)
+        for _ in range(50):  # what was on its way when close() stopped the thread
+            if drive.recv(0.05) is None:
+                break
+        assert drive.recv(0.1) is None  # close() stopped it
+        with pytest.raises(ValueError, match="period"):
+            LegNetwork(host, use_canopen_nodes=False).start_heartbeat(0.0)
