@@ -1,12 +1,11 @@
 """`DriveBank`: the six servo-valve drives on the host: set-points, control words and reported drive states.
 
 Set-points go out as one batch per cycle (`BusNetwork.send_messages`); control words one frame per drive.
-The state of each drive is what its last status TPDO said (status word 0x6041, actual value 0x6301).
+The state of each drive is what the status word (0x6041) of its last status TPDO said.
 """
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from collections.abc import Sequence
@@ -28,7 +27,6 @@ class DriveBank:
         self.drive_ids = tuple(drive_ids)
         self._cond = threading.Condition()
         self._status_word: list[int | None] = [None] * cp.LEGS
-        self._actual_mm = [math.nan] * cp.LEGS
         self._status_ns = [NEVER] * cp.LEGS
         self._leg = {cp.TPDO1_BASE + nid: i for i, nid in enumerate(self.drive_ids)}
         self._control_ids = [cp.RPDO2_BASE + nid for nid in self.drive_ids]
@@ -40,12 +38,11 @@ class DriveBank:
         now = time.monotonic_ns()
         leg = self._leg[can_id]
         try:
-            word, actual = cp.decode_drive_status(data)
+            word, _actual = cp.decode_drive_status(data)
         except cp.FrameError as exc:
             raise ProtocolError(f"drive of leg {leg + 1}: {exc}; check its TPDO1 mapping (0x1A00)") from exc
         with self._cond:
             self._status_word[leg] = word
-            self._actual_mm[leg] = actual
             self._status_ns[leg] = now
             self._cond.notify_all()
 
@@ -67,11 +64,6 @@ class DriveBank:
         """The last status word of each drive (None before its first status TPDO)."""
         with self._cond:
             return list(self._status_word)
-
-    def actuals_mm(self) -> list[float]:
-        """The last actual value (0x6301) of each drive, sensor-reading mm (nan before its first status TPDO)."""
-        with self._cond:
-            return list(self._actual_mm)
 
     def states(self) -> list[cp.DriveState | None]:
         """The last reported state of each of the six drives (None before its first status TPDO)."""

@@ -6,11 +6,9 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from dataclasses import dataclass
 
 from drivers import can_protocol as cp
-from drivers.encoders import NEVER
 from drivers.errors import BusError, HeartbeatLost, NodeFault, ProtocolError
 from drivers.network import Network
 
@@ -98,7 +96,7 @@ def raise_for(health: NetworkHealth, checked: Counts, max_heartbeat_age_s: float
 
 
 class EmcyMonitor:
-    """The last EMCY of every node: code, time, whether it is active, how many there were."""
+    """The last EMCY of every node, whether it is active, and how many there were."""
 
     def __init__(self, network: Network, roles: dict[int, tuple[str, int]]) -> None:
         self._roles = roles  # node id -> (role, 1-based leg)
@@ -106,7 +104,6 @@ class EmcyMonitor:
         self.last: dict[int, cp.Emcy | None] = dict.fromkeys(roles)
         self.active = dict.fromkeys(roles, False)
         self.count = dict.fromkeys(roles, 0)
-        self.time_ns = dict.fromkeys(roles, NEVER)
         for nid in roles:
             network.subscribe(cp.EMCY_BASE + nid, self._on_emcy)
 
@@ -118,7 +115,6 @@ class EmcyMonitor:
             raise ProtocolError(f"EMCY of node 0x{nid:02X}: {exc}") from exc
         with self._lock:
             self.last[nid] = emcy
-            self.time_ns[nid] = time.monotonic_ns()
             self.active[nid] = emcy.code != cp.EMCY_RESET
             self.count[nid] += emcy.code != cp.EMCY_RESET
         if emcy.code != cp.EMCY_RESET:

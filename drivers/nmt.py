@@ -150,10 +150,6 @@ class NodeManager:
             self._beat.join(timeout=5.0)
             self._beat = None
 
-    def heartbeat_running(self) -> bool:
-        """True while the controller heartbeat thread runs."""
-        return self._beat is not None and self._beat.is_alive()
-
     def _beat_loop(self, period_s: float, node_id: int) -> None:
         can_id, data = cp.HEARTBEAT_BASE + node_id, bytes([cp.NMTState.OPERATIONAL])
         next_t = time.monotonic()

@@ -49,10 +49,12 @@ class SimDrive:
 class Drives:
     """The drives of one plant; see the module docstring."""
 
-    def __init__(self, plant: Plant, network: SimNetwork, emit: Callable[[Frame], None]) -> None:
+    def __init__(self, plant: Plant, network: SimNetwork, emit: Callable[[Frame], None],
+                 clock: Callable[[], int]) -> None:
         self.plant = plant
-        self.network = network
+        self._network = network
         self._emit = emit
+        self._clock = clock
         self.drives: list[SimDrive] = []
         self._consumed: set[int] = set()  # heartbeat COB-IDs subscribed for the watchdog
 
@@ -101,20 +103,21 @@ class Drives:
                             drv.heartbeat_node, drv.heartbeat_ms, drv.state.name)
                 self.send_status_if_changed(drv)
 
-    def on_heartbeat(self, can_id: int, data: bytearray, timestamp: float, now_ns: int) -> None:
+    def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
         """A heartbeat of some producer: arm or feed the consumers that watch it."""
+        now = self._clock()
         for drv in self.drives:
             if drv.heartbeat_ms and cp.HEARTBEAT_BASE + drv.heartbeat_node == can_id:
-                drv.heartbeat_seen_ns = now_ns
+                drv.heartbeat_seen_ns = now
 
-    def consume(self, drv: SimDrive, value: int, subscribe: Callable[[int], None]) -> None:
+    def consume(self, drv: SimDrive, value: int) -> None:
         """SDO write of 0x1016:1: watch node (bits 16-23) with time ms (bits 0-15); armed by its next heartbeat."""
         drv.heartbeat_node, drv.heartbeat_ms = cp.decode_consumer_heartbeat(value)
         drv.heartbeat_seen_ns = None
         can_id = cp.HEARTBEAT_BASE + drv.heartbeat_node
         if drv.heartbeat_ms and can_id not in self._consumed:
             self._consumed.add(can_id)
-            subscribe(can_id)
+            self._network.subscribe(can_id, self._on_heartbeat)
 
     # --- status -----------------------------------------------------------------------------------------
 

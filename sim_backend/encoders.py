@@ -26,7 +26,7 @@ class SimEncoder:
     alarm: bool = False
 
     def on_sync(self, plant: Plant) -> Frame | None:
-        """The TPDO1 this encoder sends on a SYNC (None: it is OPERATIONAL-silent or dropped)."""
+        """The TPDO1 this encoder sends on a SYNC (None when it is dropped or not OPERATIONAL)."""
         if self.dropped or self.node.nmt.state != "OPERATIONAL":
             return None
         if self.frozen and self.last_frame is not None:

@@ -40,7 +40,7 @@ class LegNodes:
         self.lock = threading.RLock()
         self._outbox: list[Frame] = []
         self.network = SimNetwork(lambda i, d: self._outbox.append((i, d)), clock)
-        self.drive_logic = Drives(plant, self.network, self._outbox.append)
+        self.drive_logic = Drives(plant, self.network, self._outbox.append, clock)
         self.drive_status_every = drive_status_every
         self.sync_count = 0
         self.frames_in = 0
@@ -148,9 +148,6 @@ class LegNodes:
         self._advance(self._clock())
         self.drive_logic.apply_control(drv, word)
 
-    def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        self.drive_logic.on_heartbeat(can_id, data, timestamp, self._clock())
-
     # --- NMT and SDO --------------------------------------------------------------------------------------
 
     def _reboot(self, node: canopen.LocalNode) -> None:
@@ -204,7 +201,7 @@ class LegNodes:
             drv.following_limit_mm = cp.counts_to_mm(int.from_bytes(bytes(data[:4]), "little", signed=True))
         elif index == cp.OD_CONSUMER_HEARTBEAT and subindex == 1:
             value = int.from_bytes(bytes(data[:4]), "little")
-            self.drive_logic.consume(drv, value, lambda i: self.network.subscribe(i, self._on_heartbeat))
+            self.drive_logic.consume(drv, value)
 
     # --- fault injection ----------------------------------------------------------------------------------
 
