@@ -75,17 +75,33 @@ def stale_after_answers(legs: LegNetwork, answering: set[int]) -> StaleReadingEr
     return err.value
 
 
-def run_cycles(legs: LegNetwork, setpoints: np.ndarray, seconds: float, hz: float = 500.0) -> np.ndarray:
-    """Drive the loop: SYNC, six fresh readings, set-points; returns the readings (N, 6)."""
-    out = []
+class Trace:
+    """What `run_cycles` saw: readings (N, 6) mm, SYNC send times (N,) and reception times (N, 6) in
+    time.monotonic_ns(), and when the first set-points went out (ns)."""
+
+    def __init__(self) -> None:
+        self.readings: list[np.ndarray] = []
+        self.sync_ns: list[int] = []
+        self.rx_ns: list[np.ndarray] = []
+        self.first_setpoint_ns = 0
+
+
+def run_cycles(legs: LegNetwork, setpoints: np.ndarray, seconds: float, hz: float = 500.0) -> Trace:
+    """Drive the loop: SYNC, six fresh readings, set-points."""
+    trace = Trace()
     next_t = time.monotonic()
     end = next_t + seconds
     while next_t < end:
-        out.append(legs.wait_fresh(legs.send_sync(), timeout_s=0.05).readings_mm)
+        t = legs.send_sync()
+        snap = legs.wait_fresh(t, timeout_s=LIVE_S)
+        trace.readings.append(snap.readings_mm)
+        trace.sync_ns.append(t)
+        trace.rx_ns.append(snap.timestamps_ns)
+        trace.first_setpoint_ns = trace.first_setpoint_ns or time.monotonic_ns()
         legs.send_setpoints(setpoints)
         next_t += 1.0 / hz
         time.sleep(max(0.0, next_t - time.monotonic()))
-    return np.array(out)
+    return trace
 
 
 def test_sdo_nmt_and_readings_match_the_true_legs(rig: Rig, legs: LegNetwork) -> None:
@@ -102,20 +118,26 @@ def test_sdo_nmt_and_readings_match_the_true_legs(rig: Rig, legs: LegNetwork) ->
 
 
 def test_enable_setpoints_and_encoders_follow_the_leg_dynamics(rig: Rig, legs: LegNetwork) -> None:
-    start = legs.sync_and_wait(timeout_s=0.05).readings_mm
+    start = legs.sync_and_wait(timeout_s=LIVE_S).readings_mm
     legs.enable()
-    legs.wait_drive_state(cp.DriveState.ACTIVE, 1.0)
+    legs.wait_drive_state(cp.DriveState.ACTIVE, LIVE_S)
     step = np.array([10.0, -10.0, 5.0, -5.0, 8.0, -8.0])
     trace = run_cycles(legs, start + step, seconds=0.5)
-    moved = (trace - start) / step  # fraction of the step done, per cycle and leg
-    # a 15 Hz servo: no jump on the first cycles, most of the way after ~40 ms, settled at the end
-    assert np.all(moved[1] < 0.2), moved[1]
-    assert np.all(moved[int(0.05 * 500)] > 0.5), moved[25]
-    np.testing.assert_allclose(trace[-1], start + step, atol=0.005)
+    moved = (np.array(trace.readings) - start) / step  # fraction of the step done, per cycle and leg
+    # A 15 Hz servo: no jump in the first 4 ms, most of the way after 50 ms, settled at the end. Bounds by
+    # causality, whatever the load: a reading received 4 ms after the set-points went out saw at most 4 ms
+    # of motion; the set-points took effect before the sim answered the next SYNC (frames are handled in
+    # order), so a SYNC sent 50 ms after that answer samples at least 50 ms of motion.
+    early = [i for i in range(1, len(moved)) if trace.rx_ns[i].max() - trace.first_setpoint_ns <= 4_000_000]
+    assert all(np.all(moved[i] < 0.2) for i in early), moved[early]
+    applied_ns = trace.rx_ns[1].min()
+    later = next((i for i in range(len(moved)) if trace.sync_ns[i] - applied_ns >= 50_000_000), len(moved) - 1)
+    assert np.all(moved[later] > 0.5), moved[later]
+    np.testing.assert_allclose(trace.readings[-1], start + step, atol=0.005)
     legs.hold()
-    legs.wait_drive_state(cp.DriveState.HOLD, 1.0)
+    legs.wait_drive_state(cp.DriveState.HOLD, LIVE_S)
     held = run_cycles(legs, start, seconds=0.1)  # set-points are ignored in HOLD
-    np.testing.assert_allclose(held[-1], start + step, atol=0.005)
+    np.testing.assert_allclose(held.readings[-1], start + step, atol=0.005)
 
 
 def test_dropped_and_frozen_encoders_are_stale(rig: Rig, legs: LegNetwork) -> None:
@@ -179,9 +201,9 @@ def test_encoder_alarm_sends_emcy_and_is_not_fresh(rig: Rig, legs: LegNetwork) -
 
 
 def test_stuck_leg_trips_a_following_error(rig: Rig, legs: LegNetwork) -> None:
-    start = legs.sync_and_wait(timeout_s=0.05).readings_mm
+    start = legs.sync_and_wait(timeout_s=LIVE_S).readings_mm
     legs.enable()
-    legs.wait_drive_state(cp.DriveState.ACTIVE, 1.0)
+    legs.wait_drive_state(cp.DriveState.ACTIVE, LIVE_S)
     rig.call("stick_leg", 4)
     run_cycles(legs, start + 20.0, seconds=0.3)
     states = legs.drive_states()
