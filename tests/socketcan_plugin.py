@@ -1,0 +1,187 @@
+"""pytest plugin: the socketcan tests run for real, on this host's vcan0 or in a guest (tests/vcan_guest.py).
+
+A socketcan test is one parametrised with `rig=socketcan` or marked `socketcan`. Where this host has vcan0
+they run here. Where it has not but the guest tools are installed, the session boots ONE guest before the
+first test, runs exactly the selected socketcan tests there, and each of them reports the guest's outcome
+here (a guest that did not boot is an error that says why). Without either they skip with the fix.
+Inside the guest (`STEWART_VCAN_GUEST=1`) they run directly on vcan0 and their reports go to a JSON file.
+`STEWART_SOCKETCAN_GUEST=0` turns the guest off.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from _pytest.reports import TestReport
+
+from tests import vcan_guest
+
+MODE_KEY = pytest.StashKey[str]()
+STATE_KEY = pytest.StashKey[dict[str, Any]]()
+
+
+def is_socketcan(item: pytest.Item) -> bool:
+    """A test that needs socketcan/vcan0."""
+    callspec = getattr(item, "callspec", None)
+    return (callspec is not None and callspec.params.get("rig") == "socketcan") or \
+        item.get_closest_marker("socketcan") is not None
+
+
+def _mode() -> tuple[str, str]:
+    """("here" | "guest" | "skip", why)."""
+    if vcan_guest.inside_guest():
+        return "here", "inside the guest, on its vcan0"
+    if vcan_guest.host_has_vcan():
+        return "here", "this host's vcan0"
+    if os.environ.get(vcan_guest.ENV_DISABLE) == "0":
+        return "skip", (f"no vcan0 on this host and the guest is off ({vcan_guest.ENV_DISABLE}=0); "
+                        f"fix: {vcan_guest.INSTALL_HINT}")
+    tools = vcan_guest.find_tools()
+    if tools.ok:
+        return "guest", f"a qemu guest with kernel {tools.version} (this host has no vcan0)"
+    return "skip", (f"no vcan0 on this host, and no guest: missing {'; '.join(tools.missing)}. "
+                    f"Fix: {vcan_guest.INSTALL_HINT}")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Decide where the socketcan tests run; inside the guest, measure the slowdown against the host."""
+    config.addinivalue_line("markers", "socketcan: needs socketcan on vcan0 (here, or in the guest)")
+    mode, why = _mode()
+    config.stash[MODE_KEY] = mode
+    config.stash[STATE_KEY] = {"why": why, "items": [], "run": None, "error": None}
+    if vcan_guest.inside_guest() and os.environ.get(vcan_guest.ENV_REPORT):
+        host = float(os.environ.get(vcan_guest.ENV_HOST_WORKLOAD, "0") or 0)
+        factor = vcan_guest.workload_seconds() / host if host > 0 else 1.0
+        os.environ[vcan_guest.ENV_FACTOR] = f"{max(1.0, factor):.2f}"
+        config.pluginmanager.register(GuestReporter(Path(os.environ[vcan_guest.ENV_REPORT])), "stewart-guest-report")
+
+
+def pytest_report_header(config: pytest.Config) -> str:
+    """Where the socketcan tests run."""
+    state = config.stash[STATE_KEY]
+    factor = f", timing factor {vcan_guest.timing_factor():.1f}" if vcan_guest.inside_guest() else ""
+    return f"socketcan: {config.stash[MODE_KEY]} ({state['why']}){factor}"
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark the socketcan tests; skip them when there is neither vcan0 nor a guest."""
+    mode, state = config.stash[MODE_KEY], config.stash[STATE_KEY]
+    for item in items:
+        if not is_socketcan(item):
+            continue
+        item.add_marker(pytest.mark.socketcan)
+        if mode == "skip":
+            item.add_marker(pytest.mark.skip(reason=f"socketcan: {state['why']}"))
+        elif mode == "guest":
+            state["items"].append(item)
+
+
+@pytest.hookimpl(wrapper=True, tryfirst=True)
+def pytest_runtestloop(session: pytest.Session) -> Any:
+    """Boot the guest once, before the first test, for all the selected socketcan tests."""
+    state = session.config.stash[STATE_KEY]
+    if state["items"] and not session.config.option.collectonly:
+        _run_guest(session.config, state)
+    return (yield)
+
+
+def _run_guest(config: pytest.Config, state: dict[str, Any]) -> None:
+    reporter = config.pluginmanager.get_plugin("terminalreporter")
+    nodeids = [item.nodeid for item in state["items"]]
+    if reporter is not None:
+        reporter.write_line(f"socketcan: {len(nodeids)} tests in {state['why']} ...")
+    start = time.monotonic()
+    try:
+        run = vcan_guest.run_pytest_in_guest(["--rootdir", str(config.rootpath), *nodeids])
+    except vcan_guest.GuestError as exc:
+        state["error"] = str(exc)
+    else:
+        state["run"] = run
+    state["wall_s"] = time.monotonic() - start
+    if reporter is not None:
+        reporter.write_line(_summary(state))
+
+
+def _summary(state: dict[str, Any]) -> str:
+    run = state["run"]
+    if run is None:
+        return f"socketcan guest failed after {state.get('wall_s', 0):.0f} s: {state['error'][:300]}"
+    return (f"socketcan guest: {run.guest.accel}, vcan0 up after {run.guest.boot_s:.1f} s, tests {run.tests_s:.1f} s, "
+            f"{state['wall_s']:.1f} s in all, timing factor {run.factor:.1f}, pytest exit {run.guest.returncode}; "
+            f"log {run.guest.folder / 'command.log'}")
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> bool | None:
+    """A socketcan test run in the guest: report the guest's outcome here instead of running it."""
+    state = item.config.stash[STATE_KEY]
+    if item.config.stash[MODE_KEY] != "guest" or not is_socketcan(item):
+        return None
+    item.ihook.pytest_runtest_logstart(nodeid=item.nodeid, location=item.location)
+    for report in _reports_for(item, state):
+        item.ihook.pytest_runtest_logreport(report=report)
+    item.session._setupstate.teardown_exact(nextitem)  # what the skipped teardown phase would have done
+    item.ihook.pytest_runtest_logfinish(nodeid=item.nodeid, location=item.location)
+    return True
+
+
+def _report(item: pytest.Item, when: Any, outcome: Any, longrepr: Any, duration: float = 0.0,
+            sections: list[tuple[str, str]] | None = None) -> TestReport:
+    """A report of `item` built from the guest's (when: setup/call/teardown; outcome: passed/failed/skipped)."""
+    return TestReport(item.nodeid, item.location, dict.fromkeys(item.keywords, 1), outcome, longrepr,
+                      when, sections or [], duration, 0.0, 0.0, [])
+
+
+def _reports_for(item: pytest.Item, state: dict[str, Any]) -> list[TestReport]:
+    run = state["run"]
+    if run is None:
+        return [_report(item, "setup", "failed", f"the socketcan guest did not run: {state['error']}"),
+                _report(item, "teardown", "passed", None)]
+    entries = run.reports.get(item.nodeid)
+    if not entries:
+        why = (f"not run in the guest (its pytest exit {run.guest.returncode}); its output ends:\n"
+               + run.guest.log[-3000:])
+        return [_report(item, "setup", "failed", why), _report(item, "teardown", "passed", None)]
+    out = []
+    for e in entries:
+        longrepr: Any = None
+        if e["outcome"] == "failed":
+            longrepr = f"[in the guest, timing factor {run.factor:.1f}]\n{e['longrepr']}"
+        elif e["outcome"] == "skipped":
+            longrepr = (str(item.path), (item.location[1] or 0) + 1, f"in the guest: {e['longrepr']}")
+        sections = [(f"{name} (guest)", text) for name, text in e.get("sections", [])]
+        out.append(_report(item, e["when"], e["outcome"], longrepr, e["duration"], sections))
+    return out
+
+
+class GuestReporter:
+    """Inside the guest: every test report, as JSON, for the host session to read."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.reports: list[dict[str, Any]] = []
+        self.start = time.monotonic()
+
+    def pytest_runtest_logreport(self, report: TestReport) -> None:
+        """Keep what the host needs to report the same outcome."""
+        if report.skipped and isinstance(report.longrepr, tuple):
+            text = str(report.longrepr[2])
+        else:
+            text = report.longreprtext
+        self.reports.append({"nodeid": report.nodeid, "when": report.when, "outcome": report.outcome,
+                             "longrepr": text, "duration": report.duration,
+                             "sections": [list(s) for s in report.sections]})
+
+    def pytest_sessionfinish(self, session: pytest.Session, exitstatus: int) -> None:
+        """Write the report file."""
+        data = {"reports": self.reports, "exitstatus": int(exitstatus), "tests_s": time.monotonic() - self.start,
+                "factor": vcan_guest.timing_factor()}
+        partial = self.path.with_suffix(".partial")
+        partial.write_text(json.dumps(data))
+        partial.replace(self.path)
