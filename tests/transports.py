@@ -4,7 +4,8 @@
 - `SlcanProcessRig`: `python -m hil.cli sim --transport slcan` in its own process; the host connects over a
   pty with python-can's slcan protocol (FastSlcanBus, the `stewart_slcan` interface); faults through the
   sim's `--control-stdin` JSON channel.
-- `SocketcanRig`: the Simulator on vcan0; skipped where the kernel has no vcan.
+- `SocketcanRig`: `stewart sim --transport socketcan` in its own process on vcan0: this host's, or a guest's
+  (tests/socketcan_plugin.py; skipped with the fix where there is neither).
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import tempfile
 from typing import Any
 
 import can
-import pytest
 
 from drivers.slcan import FastSlcanBus
 from sim_backend.plant import PlantConfig
@@ -77,21 +77,6 @@ class VirtualRig(InProcessRig):
                                    plant=PlantConfig(cmm_time_s=CMM_TIME_S)))
 
 
-class SocketcanRig(InProcessRig):
-    """socketcan on vcan0, sim in this process."""
-
-    name = "socketcan"
-
-    def __init__(self) -> None:
-        try:
-            can.Bus(interface="socketcan", channel="vcan0").shutdown()
-        except (OSError, can.CanError, ImportError) as exc:
-            pytest.skip(f"socketcan/vcan0 not available on this kernel ({exc}); "
-                        "create it with: ip link add dev vcan0 type vcan && ip link set up vcan0")
-        super().__init__(SimConfig(transport="socketcan", channel="vcan0", seed=7,
-                                   plant=PlantConfig(cmm_time_s=CMM_TIME_S)))
-
-
 def start_sim_process(*extra: str) -> tuple[subprocess.Popen[str], dict[str, Any]]:
     """`stewart sim` in its own process with the control channel; returns it and its endpoints."""
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -124,19 +109,11 @@ def stop_sim_process(proc: subprocess.Popen[str]) -> int:
             proc.stdout.close()
 
 
-class SlcanProcessRig(Rig):
-    """`stewart sim --transport slcan` in its own process, host over a pty with the slcan protocol."""
+class ProcessRig(Rig):
+    """`stewart sim` in its own process; faults and truth through its --control-stdin JSON channel."""
 
-    name = "slcan-process"
-
-    def __init__(self) -> None:
-        self.proc, self.endpoints = start_sim_process("--transport", "slcan", "--seed", "7",
-                                                      "--cmm-time", str(CMM_TIME_S), "--slcan-ports", "2")
-
-    def open_bus(self) -> can.BusABC:
-        """FastSlcanBus on the first pty (python-can's slcan protocol, no 2 s settle time)."""
-        return FastSlcanBus(channel=self.endpoints["can_channel"], bitrate=self.endpoints["can_bitrate"],
-                            sleep_after_open=0)
+    def __init__(self, *args: str) -> None:
+        self.proc, self.endpoints = start_sim_process(*args, "--seed", "7", "--cmm-time", str(CMM_TIME_S))
 
     def call(self, name: str, *args: Any, **kwargs: Any) -> Any:
         """One JSON request over the sim's stdin."""
@@ -150,6 +127,43 @@ class SlcanProcessRig(Rig):
     def close(self) -> None:
         """Stop the sim process."""
         assert stop_sim_process(self.proc) == 0
+
+
+class SlcanProcessRig(ProcessRig):
+    """`stewart sim --transport slcan` in its own process, host over a pty with the slcan protocol."""
+
+    name = "slcan-process"
+
+    def __init__(self) -> None:
+        super().__init__("--transport", "slcan", "--slcan-ports", "2")
+
+    def open_bus(self) -> can.BusABC:
+        """FastSlcanBus on the first pty (python-can's slcan protocol, no 2 s settle time)."""
+        return FastSlcanBus(channel=self.endpoints["can_channel"], bitrate=self.endpoints["can_bitrate"],
+                            sleep_after_open=0)
+
+
+class SocketcanRig(ProcessRig):
+    """`stewart sim --transport socketcan` in its own process on vcan0, as separate as real legs on can0.
+
+    The socketcan tests reach this only where vcan0 exists: on a host that has it, or in the guest that
+    tests/socketcan_plugin.py boots (tests/vcan_guest.py); elsewhere the plugin skips them with the fix.
+    """
+
+    name = "socketcan"
+    channel = "vcan0"
+
+    def __init__(self) -> None:
+        try:
+            can.Bus(interface="socketcan", channel=self.channel).shutdown()
+        except (OSError, can.CanError, ImportError) as exc:  # the plugin found vcan0: that it is gone is an error
+            raise RuntimeError(f"socketcan: cannot open {self.channel} ({exc}); create it with: modprobe vcan && "
+                               f"ip link add dev {self.channel} type vcan && ip link set up {self.channel}") from exc
+        super().__init__("--transport", "socketcan", "--channel", self.channel)
+
+    def open_bus(self) -> can.BusABC:
+        """A socketcan bus on vcan0 (the sim's frames and those of every other socket on it)."""
+        return can.Bus(interface="socketcan", channel=self.channel)
 
 
 RIGS = {"virtual": VirtualRig, "slcan-process": SlcanProcessRig, "socketcan": SocketcanRig}
