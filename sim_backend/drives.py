@@ -23,6 +23,7 @@ Frame = tuple[int, bytes]
 STALL_SPEED_MM_S = 0.5  # a leg slower than this is "not moving" for the following-error monitor
 STALL_TIME_S = 0.1
 IN_POSITION_MM = 0.05
+_FOLLOWING, _WATCHDOG = int(cp.SW_FOLLOWING_ERROR), int(cp.SW_WATCHDOG)
 
 
 @dataclass
@@ -143,9 +144,8 @@ class Drives:
 
     def send_status_if_changed(self, drv: SimDrive) -> None:
         """A status TPDO at once when state, following error or watchdog changed (in OPERATIONAL)."""
-        key = (int(drv.state) | (cp.SW_FOLLOWING_ERROR if drv.following_error else 0)
-               | (cp.SW_WATCHDOG if drv.watchdog else 0))
-        if key != drv.sent_key and self.operational(drv):
+        key = drv.state | (_FOLLOWING if drv.following_error else 0) | (_WATCHDOG if drv.watchdog else 0)
+        if key != drv.sent_key and drv.node.nmt.state == "OPERATIONAL":  # runs per drive on every plant step
             self._emit(self.status_frame(drv))
 
     # --- state machine ----------------------------------------------------------------------------------

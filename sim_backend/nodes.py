@@ -134,7 +134,7 @@ class LegNodes:
 
     def _on_setpoint(self, can_id: int, data: bytearray, timestamp: float) -> None:
         drv = self._drive_of[can_id]
-        if not Drives.operational(drv):
+        if drv.node.nmt.state != "OPERATIONAL":  # six per cycle: the check inline
             return
         value = cp.decode_setpoint(data)
         self._advance(self._clock())
@@ -142,7 +142,7 @@ class LegNodes:
 
     def _on_control(self, can_id: int, data: bytearray, timestamp: float) -> None:
         drv = self._drive_of[can_id]
-        if not Drives.operational(drv):
+        if drv.node.nmt.state != "OPERATIONAL":
             return
         word = cp.decode_control(data)
         self._advance(self._clock())
