@@ -135,18 +135,23 @@ class CycleController(StateMachine):
 
     def _resync(self, pose: Pose, readings: Readings) -> None:
         """After a stall, once the readings show the platform at the set-point held meanwhile: the move goes
-        on, re-planned from rest at the measured pose (bumpless: the next set-point is where the legs are)."""
+        on, re-planned from rest at the measured pose (bumpless: the next set-point is where the legs are).
+
+        Drives that their own watchdog put in HOLD (at their actual position) are enabled again first.
+        """
         held, since = self._setpoints, self._resync_cycle or 0
-        converged = held is None or float(np.abs(held - readings).max()) <= self.config.settle_error_mm
+        tripped = self.legs.watchdog_tripped()
+        converged = bool(tripped) or held is None or float(np.abs(held - readings).max()) <= self.config.settle_error_mm
         if not converged and self._cycle - since < RESYNC_TIMEOUT_S * self.config.rate_hz:
             return
-        tripped = getattr(self.legs, "watchdog_tripped", None)  # drivers with the drive-side watchdog
-        if tripped is not None and tripped():
-            self.recorder.event("the drives' watchdog held them during the stall; enabling them again",
-                                fmt.LOG_WARNING)
+        if tripped:
+            self.recorder.event(f"the drives of legs {tripped} held on their watchdog during the stall; "
+                                "enabling them again at the measured pose", fmt.LOG_WARNING)
             self.legs.enable()
         with self.lock:
             self._resync_cycle = None
+            if converged:  # the legs are where the readings say: the guard's reference for the next set-point
+                self._setpoints = readings.copy()
             move = self._move
             if move is None or self._state != State.MOVING:
                 return

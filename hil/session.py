@@ -35,6 +35,8 @@ PR_SET_PDEATHSIG = 1
 # wake a thousand times a second for nothing (CPU that real-time threads must not waste).
 SLCAN_READ_TIMEOUT_S = 0.05
 FAST_INTERFACES = {"slcan": "stewart_slcan"}  # drivers.slcan.FastSlcanBus
+CONTROLLER_HEARTBEAT_S = 0.1
+DRIVE_WATCHDOG_MS = 500  # 5 heartbeats: longer than the stalls this machine rides through, far below a person
 
 
 class SessionError(Exception):
@@ -79,6 +81,10 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0) -> Iterator[
         with LegNetwork(bus) as legs, CMM(endpoints.cmm_port, timeout_s=cmm_timeout_s, retries=0) as cmm:
             legs.start_nodes()
             legs.wait_nmt_state(cp.NMTState.OPERATIONAL, 3.0)
+            # The drives hold on their own if this process falls silent (docs/can-protocol.md, "Drive
+            # watchdog"); started here, before the loop takes the drives, like every other thread.
+            legs.configure_drive_watchdog(DRIVE_WATCHDOG_MS)
+            legs.start_heartbeat(CONTROLLER_HEARTBEAT_S)
             yield bus, legs, cmm
     finally:
         try:
