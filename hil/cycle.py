@@ -28,8 +28,23 @@ class CycleController(StateMachine):
     """One cycle at a time: readings, SYNC, set-points, FK, supervision (see the module docstring)."""
 
     def prepare(self) -> None:
-        """Before the first cycle: compile the kinematics and attach the recorder to the bus."""
-        warm_up(self.geometry)
+        """Before the first cycle: compile and rehearse the cycle's computations, attach the recorder to the bus.
+
+        No start-up storm: numba compiles (or loads from its cache) one version of a kernel per argument type,
+        and the geometry's read-only arrays are another type than the cycle's own, so a first FK or IK on the
+        cycle's arrays used to cost 15-45 ms inside the first cycles after the loop took the drives.
+        """
+        geometry = self.geometry
+        warm_up(geometry)
+        home = np.array(geometry.home, dtype=np.float64)  # writable, as the cycle's poses are
+        readings, _ = readings_for_pose(geometry, home)
+        pose = forward_kinematics(geometry, np.asarray(readings, dtype=np.float64), geometry.home)  # first guess
+        pose = forward_kinematics(geometry, readings.copy(), pose)  # warm start
+        move = plan_move(geometry, pose, pose + np.array([1.0, 0, 0, 0, 0, 0]), self.config.limits)
+        for sample in (pose.copy(), move.pose_at(0.001), move.pose_at(move.duration)):
+            readings_for_pose(geometry, sample)
+        fmt.pose_in_frame(pose, 0)
+        fmt.frame_transform(pose, 0)
         self.recorder.attach(self.legs)
 
 
