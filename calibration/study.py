@@ -96,7 +96,10 @@ class StudyResult:
             if not rows:
                 continue
             init, pinit = self.initial[name], PAPER_INITIAL[name]
-            out.append(f"### Table {number}: parameter set {name} (σ² = {variance:g} mm², σ = {math.sqrt(variance):.4g} mm)")
+            scale = float(self.settings.get("level_scale", 1.0))
+            scaled = "" if scale == 1.0 else f", levels × {scale:.4g} on this rig"
+            out.append(f"### Table {number}: parameter set {name} (σ² = {variance:g} mm², σ = {math.sqrt(variance):.4g} mm"
+                       f"{scaled})")
             out.append("")
             head = ("| pose set | noise σ² (mm²) | est. rms | paper | reduct | paper | pos. rms (mm) | paper | reduct"
                     " | paper | CR floor pos. | ori. rms (°) | paper | reduct | paper | CR floor ori."
@@ -108,11 +111,11 @@ class StudyResult:
             for r in rows:
                 p = paper_row(name, r.pose_set, r.noise_variance)
                 out.append(
-                    f"| {r.pose_set} | {r.noise_variance:g} | {r.estimation_rms:.4f} | {p[0]:.4f} | "
-                    f"{_pct(r.estimation_reduction)} | {p[1]:g}% | {r.position_rms:.4f} | {p[2]:.4f} | "
-                    f"{_pct(r.position_reduction)} | {p[3]:g}% | {r.floor_position:.4f} | {r.orientation_rms:.5f} | "
+                    f"| {r.pose_set} | {r.noise_variance:g} | {_mm(r.estimation_rms)} | {p[0]:.4f} | "
+                    f"{_pct(r.estimation_reduction)} | {p[1]:g}% | {_mm(r.position_rms)} | {p[2]:.4f} | "
+                    f"{_pct(r.position_reduction)} | {p[3]:g}% | {_mm(r.floor_position)} | {r.orientation_rms:.5f} | "
                     f"{p[4]:.4f} | {_pct(r.orientation_reduction)} | {p[5]:g}% | {r.floor_orientation:.5f}"
-                    + "".join(f" | {r.extra_position_rms.get(m, math.nan):.4f}" for m in extra)
+                    + "".join(f" | {_mm(r.extra_position_rms.get(m, math.nan))}" for m in extra)
                     + f" | {'yes' if r.beats_paper() else 'NO'}"
                     + (f" ({r.failures} failed)" if r.failures else "") + " |")
             out.append("")
@@ -141,6 +144,11 @@ class StudyResult:
                 "initial": self.initial, "pose_set_nai": self.pose_set_nai,
                 "rows": [{**r._asdict(), "paper": paper_row(r.parameter_set, r.pose_set, r.noise_variance),
                           "beats_paper": r.beats_paper()} for r in self.rows]}
+
+
+def _mm(value: float) -> str:
+    """mm with 4 decimals, or 3 significant digits below 0.001 mm (a precision rig)."""
+    return f"{value:.4f}" if not abs(value) < 0.001 else f"{value:.3g}"
 
 
 def _pct(fraction: float) -> str:
