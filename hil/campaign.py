@@ -28,6 +28,7 @@ from drivers.errors import CMMError, DriverError
 from hil import logformat as fmt
 from hil.controller import Controller, ControllerError, State
 from hil.logwriter import LogWriter
+from hil.states import Logger
 from kinematics import Geometry, LimitError
 from kinematics.pose import Pose, Poses, pose_to_display
 
@@ -80,7 +81,7 @@ def ball_array(measured: dict[str, NDArray[np.float64]], prefix: str, count: int
     return points, found
 
 
-def register_cmm(cmm: CMM, geometry: Geometry, config: CampaignConfig, log: LogWriter | None = None) -> FrameFit:
+def register_cmm(cmm: CMM, geometry: Geometry, config: CampaignConfig, log: Logger | None = None) -> FrameFit:
     """The base frame in the CMM frame, from the base tooling balls averaged over a few measurements."""
     count = len(geometry.balls_base)
     samples = []
@@ -118,7 +119,7 @@ def fit_platform(geometry: Geometry, measurement: CMMMeasurement, registration: 
 
 
 def measure_pose(controller: Controller, cmm: CMM, registration: FrameFit, config: CampaignConfig,
-                 log: LogWriter | None, pose_id: int) -> tuple[FrameFit, NDArray[np.float64], CMMMeasurement]:
+                 log: Logger | None, pose_id: int) -> tuple[FrameFit, NDArray[np.float64], CMMMeasurement]:
     """One CMM measurement of the platform, retried up to `cmm_tries`; logs balls and the fitted pose."""
     error: Exception | None = None
     for attempt in range(1, config.cmm_tries + 1):
@@ -141,7 +142,7 @@ def measure_pose(controller: Controller, cmm: CMM, registration: FrameFit, confi
 
 
 def run_campaign(controller: Controller, cmm: CMM, registration: FrameFit, poses: Poses, pose_ids: Sequence[int],
-                 log: LogWriter | None, config: CampaignConfig | None = None, progress: Progress | None = None,
+                 log: Logger | None, config: CampaignConfig | None = None, progress: Progress | None = None,
                  stop: threading.Event | None = None) -> CampaignResult:
     """Visit every pose in order and record a calibration sample at each; the controller must be ENABLED."""
     config = config or CampaignConfig()
@@ -201,7 +202,7 @@ def run_campaign(controller: Controller, cmm: CMM, registration: FrameFit, poses
 
 
 def _visit(controller: Controller, cmm: CMM, registration: FrameFit, target: Pose, pose_id: int,
-           log: LogWriter | None, config: CampaignConfig, result: CampaignResult
+           log: Logger | None, config: CampaignConfig, result: CampaignResult
            ) -> tuple[FrameFit, NDArray[np.float64], NDArray[np.float64]] | str:
     """Move, settle, measure one pose: (fit, mean readings, balls), or the reason it was skipped.
 

@@ -33,6 +33,7 @@ from hil.realtime import DEFAULT_PRIORITY, enable_realtime
 from hil.run import DEFAULT_POSES, load_plan, run_session
 from hil.session import Endpoints, SessionError, SimProcess
 from hil.trajectory import MotionLimits
+from hil.viewer import LiveView
 from kinematics import Geometry, atomic_write_text, default_geometry_path, load_geometry, save_geometry
 from kinematics.pose import Poses
 
@@ -78,7 +79,7 @@ def embedded_sim(seed: int, truth: Path, realtime: int) -> Iterator[tuple[Endpoi
 
 
 def run_demo(out: Path, poses: int = 120, seed: int = 0, validation: int = 12, progress: bool = True,
-             realtime: int = DEFAULT_PRIORITY) -> dict[str, Any]:
+             realtime: int = DEFAULT_PRIORITY, live: LiveView | None = None) -> dict[str, Any]:
     """The end-to-end demo into folder `out`; returns the report (also written to out/report.json)."""
     start = time.monotonic()
     scheduling = enable_realtime(realtime)
@@ -93,7 +94,8 @@ def run_demo(out: Path, poses: int = 120, seed: int = 0, validation: int = 12, p
         report["scheduling"] = scheduling
         t = time.monotonic()
         calibration = run_session(endpoints, nominal, plan, list(range(len(plan))), out / "run.mcap",
-                                  campaign=DEMO_CAMPAIGN, controller_config=DEMO_CONTROLLER, progress=progress, geometry_source="configs/default.toml")
+                                  campaign=DEMO_CAMPAIGN, controller_config=DEMO_CONTROLLER, progress=progress,
+                                  geometry_source="configs/default.toml", live=live)
         timings["campaign_s"] = time.monotonic() - t
         if calibration.result.interrupted:
             raise RuntimeError(f"the calibration campaign was interrupted: {calibration.result.interrupted}")
@@ -117,8 +119,9 @@ def run_demo(out: Path, poses: int = 120, seed: int = 0, validation: int = 12, p
         for name in MODELS:
             t = time.monotonic()
             run = run_session(endpoints, models[name], checks, list(range(len(checks))), out / f"validate-{name}.mcap",
-                              campaign=DEMO_CAMPAIGN, controller_config=DEMO_CONTROLLER, progress=progress, geometry_source=f"calibrated-{name}.toml" if name != "nominal"
-                              else "configs/default.toml")
+                              campaign=DEMO_CAMPAIGN, controller_config=DEMO_CONTROLLER, progress=progress,
+                              geometry_source=f"calibrated-{name}.toml" if name != "nominal" else "configs/default.toml",
+                              live=live)
             timings[f"validate_{name}_s"] = time.monotonic() - t
             if run.result.interrupted:
                 raise RuntimeError(f"the validation run of the {name} model was interrupted: {run.result.interrupted}")

@@ -32,6 +32,7 @@ from hil.controller import Controller, ControllerConfig
 from hil.logwriter import LogWriter, software_version
 from hil.session import Endpoints, open_hardware
 from hil.trajectory import check_target
+from hil.viewer import SCENE_RATE_HZ, LiveView, LogFanout, ScenePublisher
 from kinematics import (
     Geometry,
     LimitError,
@@ -127,8 +128,10 @@ def stop_on_signals(stop: threading.Event, on_stop: Callable[[str], None]) -> It
 def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids: Sequence[int], output: Path,
                 resume: Path | None = None, campaign: CampaignConfig | None = None,
                 controller_config: ControllerConfig | None = None, progress: bool = True,
-                geometry_source: str = "", on_sample: Callable[[int, str], None] | None = None) -> RunReport:
-    """Run (or resume) a campaign over `poses` and log it to `output`; returns what was done."""
+                geometry_source: str = "", on_sample: Callable[[int, str], None] | None = None,
+                live: LiveView | None = None, scene_hz: float = SCENE_RATE_HZ) -> RunReport:
+    """Run (or resume) a campaign over `poses` and log it to `output` (and to `live` viewers); returns what was
+    done. `scene_hz` 0 logs no /scene."""
     campaign = campaign or CampaignConfig()
     controller_config = controller_config or ControllerConfig()
     carried: set[int] = set()
@@ -145,15 +148,18 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
         fmt.META_CAMPAIGN: {"poses_csv": poses_csv_text(poses, pose_ids), "count": str(len(poses))},
     }
     stop = threading.Event()
-    with LogWriter(output, metadata=metadata) as log:
+    with LogWriter(output, metadata=metadata) as writer:
+        log = LogFanout(writer, live)
         if previous is not None:
-            carried = carry_over(previous, log)
+            carried = carry_over(previous, writer)
         todo = [i for i, pid in enumerate(pose_ids) if pid not in carried]
         with open_hardware(endpoints, campaign.cmm_timeout_s) as (_bus, legs, cmm):
             controller = Controller(legs, geometry, log, controller_config)
             bar = tqdm(total=len(pose_ids), initial=len(pose_ids) - len(todo), desc="campaign", unit="pose",
                        disable=not progress, file=sys.stderr, dynamic_ncols=True)
-            with controller, bar, stop_on_signals(stop, lambda why: controller.stop(why, fault=False)):
+            scene = ScenePublisher(log, geometry, controller, legs.drive_states, scene_hz) if scene_hz > 0 else None
+            with controller, bar, stop_on_signals(stop, lambda why: controller.stop(why, fault=False)), \
+                    scene or contextlib.nullcontext():
                 controller.enable()
                 registration = register_cmm(cmm, geometry, campaign, log)
 

@@ -90,9 +90,13 @@ class LoopStats:
 
 
 class Logger(Protocol):
-    """What the controller needs of a log writer (hil.logwriter.LogWriter)."""
+    """What the controller and the campaign need of a log (hil.logwriter.LogWriter, hil.viewer.LogFanout)."""
 
-    def log(self, topic: str, payload: dict[str, Any], log_time_ns: int | None = None) -> bool: ...
+    @property
+    def error(self) -> BaseException | None: ...  # why the writer stopped, if it did
+
+    def log(self, topic: str, payload: dict[str, Any], log_time_ns: int | None = None,
+            wait_s: float = ...) -> bool: ...
 
     def event(self, message: str, level: int = ..., time_ns: int | None = None) -> bool: ...
 

@@ -141,6 +141,12 @@ class LogFanout:
             self.live.offer(topic, payload, t)
         return accepted
 
+    @property
+    def error(self) -> BaseException | None:
+        """Why the writer stopped, if it did."""
+        error: BaseException | None = self.writer.error
+        return error
+
     def event(self, message: str, level: int = fmt.LOG_INFO, time_ns: int | None = None) -> bool:
         """An event on /events."""
         t = time.time_ns() if time_ns is None else time_ns

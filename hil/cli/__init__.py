@@ -22,12 +22,13 @@ from hil.cli.outputs import OutputError
 from hil.controller import ControllerError
 from hil.logformat import LogFormatError
 from hil.session import SessionError
+from hil.viewer import LiveViewError
 from kinematics import KinematicsError
 
 COMMAND_MODULES = (ik_fk, sim, run, calibrate, export, poses, study, demo)
 # The errors a user can cause (a file, a device, a setting): one line with the fix. Anything else is a bug.
 EXPECTED_ERRORS = (KinematicsError, CalibrationError, DriverError, LogFormatError, SessionError, CampaignError,
-                   ControllerError, OutputError, CanExportError, can.CanError, OSError, ValueError)
+                   ControllerError, OutputError, CanExportError, LiveViewError, can.CanError, OSError, ValueError)
 
 
 def build_parser() -> argparse.ArgumentParser:

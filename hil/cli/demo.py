@@ -7,10 +7,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hil.cli.options import add_force, add_progress
+from hil.cli.options import add_force, add_live, add_progress
 from hil.cli.outputs import check_output_folder
 from hil.demo import OUTPUT_FILES, run_demo
 from hil.realtime import DEFAULT_PRIORITY
+from hil.viewer import open_live_view
 
 
 def add_subparser(subparsers: Any) -> None:
@@ -26,6 +27,7 @@ def add_subparser(subparsers: Any) -> None:
     parser.add_argument("--out", default="demo-out", help="output folder (default ./demo-out)")
     parser.add_argument("--realtime", type=int, default=DEFAULT_PRIORITY, metavar="PRIO",
                         help=f"SCHED_FIFO priority of controller and sim (default {DEFAULT_PRIORITY}; 0 = off)")
+    add_live(parser)
     add_force(parser)
     add_progress(parser)
     parser.set_defaults(run=run_demo_command)
@@ -39,7 +41,8 @@ def run_demo_command(args: argparse.Namespace) -> int:
     out = Path(args.out)
     check_output_folder(out, OUTPUT_FILES, args.force)
     try:
-        report = run_demo(out, args.poses, args.seed, args.validation, not args.no_progress, args.realtime)
+        with open_live_view(args.live_host, args.live) as live:
+            report = run_demo(out, args.poses, args.seed, args.validation, not args.no_progress, args.realtime, live)
     except RuntimeError as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

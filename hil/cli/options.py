@@ -56,6 +56,14 @@ def add_progress(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+def add_live(parser: argparse.ArgumentParser) -> None:
+    """--live [PORT] and --live-host: serve the run to Foxglove over WebSocket while it goes."""
+    parser.add_argument("--live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                        help="serve the topics live to Foxglove (WebSocket, default port 8765; 0 = any free port)")
+    parser.add_argument("--live-host", default="127.0.0.1",
+                        help="address the live view binds to (default 127.0.0.1: this machine only)")
+
+
 def value_options(parser: argparse.ArgumentParser) -> set[str]:
     """Every option string of `parser` and its subparsers that takes one value."""
     found: set[str] = set()

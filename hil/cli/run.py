@@ -19,12 +19,13 @@ from typing import Any
 from drivers import can_protocol as cp
 from hil import logformat as fmt
 from hil.campaign import CampaignConfig
-from hil.cli.options import add_force, add_geometry, add_progress
+from hil.cli.options import add_force, add_geometry, add_live, add_progress
 from hil.cli.outputs import OutputPlan
 from hil.controller import ControllerConfig
 from hil.realtime import DEFAULT_PRIORITY, enable_realtime
 from hil.run import DEFAULT_POSES, check_plan, load_plan, plan_from_log, run_session
 from hil.session import Endpoints, SimProcess
+from hil.viewer import SCENE_RATE_HZ, open_live_view
 from kinematics import load_geometry
 
 
@@ -61,6 +62,9 @@ def add_subparser(subparsers: Any) -> None:
     parser.add_argument("--fault-resets", type=int, default=0,
                         help="faults the campaign may reset by itself, retrying the pose (default 0: a fault "
                              "stops the campaign; use --resume after fixing the cause)")
+    parser.add_argument("--scene-rate", type=float, default=SCENE_RATE_HZ,
+                        help=f"rate of the 3D scene on /scene in Hz (default {SCENE_RATE_HZ:g}; 0 = none)")
+    add_live(parser)
     add_force(parser)
     add_progress(parser)
     parser.set_defaults(run=run_command, error=parser.error)
@@ -92,6 +96,7 @@ def run_command(args: argparse.Namespace) -> int:
         poses, pose_ids = load_plan(DEFAULT_POSES)
     scheduling = enable_realtime(args.realtime)
     with contextlib.ExitStack() as stack:
+        live = stack.enter_context(open_live_view(args.live_host, args.live))
         if args.sim:
             endpoints = stack.enter_context(SimProcess(seed=args.sim_seed, truth=args.sim_truth,
                                                        geometry=args.geometry,
@@ -103,7 +108,8 @@ def run_command(args: argparse.Namespace) -> int:
                              CampaignConfig(ball_sigma_mm=args.ball_sigma, fault_resets=args.fault_resets),
                              ControllerConfig(rate_hz=args.rate, stale_cycles=args.stale_cycles,
                                               overrun_limit=args.overrun_limit, tracking_error_mm=args.tracking_error),
-                             progress=not args.no_progress, geometry_source=args.geometry)
+                             progress=not args.no_progress, geometry_source=args.geometry, live=live,
+                             scene_hz=args.scene_rate)
     result = report.result
     print(f"scheduling: {scheduling}")
     print(f"{output}: {len(result.taken) + report.carried_over} samples "
