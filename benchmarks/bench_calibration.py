@@ -21,6 +21,7 @@ from calibration.model import ParameterModel
 from calibration.noise_trials import FACTORS, noise_table, run_noise_trials
 from calibration.observability import pose_set_figures
 from calibration.poses import coordinate_exchange, random_poses
+from calibration.samples import SampleSet
 from calibration.simulate import perturbed_geometry, simulate_samples
 from configs import shipped_path
 from kinematics import default_geometry_path, load_geometry, warm_up
@@ -40,6 +41,8 @@ def run_calibration() -> dict[str, float]:
     full48 = median_seconds(lambda: identify(geometry, samples, "48"), repeats=7)
     lm42 = median_seconds(lambda: identify(geometry, samples, "42", start="nominal"), repeats=7)
     plain48 = median_seconds(lambda: identify(geometry, samples, "48", prior=False, start="nominal"), repeats=7)
+    bare = SampleSet(samples.readings, samples.poses)  # no covariance: the noise scale is estimated
+    estimated48 = median_seconds(lambda: identify(geometry, bare, "48", start="nominal"), repeats=7)
     model = ParameterModel.build(geometry, "48", prior=True)
     whitened, _ = with_default_covariances(geometry, samples)
 
@@ -53,6 +56,7 @@ def run_calibration() -> dict[str, float]:
         "calib48_120_inverse_start_ms": full48 * 1e3,
         "calib48_120_no_prior_ms": plain48 * 1e3,
         "calib42_120_ms": lm42 * 1e3,
+        "calib48_120_estimated_noise_ms": estimated48 * 1e3,
         "calib48_120_fd_jacobian_ms": numeric * 1e3,
         "calib48_analytic_jacobian_speedup": numeric / lm48,
     }

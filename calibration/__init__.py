@@ -18,12 +18,14 @@ from calibration.frames import (
 from calibration.identify import CalibrationResult, Outlier, estimation_error, identify
 from calibration.initial import inverse_identify
 from calibration.model import ParameterModel, model_mask, parameter_units
+from calibration.noise import NoiseEstimate
 from calibration.observability import Combination, Observability, PoseSetFigures, pose_set_figures
 from calibration.poses import (
     coordinate_exchange,
     factorial_poses,
     generate_poses,
     random_poses,
+    stroke_margin,
     within_stroke,
 )
 from calibration.residuals import forward_jacobian, forward_residual, inverse_residual
@@ -39,11 +41,11 @@ from calibration.validate import CramerRao, ValidationReport, cramer_rao, cross_
 
 __all__ = [
     "CalibrationError", "CalibrationResult", "Combination", "ConvergenceError", "CramerRao",
-    "FrameFit", "FrameFits", "IdentifiabilityError", "Observability", "Outlier", "ParameterModel",
+    "FrameFit", "FrameFits", "IdentifiabilityError", "NoiseEstimate", "Observability", "Outlier", "ParameterModel",
     "PoseSetFigures", "SampleFormatError", "SampleSet", "ValidationReport", "cmm_to_base", "coordinate_exchange",
     "cramer_rao", "cross_validate", "estimation_error", "factorial_poses", "fit_pose", "fit_poses",
     "forward_jacobian", "forward_residual", "generate_poses", "identify", "inverse_identify", "inverse_residual",
     "measure_platform", "model_mask", "parameter_units", "perturbed_geometry", "pose_covariances",
     "pose_errors", "pose_set_figures", "random_poses", "read_poses_csv", "read_samples_csv", "register_base",
-    "simulate_samples", "within_stroke", "write_poses_csv", "write_samples_csv",
+    "simulate_samples", "stroke_margin", "within_stroke", "write_poses_csv", "write_samples_csv",
 ]

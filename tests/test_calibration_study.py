@@ -7,8 +7,9 @@ import pytest
 
 from calibration.errors import CalibrationError
 from calibration.paper import PAPER_INITIAL, paper_row
-from calibration.study import run_study, study_geometry
+from calibration.study import rig_scale, run_study, study_geometry
 from kinematics import Geometry, default_geometry_path, load_geometry
+from tests.helpers import REPO_ROOT
 
 
 @pytest.fixture(scope="module")
@@ -52,3 +53,15 @@ def test_study_prior_matches_the_parameter_set(geometry: Geometry) -> None:
     assert g.tolerance.joint == pytest.approx(np.sqrt(0.1)) and g.tolerance.scale == pytest.approx(np.sqrt(0.1) / 1180)
     with pytest.raises(CalibrationError, match="unknown study rows"):
         run_study(geometry, trials=1, parameter_sets=("IV",))
+
+
+def test_a_precision_rig_gets_levels_scaled_to_its_stroke(geometry: Geometry) -> None:
+    precision = load_geometry(REPO_ROOT / "configs" / "precision-100.toml")
+    assert rig_scale(geometry) == 1.0 and rig_scale(precision) == pytest.approx(36.0 / 1180.0)
+    result = run_study(precision, trials=2, seed=2, parameter_sets=("III",), noise_variances=(0.001,), pose_sets=(1,),
+                       validation_poses=20)
+    row = result.rows[0]
+    assert row.failures == 0 and row.beats_paper()
+    assert 0.6 < row.position_rms / row.floor_position < 1.6 and row.floor_position < 0.001
+    assert "levels scaled to the rig by 0.0305" in result.summary() and "levels × 0.03051" in result.markdown()
+    assert "| 0.000" in result.markdown()  # micrometre figures keep their digits
