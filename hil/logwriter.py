@@ -1,18 +1,22 @@
-"""The MCAP writer: a bounded queue drained by one writer thread, so logging never blocks the control loop.
+"""The MCAP writer: a bounded buffer drained by one writer thread, so logging never blocks the control loop.
 
 Like mcap's protobuf writer: a topic -> channel cache, `time.time_ns()` log times by default, a context manager
 and an idempotent `finish()`. Chunks are closed and the file fsynced at least every `flush_interval_s`
-(default 0.5 s), so a killed process loses at most about that much. When the queue is full, messages are dropped
-and counted, and the count is logged as an event once the writer catches up: never silently.
+(default 0.5 s), so a killed process loses at most about that much. When the buffer is full, messages are
+dropped and counted, and the count is logged as an event once the writer catches up: never silently.
+
+`log()` appends to a deque (atomic, no lock, no wake-up) and the writer drains it every `drain_interval_s`
+(10 ms): a `queue.Queue` woke the writer thread for every message, ~4000 hand-overs of the interpreter lock
+a second between it and the control loop at 500 Hz.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Mapping
 from typing import IO, Any
 
@@ -30,15 +34,18 @@ class LogWriter:
 
     def __init__(self, output: str | os.PathLike[str] | IO[bytes], *, queue_size: int = 200_000,
                  flush_interval_s: float = 0.5, chunk_size: int = 256 * 1024,
-                 metadata: Mapping[str, Mapping[str, str]] | None = None) -> None:
+                 metadata: Mapping[str, Mapping[str, str]] | None = None, drain_interval_s: float = 0.01) -> None:
         self._owns_stream = isinstance(output, str | os.PathLike)
         self._stream: IO[bytes] = open(output, "wb") if isinstance(output, str | os.PathLike) else output  # noqa: SIM115
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile=fmt.PROFILE, library=f"stewart-hil/{software_version()}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
-        self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
+        self._queue: deque[Any] = deque()
+        self._queue_size = queue_size
+        self._wake = threading.Event()  # set by finish() and by a waiting log(): drain now
         self._flush_interval_s = flush_interval_s
+        self._drain_interval_s = drain_interval_s
         self._lock = threading.Lock()
         self._finished = False
         self.dropped = 0
@@ -63,15 +70,21 @@ class LogWriter:
         if self._finished or self.error is not None:
             self.dropped += 1
             return False
-        try:
-            item = (topic, time.time_ns() if log_time_ns is None else log_time_ns, payload)
-            if wait_s > 0:
-                self._queue.put(item, timeout=wait_s)
-            else:
-                self._queue.put_nowait(item)
-        except queue.Full:
+        item = (topic, time.time_ns() if log_time_ns is None else log_time_ns, payload)
+        if len(self._queue) >= self._queue_size and not self._wait_for_room(wait_s):
             self.dropped += 1
             return False
+        self._queue.append(item)
+        return True
+
+    def _wait_for_room(self, wait_s: float) -> bool:
+        """Wait at most `wait_s` for the writer to make room (never for the control loop: it passes 0)."""
+        deadline = time.monotonic() + wait_s
+        while len(self._queue) >= self._queue_size:
+            if time.monotonic() >= deadline or self.error is not None:
+                return False
+            self._wake.set()
+            time.sleep(0.001)
         return True
 
     def event(self, message: str, level: int = fmt.LOG_INFO, time_ns: int | None = None) -> bool:
@@ -81,12 +94,12 @@ class LogWriter:
 
     def metadata(self, name: str, record: Mapping[str, object]) -> None:
         """Queue a metadata record; values are written as strings."""
-        self._queue.put(("__metadata__", 0, (name, {str(k): str(v) for k, v in record.items()})))
+        self._queue.append(("__metadata__", 0, (name, {str(k): str(v) for k, v in record.items()})))
 
     @property
     def pending(self) -> int:
         """Messages queued but not yet written."""
-        return self._queue.qsize()
+        return len(self._queue)
 
     def finish(self) -> None:
         """Write everything queued, the summary and the footer, and close the file; safe to call twice."""
@@ -95,7 +108,8 @@ class LogWriter:
                 return
             self._finished = True
         if self._thread.is_alive():
-            self._queue.put(_STOP)
+            self._queue.append(_STOP)
+            self._wake.set()
         self._thread.join()
         try:
             self._report_drops(force=True)
@@ -136,7 +150,7 @@ class LogWriter:
 
     def _report_drops(self, force: bool = False) -> None:
         dropped = self.dropped
-        if dropped > self._dropped_reported and (force or self._queue.qsize() < self._queue.maxsize // 2):
+        if dropped > self._dropped_reported and (force or len(self._queue) < self._queue_size // 2):
             now = time.time_ns()
             text = f"log writer dropped {dropped - self._dropped_reported} messages under back-pressure ({dropped} in all)"
             self._write((fmt.TOPIC_EVENTS, now, fmt.log_event(text, now, fmt.LOG_WARNING)))
@@ -146,17 +160,19 @@ class LogWriter:
     def _run(self) -> None:
         drop_realtime_for_this_thread()  # bulk JSON and compression must never hold a core at RT priority
         next_flush = time.monotonic() + self._flush_interval_s
+        queue = self._queue
         try:
             while True:
-                timeout = max(0.0, next_flush - time.monotonic())
-                try:
-                    item = self._queue.get(timeout=timeout)
-                except queue.Empty:
-                    item = None
-                if item is _STOP:
-                    return
-                if item is not None:
+                while queue:  # everything queued so far, then a pause: one wake-up per drain, not per message
+                    item = queue.popleft()
+                    if item is _STOP:
+                        return
                     self._write(item)
+                    if time.monotonic() >= next_flush:
+                        break
+                if time.monotonic() < next_flush and not queue:
+                    self._wake.wait(min(self._drain_interval_s, max(0.0, next_flush - time.monotonic())))
+                    self._wake.clear()
                 if time.monotonic() >= next_flush:
                     self._report_drops()
                     self._writer.flush()
