@@ -50,7 +50,6 @@ def _mode() -> tuple[str, str]:
 
 def pytest_configure(config: pytest.Config) -> None:
     """Decide where the socketcan tests run; inside the guest, measure the slowdown against the host."""
-    config.addinivalue_line("markers", "socketcan: needs socketcan on vcan0 (here, or in the guest)")
     mode, why = _mode()
     config.stash[MODE_KEY] = mode
     config.stash[STATE_KEY] = {"why": why, "items": [], "run": None, "error": None}
@@ -158,6 +157,29 @@ def _reports_for(item: pytest.Item, state: dict[str, Any]) -> list[TestReport]:
         sections = [(f"{name} (guest)", text) for name, text in e.get("sections", [])]
         out.append(_report(item, e["when"], e["outcome"], longrepr, e["duration"], sections))
     return out
+
+
+@pytest.fixture
+def timing_factor() -> float:
+    """How many times slower than the host this runs (the guest's measured factor; 1.0 off the guest)."""
+    return vcan_guest.timing_factor()
+
+
+def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: pytest.Config) -> None:
+    """One line: where the socketcan tests ran and how they ended (the CI log shows them passed)."""
+    counts: dict[str, int] = {}
+    for outcome in ("passed", "failed", "error", "skipped"):
+        for report in terminalreporter.stats.get(outcome, []):
+            if getattr(report, "when", "call") in ("call", "setup") and "socketcan" in getattr(report, "keywords", {}):
+                if outcome == "passed" and report.when != "call":
+                    continue
+                counts[outcome] = counts.get(outcome, 0) + 1
+    if not counts:
+        return
+    state = config.stash[STATE_KEY]
+    where = _summary(state) if state.get("run") or state.get("error") else state["why"]
+    terminalreporter.write_line("socketcan tests: " + ", ".join(f"{n} {k}" for k, n in counts.items())
+                                + f" ({config.stash[MODE_KEY]}: {where})")
 
 
 class GuestReporter:
