@@ -46,6 +46,9 @@ from drivers.drives import DriveBank
 from drivers.encoders import NEVER, EncoderBank, LegReadings, Readings
 from drivers.health import Counts, EmcyMonitor, NetworkHealth, NodeHealth, raise_for
 from drivers.nmt import NodeManager
+from drivers.pdo_layout import ASYNC_TYPES
+from drivers.rig import Rig, default_rig
+from drivers.startup import check_devices
 
 __all__ = ["LegNetwork", "LegReadings", "NetworkHealth", "NodeHealth", "Readings"]
 
@@ -53,9 +56,12 @@ __all__ = ["LegNetwork", "LegReadings", "NetworkHealth", "NodeHealth", "Readings
 class LegNetwork(BusNetwork):
     """The six encoders and six drives on a bus the caller owns; see the module docstring."""
 
-    def __init__(self, bus: can.BusABC, *, encoder_ids: Sequence[int] = cp.ENCODER_NODE_IDS,
-                 drive_ids: Sequence[int] = cp.DRIVE_NODE_IDS, poll_s: float = 0.05,
-                 use_canopen_nodes: bool = True) -> None:
+    def __init__(self, bus: can.BusABC, *, encoder_ids: Sequence[int] | None = None,
+                 drive_ids: Sequence[int] | None = None, poll_s: float = 0.05,
+                 use_canopen_nodes: bool = True, rig: Rig | None = None) -> None:
+        self.rig = rig or default_rig()
+        encoder_ids = self.rig.encoder_ids if encoder_ids is None else encoder_ids
+        drive_ids = self.rig.drive_ids if drive_ids is None else drive_ids
         if len(encoder_ids) != cp.LEGS or len(drive_ids) != cp.LEGS:
             raise ValueError(f"need {cp.LEGS} encoder and {cp.LEGS} drive node ids")
         super().__init__(bus, poll_s)
@@ -63,11 +69,14 @@ class LegNetwork(BusNetwork):
         self.drive_ids = tuple(drive_ids)
         self._roles = {nid: ("encoder", i + 1) for i, nid in enumerate(self.encoder_ids)}
         self._roles.update({nid: ("drive", i + 1) for i, nid in enumerate(self.drive_ids)})
-        self.encoders = EncoderBank(self, self.encoder_ids)
+        codecs = self.rig.codecs if self.encoder_ids == self.rig.encoder_ids else None
+        self.encoders = EncoderBank(self, self.encoder_ids, codecs, _graces(self.rig) if codecs else None)
         self.drives = DriveBank(self, self.drive_ids)
         self.emcy = EmcyMonitor(self, self._roles)
+        devices = {n.node_id: n.device.od for n in (*self.rig.encoders, *self.rig.drives)}
         self.management = NodeManager(self, {nid: role for nid, (role, _) in self._roles.items()},
-                                      use_canopen_nodes=use_canopen_nodes, on_bootup=self.emcy.clear)
+                                      use_canopen_nodes=use_canopen_nodes, on_bootup=self.emcy.clear,
+                                      devices=devices)
         self._checked: Counts = (0, 0, 0)  # error frames, receive errors, callback errors at the last check
 
     @property
@@ -122,6 +131,7 @@ class LegNetwork(BusNetwork):
     def send_setpoints(self, readings_mm: ArrayLike) -> None:
         """Send six position set-points in sensor-reading mm (drives follow them only when ACTIVE)."""
         self.drives.send_setpoints(readings_mm)
+        self.encoders.note_setpoints(readings_mm)  # type: ignore[arg-type]
 
     # --- drive states -----------------------------------------------------------------------------------
 
@@ -209,6 +219,12 @@ class LegNetwork(BusNetwork):
         """Stop the controller heartbeat: drives with a watchdog go to HOLD after its timeout."""
         self.management.stop_heartbeat()
 
+    def check_devices(self) -> None:
+        """The start-up check (drivers.startup): configure each node's TPDO by SDO where allowed, read everything
+        back and compare with the device files and the rig file; StartupCheckError with one line per mismatch.
+        Nodes must be PRE-OPERATIONAL (PDO configuration is refused while OPERATIONAL)."""
+        check_devices(self.management, self.rig)
+
     def configure_drive_watchdog(self, timeout_ms: int) -> None:
         """Six drives consume the controller heartbeat with `timeout_ms` ms (0x1016:1; 0 = off), read back.
 
@@ -254,3 +270,15 @@ def _nmt_state(code: int | None) -> cp.NMTState | None:
         return cp.NMTState(code)
     except ValueError:
         return None
+
+
+def _graces(rig: Rig) -> list[int]:
+    """Per encoder, how long (ns) a reading stays fresh beyond the SYNC: its event timer if asynchronous, else 0."""
+    out = []
+    for node in rig.encoders:
+        assert node.codec is not None
+        tpdo = node.codec.tpdo
+        ttype = tpdo.transmission_type if node.transmission_type is None else node.transmission_type
+        timer = tpdo.event_timer_ms if node.event_timer_ms is None else node.event_timer_ms
+        out.append(timer * 1_000_000 if ttype in ASYNC_TYPES else 0)
+    return out

@@ -15,6 +15,7 @@ import struct
 import threading
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import canopen
 
@@ -30,7 +31,7 @@ class NodeManager:
     """NMT master, SDO client and heartbeat bookkeeping of the nodes `roles` names; see the module docstring."""
 
     def __init__(self, network: BusNetwork, roles: dict[int, str], *, use_canopen_nodes: bool = True,
-                 on_bootup: Callable[[int], None] | None = None) -> None:
+                 on_bootup: Callable[[int], None] | None = None, devices: dict[int, Any] | None = None) -> None:
         self._network = network
         self._on_bootup = on_bootup
         self._cond = threading.Condition()
@@ -43,7 +44,8 @@ class NodeManager:
         self.nodes: dict[int, canopen.RemoteNode] = {}
         if use_canopen_nodes:
             for nid, role in roles.items():
-                node = canopen.RemoteNode(nid, str(cp.eds_path(role)))
+                od = (devices or {}).get(nid)  # a parsed device file of the rig, else our shipped EDS
+                node = canopen.RemoteNode(nid, od if od is not None else str(cp.eds_path(role)))
                 node.associate_network(network)  # type: ignore[arg-type]
                 self.nodes[nid] = node
         self._beat: threading.Thread | None = None

@@ -16,10 +16,13 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import canopen
 
 from drivers import can_protocol as cp
+from drivers.pdo_layout import load_device
+from drivers.rig import Rig, default_rig
 from sim_backend.drives import Drives, SimDrive
 from sim_backend.encoders import SimEncoder
 from sim_backend.network import SimNetwork
@@ -33,7 +36,8 @@ class LegNodes:
     """Six encoder and six drive nodes on one plant; see the module docstring."""
 
     def __init__(self, plant: Plant, send: SendFn, clock: Callable[[], int] = time.monotonic_ns,
-                 drive_status_every: int = cp.DRIVE_STATUS_EVERY) -> None:
+                 drive_status_every: int = cp.DRIVE_STATUS_EVERY, rig: Rig | None = None) -> None:
+        self.rig = rig or default_rig()
         self.plant = plant
         self._send = send
         self._clock = clock
@@ -51,17 +55,25 @@ class LegNodes:
         self.nodes: dict[int, canopen.LocalNode] = {}
         self.network.subscribe(cp.SYNC_ID, self._on_sync)
         self._drive_of: dict[int, SimDrive] = {}  # RPDO1 and RPDO2 COB-IDs -> drive
+        self._encoder_at: dict[int, SimEncoder] = {}  # node id -> encoder
+        self._drive_at: dict[int, SimDrive] = {}  # node id -> drive
         for leg in range(cp.LEGS):
-            enc_id, drv_id = cp.ENCODER_NODE_IDS[leg], cp.DRIVE_NODE_IDS[leg]
-            self.encoders.append(SimEncoder(leg, self._make_node(enc_id, "encoder"), cp.TPDO1_BASE + enc_id))
-            drv = self.drive_logic.add(leg, drv_id, self._make_node(drv_id, "drive"))
+            enc_spec, drv_spec = self.rig.encoders[leg], self.rig.drives[leg]
+            enc_id, drv_id = enc_spec.node_id, drv_spec.node_id
+            device = load_device(enc_spec.device.path, enc_id)  # the sim's own object dictionary
+            assert enc_spec.codec is not None
+            enc = SimEncoder(leg, self._make_node(enc_id, device.od), device, enc_spec.codec)
+            self.encoders.append(enc)
+            self._encoder_at[enc_id] = enc
+            drv = self.drive_logic.add(leg, drv_id, self._make_node(drv_id, load_device(drv_spec.device.path,
+                                                                                       drv_id).od))
+            self._drive_at[drv_id] = drv
             self._drive_of[cp.RPDO1_BASE + drv_id] = self._drive_of[cp.RPDO2_BASE + drv_id] = drv
             self.network.subscribe(cp.RPDO1_BASE + drv_id, self._on_setpoint)
             self.network.subscribe(cp.RPDO2_BASE + drv_id, self._on_control)
         self.network.subscribe(cp.NMT_ID, self._after_nmt)
 
-    def _make_node(self, node_id: int, role: str) -> canopen.LocalNode:
-        od = canopen.import_od(str(cp.eds_path(role)), node_id=node_id)
+    def _make_node(self, node_id: int, od: Any) -> canopen.LocalNode:
         node = canopen.LocalNode(node_id, od)
         node.associate_network(self.network)  # type: ignore[arg-type]
 
@@ -103,6 +115,27 @@ class LegNodes:
             for task in self.network.due(now):
                 if task.can_id - cp.HEARTBEAT_BASE not in self.silent_heartbeats:
                     self._outbox.append((task.can_id, task.data))
+            self._flush()
+
+    @property
+    def async_period_s(self) -> float | None:
+        """The shortest event timer of the asynchronous encoders (s), None if all send on SYNC."""
+        periods = [enc.period_ns for enc in self.encoders if enc.asynchronous]
+        return min(periods) / 1e9 if periods else None
+
+    def emit_async(self) -> None:
+        """The TPDOs of asynchronous encoders whose event timer ran out (called by the simulator's timer)."""
+        with self.lock:
+            now = self._clock()
+            frames: list[Frame] = []
+            for enc in self.encoders:
+                if enc.asynchronous and now >= enc.next_ns:
+                    if not frames:
+                        self._advance(now)
+                    frame = enc.on_timer(self.plant, now)
+                    if frame is not None:
+                        frames.append(frame)
+            self._outbox.extend(frames)
             self._flush()
 
     def _flush(self) -> None:
@@ -170,6 +203,8 @@ class LegNodes:
                 continue
             if command in (cp.NMTCommand.RESET_NODE, cp.NMTCommand.RESET_COMMUNICATION):
                 self._reboot(node)
+            elif command == cp.NMTCommand.START and node_id in self._encoder_at:
+                self._encoder_at[node_id].configure()  # the TPDO as the host left it over SDO
             elif node.nmt.state != "OPERATIONAL":
                 drv = self.drive_logic.of_node(node)
                 if drv is not None and drv.state == cp.DriveState.ACTIVE:
@@ -177,11 +212,12 @@ class LegNodes:
 
     def _sdo_read(self, node_id: int, index: int, subindex: int) -> int | None:
         """Live values for SDO uploads (canopen read callback); None means "use the stored value"."""
-        leg = (node_id & 0x0F) - 1
-        if node_id in cp.ENCODER_NODE_IDS and index == cp.OD_POSITION_VALUE:
-            return cp.mm_to_counts(self.plant.encoder_reading(leg))
-        if node_id in cp.DRIVE_NODE_IDS:
-            drv = self.drives[leg]
+        enc = self._encoder_at.get(node_id)
+        if enc is not None and (index, subindex) == enc.position_object:
+            return enc.counts(self.plant)
+        drv = self._drive_at.get(node_id)
+        if drv is not None:
+            leg = drv.leg
             if index == cp.OD_STATUS_WORD:
                 return self.drive_logic.status_word(drv)
             if index == cp.OD_ACTUAL_VALUE:
@@ -194,9 +230,9 @@ class LegNodes:
 
     def _sdo_write(self, node_id: int, index: int, subindex: int, data: bytes) -> None:
         """Apply SDO downloads that change behaviour (canopen write callback)."""
-        if node_id not in cp.DRIVE_NODE_IDS:
+        drv = self._drive_at.get(node_id)
+        if drv is None:
             return
-        drv = self.drives[(node_id & 0x0F) - 1]
         if index == cp.OD_FOLLOWING_LIMIT:
             drv.following_limit_mm = cp.counts_to_mm(int.from_bytes(bytes(data[:4]), "little", signed=True))
         elif index == cp.OD_CONSUMER_HEARTBEAT and subindex == 1:

@@ -29,6 +29,8 @@ from numpy.typing import NDArray
 
 import kinematics
 from drivers import can_protocol as cp
+from drivers.pdo_layout import DeviceFileError
+from drivers.rig import RigFileError, default_rig, load_rig
 from sim_backend.cmm_server import CMMServer
 from sim_backend.nodes import Frame, LegNodes
 from sim_backend.plant import Plant, PlantConfig
@@ -54,6 +56,8 @@ class SimConfig:
     plant: PlantConfig = field(default_factory=PlantConfig)
     slcan_ports: int = 1  # several adapters on the same bus (e.g. one for a logger)
     tick_s: float = 0.005
+    rig_path: str | None = None  # the rig file whose devices the sim impersonates (default: ours)
+    encoder_device: str | None = None  # or: one device file for all six encoders (node ids 1..6)
 
 
 class Simulator:
@@ -67,7 +71,11 @@ class Simulator:
         self.nominal = kinematics.load_geometry(path)
         self.plant = Plant(self.nominal, self.config.seed, self.config.plant, time.monotonic_ns())
         self.hub = Hub()
-        self.nodes = LegNodes(self.plant, self._from_nodes)
+        try:
+            rig = load_rig(self.config.rig_path) if self.config.rig_path else default_rig(self.config.encoder_device)
+        except (RigFileError, DeviceFileError) as exc:
+            raise SimError(str(exc)) from exc
+        self.nodes = LegNodes(self.plant, self._from_nodes, rig=rig)
         self._node_station = CallbackStation("nodes", self.nodes.deliver)
         self.hub.attach(self._node_station)
         self.cmm = CMMServer(self._measure_balls, self.config.plant.cmm_time_s, f"SIMCMM,{self.config.seed}")
@@ -136,8 +144,17 @@ class Simulator:
         self.stop()
 
     def _run_timer(self) -> None:
-        while not self._stop.wait(self.config.tick_s):
-            self.nodes.tick()
+        tick_s = self.config.tick_s
+        next_tick = time.monotonic() + tick_s
+        while True:
+            fast = self.nodes.async_period_s  # asynchronous encoders: wake at their event timer
+            if self._stop.wait(tick_s if fast is None else min(tick_s, fast)):
+                return
+            if fast is not None:
+                self.nodes.emit_async()
+            if time.monotonic() >= next_tick:
+                next_tick = max(next_tick + tick_s, time.monotonic())
+                self.nodes.tick()
 
     def _from_nodes(self, frames: list[Frame]) -> None:
         self.hub.transmit(self._node_station, frames)
@@ -225,7 +242,7 @@ class Simulator:
         for leg in range(1, cp.LEGS + 1):
             self.nodes.set_encoder_fault(leg - 1, dropped=False, frozen=False, alarm=False)
             self.nodes.set_leg_stuck(leg - 1, False)
-        for node_id in cp.all_node_ids():
+        for node_id in self.nodes.nodes:
             self.nodes.set_heartbeat_silent(node_id, False)
         self.cmm.inject(corrupt=0, truncate=0, garbage=0, overlong=0, notfound=0, delay_s=0.0)
 

@@ -19,7 +19,8 @@ ALLOWED: dict[str, set[str]] = {
     "hil": {"kinematics", "drivers", "calibration", "sim_backend", "configs"},
 }
 # sim_backend speaks the protocols drivers defines: frame codecs and the network shim, never the driver classes.
-SIM_MAY_USE_FROM_DRIVERS = {"drivers.can_protocol", "drivers.cmm_protocol", "drivers.network"}
+SIM_MAY_USE_FROM_DRIVERS = {"drivers.can_protocol", "drivers.cmm_protocol", "drivers.network", "drivers.pdo_layout",
+                            "drivers.rig"}
 STRING_IMPORTS = {"import_module", "__import__"}
 
 
