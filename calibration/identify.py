@@ -2,8 +2,8 @@
 
 The rooms: `residuals` (pure forward/inverse residuals and the analytic Jacobian), `initial` (the inverse
 start), `robust` (losses that spare the prior rows), `observability` (the one SVD: rank, condition,
-weakest combinations) and `report` (text and JSON). `identify` puts them together and returns a plain
-`CalibrationResult`.
+weakest combinations), `noise` (the scale of the pose covariances, learnt from the residuals) and
+`report` (text and JSON). `identify` puts them together and returns a plain `CalibrationResult`.
 """
 
 from __future__ import annotations

@@ -28,6 +28,7 @@ NOISE_MODES = ("auto", "estimate", "fixed")
 NOISE_PRIOR_FACTOR = 3.0  # users know their instrument's noise to about a factor of 3 (1σ)
 SETTLED = 1e-3  # |Δ ln s²| that ends the alternation (0.05 % in s)
 MAX_ROUNDS = 30
+SCALE_LIMIT = 1e4  # s stays within 10⁻⁴…10⁴ of the stated noise (noiseless data would drive it to 0)
 Z95 = 1.959964
 
 
@@ -54,9 +55,9 @@ def update(chi2: float, rows: float, determined: float, log_variance: float) -> 
     dof = max(rows - determined, 0.0)
     chi2_0 = chi2 * math.exp(log_variance)  # against C0
     tau2 = (2.0 * math.log(NOISE_PRIOR_FACTOR)) ** 2  # prior variance of ln s²
-    if chi2_0 <= 0.0:  # noiseless data: only the prior on the scale holds it
-        u = -0.5 * dof * tau2
-        return NoiseStatistics(u, math.sqrt(tau2), dof, determined)
+    limit = 2.0 * math.log(SCALE_LIMIT)
+    if chi2_0 <= 0.0:  # noiseless data
+        return NoiseStatistics(-limit, math.sqrt(tau2), dof, determined)
     # stationary point of -ν/2·u - χ²₀/2·e^-u - u²/(2τ²) in t = u - ln χ²₀; g rises and is concave, so Newton
     # from the left of the root (t = -ln ν when the data say "smaller") never overshoots
     w = math.log(chi2_0)
@@ -67,9 +68,8 @@ def update(chi2: float, rows: float, determined: float, log_variance: float) -> 
         t -= step
         if abs(step) < 1e-12:
             break
-    u = t + w
     curvature = 0.5 * math.exp(min(-t, 700.0)) + 1.0 / tau2
-    return NoiseStatistics(u, 1.0 / math.sqrt(curvature), dof, determined)
+    return NoiseStatistics(min(max(t + w, -limit), limit), 1.0 / math.sqrt(curvature), dof, determined)
 
 
 @dataclass(frozen=True)
@@ -99,6 +99,11 @@ class NoiseEstimate:
     def ball_sigma_mm(self) -> float | None:
         """The estimated ball noise (mm) when C0 came from the balls, else None."""
         return None if self.start_ball_sigma_mm is None else self.start_ball_sigma_mm * self.scale
+
+    @property
+    def at_limit(self) -> bool:
+        """True when the scale sits at SCALE_LIMIT (e.g. data that fit to numerical precision)."""
+        return abs(math.log(self.scale)) >= math.log(SCALE_LIMIT) * (1 - 1e-9)
 
     @property
     def resolved(self) -> bool:

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+from calibration.noise import SCALE_LIMIT
+
 if TYPE_CHECKING:
     from calibration.identify import CalibrationResult
     from calibration.noise import NoiseEstimate
@@ -60,7 +62,8 @@ def noise_lines(noise: NoiseEstimate) -> list[str]:
         lines = [f"ball noise {_um(start * noise.scale)} estimated from the residuals ({_um(start * noise.low)} – "
                  f"{_um(start * noise.high)}, {dof}); "
                  + (f"started from {_um(start)}" if noise.applied else f"the fit kept {_um(start)} (noise fixed)")
-                 + ("" if noise.stated else " (the default)")]
+                 + ("" if noise.stated else " (the default)")
+                 + (f"; at the {SCALE_LIMIT:g}× limit of the scale" if noise.at_limit else "")]
         if noise.resolved and noise.stated:
             lines.append(f"warning: the data put the ball noise at {noise.scale:.3g}× the given {_um(start)}, outside "
                          "their 95 % interval; " + ("the fit used the estimate" if noise.applied

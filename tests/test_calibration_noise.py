@@ -72,7 +72,8 @@ def test_the_scale_update_is_the_evidence_fixed_point() -> None:
     assert np.exp(stats.log_variance) == pytest.approx(4.0 * 700.0 / 672.0, rel=2e-3)
     small = update(chi2=40.0, rows=10.0, determined=8.0, log_variance=0.0)
     assert 0.0 < small.log_variance < np.log(20.0)  # pulled from χ²/ν = 20 toward the stated scale
-    assert update(0.0, 720.0, 48.0, 0.0).dof == 672.0  # noiseless data: finite, held by the prior
+    noiseless = update(0.0, 720.0, 48.0, 0.0)  # data that fit exactly: the scale stops at its limit
+    assert noiseless.dof == 672.0 and np.exp(noiseless.log_variance / 2) == pytest.approx(1e-4)
     jac = np.eye(3) * np.array([100.0, 1.0, 0.01])
     assert effective_parameters(jac, np.ones(3)) == pytest.approx(1 / (1 + 1e-4) + 0.5 + 1e-4 / (1 + 1e-4))
     assert effective_parameters(jac, None) == 3
