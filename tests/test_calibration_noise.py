@@ -9,13 +9,14 @@ import numpy as np
 import pytest
 
 from calibration.identify import identify
+from calibration.model import model_mask
 from calibration.noise import effective_parameters, update
 from calibration.noise_trials import prior_truth, run_noise_trials
 from calibration.poses import random_poses, stroke_margin
 from calibration.report import summary
 from calibration.samples import SampleSet, write_samples_csv
 from calibration.simulate import simulate_samples
-from kinematics import Geometry, load_geometry, parameter_sigmas
+from kinematics import Geometry, load_geometry, parameter_sigmas, parameter_vector
 from tests.helpers import REPO_ROOT, stewart
 
 PRECISION = REPO_ROOT / "configs" / "precision-100.toml"
@@ -83,3 +84,12 @@ def test_margins_follow_the_stroke(precision: Geometry) -> None:
     assert stroke_margin(precision) == pytest.approx(36.0 / 118.0)
     assert stroke_margin(precision, 2.0) == 2.0
     assert parameter_sigmas(precision)[0] == 0.03
+
+
+def test_exact_samples_without_covariance_stop_the_scale_at_its_limit(precision: Geometry) -> None:
+    rng = np.random.default_rng(72)
+    truth = prior_truth(precision, rng, "42")
+    exact = simulate_samples(truth, random_poses(precision, 30, rng), 0.0, rng)
+    result = identify(precision, SampleSet(exact.readings, exact.poses), "42")
+    assert result.noise.at_limit and "limit of the scale" in summary(result)
+    np.testing.assert_allclose(result.estimates, parameter_vector(truth)[model_mask("42")], atol=1e-7)
