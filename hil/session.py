@@ -28,6 +28,7 @@ import can
 from drivers import can_protocol as cp
 from drivers.cmm import CMM
 from drivers.legs import LegNetwork
+from drivers.rig import load_rig
 
 logger = logging.getLogger(__name__)
 PR_SET_PDEATHSIG = 1
@@ -52,6 +53,7 @@ class Endpoints:
     can_bitrate: int
     cmm_port: str
     bus_options: tuple[tuple[str, Any], ...] = ()  # extra python-can Bus keyword arguments
+    rig: str | None = None  # the rig file (node ids, device files); None: our own legs (drivers/eds/)
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> Endpoints:
@@ -64,6 +66,7 @@ class Endpoints:
 @contextlib.contextmanager
 def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0) -> Iterator[tuple[can.BusABC, LegNetwork, CMM]]:
     """Open the bus, start the leg network (nodes OPERATIONAL) and open the CMM; closes all on exit."""
+    rig = load_rig(endpoints.rig) if endpoints.rig else None  # a bad rig or device file: before the bus opens
     # Same wire protocol and arguments; python-can's own slcan reader costs ~0.3 ms of CPU per SYNC.
     interface = FAST_INTERFACES.get(endpoints.can_interface, endpoints.can_interface)
     options = dict(endpoints.bus_options)
@@ -78,7 +81,12 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0) -> Iterator[
                            "adapter and its driver") from error
     try:
         # retries=0: the campaign retries a failed measurement itself (CampaignConfig.cmm_tries)
-        with LegNetwork(bus) as legs, CMM(endpoints.cmm_port, timeout_s=cmm_timeout_s, retries=0) as cmm:
+        with LegNetwork(bus, rig=rig) as legs, CMM(endpoints.cmm_port, timeout_s=cmm_timeout_s, retries=0) as cmm:
+            # PDO layouts are configured and checked by SDO before any PDO flows (docs/can-protocol.md,
+            # "Bringing your own devices"): a mismatch stops here with one line per object.
+            legs.preoperational_nodes()
+            legs.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, 3.0)
+            legs.check_devices()
             legs.start_nodes()
             legs.wait_nmt_state(cp.NMTState.OPERATIONAL, 3.0)
             # The drives hold on their own if this process falls silent (docs/can-protocol.md, "Drive
