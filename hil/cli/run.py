@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import logging
 import sys
 import time
@@ -46,6 +47,9 @@ def add_subparser(subparsers: Any) -> None:
     target.add_argument("--can-channel", help="python-can channel (/dev/ttyACM0, can0, ...)")
     target.add_argument("--can-bitrate", type=int, default=cp.BITRATE, help="CAN bit rate (default 1000000)")
     target.add_argument("--cmm", help="CMM port or pyserial URL (/dev/ttyUSB0, socket://host:port, spy://...)")
+    target.add_argument("--rig", help="rig file: each leg's encoder and drive node id and device file (EDS/DCF), "
+                                      "checked at start-up; with --sim the simulator impersonates those devices "
+                                      "(default: our own legs)")
     parser.add_argument("--rate", type=float, default=500.0, help="loop rate in Hz (default 500, up to 1000)")
     parser.add_argument("--ball-sigma", type=float, default=CampaignConfig.ball_sigma_mm,
                         help="CMM 1-sigma per coordinate in mm, for the pose covariances (default 0.005)")
@@ -81,7 +85,7 @@ def run_command(args: argparse.Namespace) -> int:
     if not 1.0 <= args.rate <= 1000.0:
         parser_error("--rate must be within 1..1000 Hz")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    plan = OutputPlan().read(args.geometry, args.poses).write(args.sim_truth, "simulator's true geometry")
+    plan = OutputPlan().read(args.geometry, args.poses, args.rig).write(args.sim_truth, "simulator's true geometry")
     if args.output and (args.resume is None or Path(args.output).resolve() != Path(args.resume).resolve()):
         plan.read(args.resume).write(args.output, "campaign log")
     plan.check(args.force, resume_hint=f"continue it with --resume {output}, or give --force to replace it")
@@ -100,9 +104,11 @@ def run_command(args: argparse.Namespace) -> int:
         if args.sim:
             endpoints = stack.enter_context(SimProcess(seed=args.sim_seed, truth=args.sim_truth,
                                                        geometry=args.geometry,
-                                                       extra_args=("--realtime", str(args.realtime))))
+                                                       extra_args=("--realtime", str(args.realtime),
+                                                                   *(("--rig", args.rig) if args.rig else ()))))
+            endpoints = dataclasses.replace(endpoints, rig=args.rig)
         else:
-            endpoints = Endpoints(args.can_interface, args.can_channel, args.can_bitrate, args.cmm)
+            endpoints = Endpoints(args.can_interface, args.can_channel, args.can_bitrate, args.cmm, rig=args.rig)
         start = time.monotonic()
         report = run_session(endpoints, geometry, poses, pose_ids, Path(output), resume,
                              CampaignConfig(ball_sigma_mm=args.ball_sigma, fault_resets=args.fault_resets),

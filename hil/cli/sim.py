@@ -53,6 +53,12 @@ def add_subparser(subparsers: Any) -> None:
     parser.add_argument("--truth", default=None, help="write the TRUE geometry here (evaluation only)")
     add_force(parser)
     parser.add_argument("--endpoints", default=None, help="write the endpoints JSON here")
+    devices = parser.add_mutually_exclusive_group()
+    devices.add_argument("--rig", default=None, metavar="RIG.toml",
+                         help="impersonate the devices of this rig file (node ids, device files; "
+                              "docs/can-protocol.md 'Bringing your own devices'); default: our own legs")
+    devices.add_argument("--devices", default=None, metavar="ENCODER.eds",
+                         help="impersonate six encoders of this device file (node ids 1..6), with our drives")
     parser.add_argument("--slcan-ports", type=int, default=1, help="number of slcan adapters on the bus")
     parser.add_argument("--cmm-time", type=float, default=0.3, help="CMM measuring time in s (default 0.3)")
     parser.add_argument("--cmm-noise", type=float, default=0.005, help="CMM noise per coordinate, mm (1 sigma)")
@@ -68,13 +74,13 @@ def add_subparser(subparsers: Any) -> None:
 
 def run_sim(args: argparse.Namespace) -> int:
     """Run the simulator until SIGINT/SIGTERM, stdin EOF (with --control-stdin) or --duration."""
-    OutputPlan().read(args.geometry).write(args.truth, "true geometry").check(args.force)
+    OutputPlan().read(args.geometry, args.rig, args.devices).write(args.truth, "true geometry").check(args.force)
     channel = args.channel or ("vcan0" if args.transport == "socketcan" else "stewart-sim")
     plant = PlantConfig(bandwidth_hz=args.bandwidth, encoder_noise_mm=args.encoder_noise,
                         cmm_noise_mm=args.cmm_noise, cmm_time_s=args.cmm_time)
     config = SimConfig(transport=args.transport, channel=channel, bitrate=args.bitrate, seed=args.seed,
                        geometry_path=args.geometry, truth_path=args.truth, plant=plant,
-                       slcan_ports=args.slcan_ports)
+                       slcan_ports=args.slcan_ports, rig_path=args.rig, encoder_device=args.devices)
     done = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
