@@ -50,11 +50,14 @@ class _Check:
             self.lines.append(f"{self.where(node, index, subindex)}: could not be read ({exc.__cause__ or exc})")
             return None
 
-    def compare(self, node: NodeSpec, index: int, subindex: int, expected: int, what: str) -> None:
+    def compare(self, node: NodeSpec, index: int, subindex: int, expected: int, what: str,
+                number: bool = False) -> None:
+        """Read back and compare; `number`: show decimal (counts, ms, types), else hexadecimal (ids, mappings)."""
         found = self.read(node, index, subindex)
         if found is not None and found != expected:
-            self.lines.append(f"{self.where(node, index, subindex)} {what}: expected 0x{expected:X}, "
-                              f"found 0x{found:X}")
+            show = str if number else (lambda v: f"0x{v:08X}")
+            self.lines.append(f"{self.where(node, index, subindex)} {what}: expected {show(expected)}, "
+                              f"found {show(found)}")
 
     def write(self, node: NodeSpec, index: int, subindex: int, value: int, size: int) -> None:
         """Write if the node takes it; a refusal is logged, the read-back then says what the node holds."""
@@ -94,16 +97,17 @@ def _encoder(check: _Check, node: NodeSpec) -> None:
             check.write(node, mapping, 0, len(tpdo.mapping), 1)
         check.write(node, comm, 1, tpdo.cob_id, 4)
     check.compare(node, comm, 1, tpdo.cob_id, "TPDO COB-ID")
-    check.compare(node, comm, 2, ttype, "transmission type")
+    check.compare(node, comm, 2, ttype, "transmission type", number=True)
     if ttype in ASYNC_TYPES and has_timer:
-        check.compare(node, comm, 5, timer, "event timer (ms)")
-    check.compare(node, mapping, 0, len(tpdo.mapping), "number of mapped objects")
+        check.compare(node, comm, 5, timer, "event timer (ms)", number=True)
+    check.compare(node, mapping, 0, len(tpdo.mapping), "number of mapped objects", number=True)
     for sub, entry in enumerate(tpdo.mapping, 1):
         check.compare(node, mapping, sub, entry, "mapped object")
     for sub in (1, 2) if node.codec.speed is not None else (1,):
         step = device.value(OD_STEP, sub)
         if step is not None:
-            check.compare(node, OD_STEP, sub, step, "position step (nm)" if sub == 1 else "speed step (µm/s)")
+            check.compare(node, OD_STEP, sub, step, "position step (nm)" if sub == 1 else "speed step (µm/s)",
+                          number=True)
 
 
 def _drive(check: _Check, node: NodeSpec) -> None:
