@@ -174,8 +174,10 @@ def sample_message(pose_id: int, readings_mm: np.ndarray, pose: Pose, covariance
             "balls_base_mm": np.asarray(balls_base_mm).tolist()}
 
 
-def encode(payload: Mapping[str, Any]) -> bytes:
-    """JSON bytes of a message payload (numpy scalars allowed)."""
+def encode(payload: Mapping[str, Any] | bytes) -> bytes:
+    """JSON bytes of a message payload (numpy scalars allowed); bytes are taken as JSON already encoded."""
+    if isinstance(payload, bytes):
+        return payload
     return json.dumps(payload, separators=(",", ":"), default=_json_default).encode()
 
 

@@ -64,7 +64,7 @@ class LogWriter:
     def __exit__(self, *exc: object) -> None:
         self.finish()
 
-    def log(self, topic: str, payload: Mapping[str, Any], log_time_ns: int | None = None,
+    def log(self, topic: str, payload: Mapping[str, Any] | bytes, log_time_ns: int | None = None,
             wait_s: float = 0.0) -> bool:
         """Queue one message, waiting at most `wait_s` for room (0: never blocks); False, counted, if it fails."""
         if self._finished or self.error is not None:

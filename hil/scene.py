@@ -10,6 +10,7 @@ Drawn from the geometry in use (a calibrated geometry draws the calibrated rig):
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -66,69 +67,95 @@ def platform_points(points: Points, pose: NDArray[np.float64]) -> Points:
     return out
 
 
-def _point(p: NDArray[np.float64]) -> dict[str, float]:
-    return {"x": float(p[0]) / 1000.0, "y": float(p[1]) / 1000.0, "z": float(p[2]) / 1000.0}
+def _points(points: Points) -> str:
+    """JSON list of foxglove.Point3 / Vector3 in metres for (M, 3) points in mm."""
+    return ",".join('{"x":%.6f,"y":%.6f,"z":%.6f}' % (x, y, z) for x, y, z in (points / 1000.0).tolist())
 
 
-def _colour(name: str) -> dict[str, float]:
-    r, g, b, a = COLOURS[name]
-    return {"r": r, "g": g, "b": b, "a": a}
+def _colour(name: str) -> str:
+    return '{"r":%g,"g":%g,"b":%g,"a":%g}' % COLOURS[name]
 
 
-_IDENTITY = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+_IDENTITY = '{"position":{"x":0,"y":0,"z":0},"orientation":{"x":0,"y":0,"z":0,"w":1}}'
+_LOOP, _SEGMENTS = 1, 2  # foxglove.LineType LINE_LOOP, LINE_LIST
 
 
-def _line(points: Points, kind: int, colour: str, colours: Sequence[str] = ()) -> dict[str, Any]:
-    return {"type": kind, "pose": _IDENTITY, "thickness": LINE_MM / 1000.0, "scale_invariant": False,
-            "points": [_point(p) for p in points], "color": _colour(colour),
-            "colors": [_colour(c) for c in colours], "indices": []}
+def _line(points: Points, kind: int, colour: str, colours: Sequence[str] = ()) -> str:
+    return ('{"type":%d,"pose":%s,"thickness":%g,"scale_invariant":false,"points":[%s],"color":%s,'
+            '"colors":[%s],"indices":[]}' % (kind, _IDENTITY, LINE_MM / 1000.0, _points(points), _colour(colour),
+                                            ",".join(_colour(c) for c in colours)))
 
 
-def _spheres(points: Points, size_mm: float, colour: str) -> list[dict[str, Any]]:
-    size = {"x": size_mm / 1000.0, "y": size_mm / 1000.0, "z": size_mm / 1000.0}
-    return [{"pose": {"position": _point(p), "orientation": _IDENTITY["orientation"]}, "size": size,
-             "color": _colour(colour)} for p in points]
+def _spheres(points: Points, size_mm: float, colour: str) -> list[str]:
+    size, rgba = f'{{"x":{size_mm / 1000.0:g},"y":{size_mm / 1000.0:g},"z":{size_mm / 1000.0:g}}}', _colour(colour)
+    return ['{"pose":{"position":%s,"orientation":{"x":0,"y":0,"z":0,"w":1}},"size":%s,"color":%s}'
+            % (point, size, rgba) for point in _points(points).replace("},{", "}\n{").split("\n")] if len(points) else []
 
 
-def _entity(entity_id: str, time_ns: int, lines: Sequence[dict[str, Any]] = (),
-            spheres: Sequence[dict[str, Any]] = (), texts: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
-    return {"timestamp": fmt.stamp(time_ns), "frame_id": fmt.BASE_FRAME, "id": entity_id,
-            "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False, "metadata": [], "arrows": [], "cubes": [],
-            "spheres": list(spheres), "cylinders": [], "lines": list(lines), "triangles": [], "texts": list(texts),
-            "models": []}
+def _text(where_mm: NDArray[np.float64], text: str, colour: str) -> str:
+    return ('{"pose":{"position":%s,"orientation":{"x":0,"y":0,"z":0,"w":1}},"billboard":true,"font_size":14,'
+            '"scale_invariant":true,"color":%s,"text":%s}' % (_points(where_mm[None, :]), _colour(colour),
+                                                              json.dumps(text)))
+
+
+def _entity(entity_id: str, stamp: str, lines: Sequence[str] = (), spheres: Sequence[str] = (),
+            texts: Sequence[str] = ()) -> str:
+    return ('{"timestamp":%s,"frame_id":"%s","id":"%s","lifetime":{"sec":0,"nsec":0},"frame_locked":false,'
+            '"metadata":[],"arrows":[],"cubes":[],"spheres":[%s],"cylinders":[],"lines":[%s],"triangles":[],'
+            '"texts":[%s],"models":[]}' % (stamp, fmt.BASE_FRAME, entity_id, ",".join(spheres), ",".join(lines),
+                                           ",".join(texts)))
+
+
+class SceneEncoder:
+    """Encodes snapshots of one geometry as foxglove.SceneUpdate JSON bytes; the static parts are made once."""
+
+    def __init__(self, geometry: Geometry) -> None:
+        self.geometry = geometry
+        self._base = _entity("base", "%s", [_line(geometry.base, _LOOP, "base")],
+                             _spheres(geometry.base, JOINT_MM, "base"))
+
+    def encode(self, snapshot: RigSnapshot) -> bytes:
+        """The SceneUpdate of one snapshot (metres, frame base), as JSON bytes ready for the log and viewers."""
+        geometry = self.geometry
+        stamp = '{"sec":%d,"nsec":%d}' % divmod(snapshot.time_ns, 1_000_000_000)
+        entities = [self._base % stamp]
+        if snapshot.measured is not None:
+            joints = platform_points(geometry.platform, snapshot.measured)
+            states = leg_states(geometry, snapshot.measured, snapshot.drive_states)
+            ends = np.empty((12, 3))
+            ends[0::2], ends[1::2] = geometry.base, joints
+            entities.append(_entity("platform", stamp, [_line(joints, _LOOP, "platform")],
+                                    _spheres(joints, JOINT_MM, "platform")))
+            labels = [_text((geometry.base[k] + joints[k]) / 2.0, f"leg {k + 1}: {state}", state)
+                      for k, state in enumerate(states)]
+            entities.append(_entity("legs", stamp, [_line(ends, _SEGMENTS, "unknown",
+                                                          [s for s in states for _ in (0, 1)])], texts=labels))
+        if snapshot.balls_measured is not None and len(snapshot.balls_measured):
+            entities.append(_entity("balls/measured", stamp,
+                                    spheres=_spheres(snapshot.balls_measured, BALL_MM, "measured")))
+            predicted = self._predicted_balls(snapshot)
+            if predicted is not None:
+                entities.append(_entity("balls/predicted", stamp, spheres=_spheres(predicted, BALL_MM, "predicted")))
+        if snapshot.commanded is not None:
+            ghost = platform_points(geometry.platform, snapshot.commanded)
+            ends = np.empty((12, 3))
+            ends[0::2], ends[1::2] = geometry.base, ghost
+            entities.append(_entity("commanded", stamp, [_line(ghost, _LOOP, "ghost"),
+                                                         _line(ends, _SEGMENTS, "ghost")]))
+        return ('{"deletions":[],"entities":[%s]}' % ",".join(entities)).encode()
+
+    def _predicted_balls(self, snapshot: RigSnapshot) -> Points | None:
+        """The platform balls where the geometry puts them for the last sample's readings (FK), or None."""
+        if snapshot.sample_readings is None:
+            return None
+        try:
+            pose = forward_kinematics(self.geometry, snapshot.sample_readings, snapshot.measured)
+        except FKError:
+            return None
+        return platform_points(self.geometry.balls_platform, pose)
 
 
 def scene_update(geometry: Geometry, snapshot: RigSnapshot) -> dict[str, Any]:
-    """The foxglove.SceneUpdate of one snapshot, built from `geometry` (metres, base frame)."""
-    t = snapshot.time_ns
-    loop, segments = 1, 2  # LINE_LOOP, LINE_LIST
-    entities = [_entity("base", t, [_line(geometry.base, loop, "base")], _spheres(geometry.base, JOINT_MM, "base"))]
-    if snapshot.measured is not None:
-        joints = platform_points(geometry.platform, snapshot.measured)
-        states = leg_states(geometry, snapshot.measured, snapshot.drive_states)
-        ends = np.empty((12, 3))
-        ends[0::2], ends[1::2] = geometry.base, joints
-        entities.append(_entity("platform", t, [_line(joints, loop, "platform")],
-                                _spheres(joints, JOINT_MM, "platform")))
-        labels = [{"pose": {"position": _point((b + j) / 2.0), "orientation": _IDENTITY["orientation"]},
-                   "billboard": True, "font_size": 14.0, "scale_invariant": True, "color": _colour(s),
-                   "text": f"leg {k + 1}: {s}"} for k, (b, j, s) in enumerate(zip(geometry.base, joints, states,
-                                                                                    strict=True))]
-        entities.append(_entity("legs", t, [_line(ends, segments, "unknown", [s for s in states for _ in (0, 1)])],
-                                texts=labels))
-    if snapshot.balls_measured is not None and len(snapshot.balls_measured):
-        entities.append(_entity("balls/measured", t, spheres=_spheres(snapshot.balls_measured, BALL_MM, "measured")))
-        if snapshot.sample_readings is not None:
-            try:
-                pose = forward_kinematics(geometry, snapshot.sample_readings, snapshot.measured)
-            except FKError:
-                pose = None
-            if pose is not None:
-                predicted = platform_points(geometry.balls_platform, pose)
-                entities.append(_entity("balls/predicted", t, spheres=_spheres(predicted, BALL_MM, "predicted")))
-    if snapshot.commanded is not None:
-        ghost = platform_points(geometry.platform, snapshot.commanded)
-        ends = np.empty((12, 3))
-        ends[0::2], ends[1::2] = geometry.base, ghost
-        entities.append(_entity("commanded", t, [_line(ghost, loop, "ghost"), _line(ends, segments, "ghost")]))
-    return {"deletions": [], "entities": entities}
+    """The foxglove.SceneUpdate of one snapshot as a dict (for reading and tests; the log takes the bytes)."""
+    decoded: dict[str, Any] = json.loads(SceneEncoder(geometry).encode(snapshot))
+    return decoded

@@ -4,16 +4,17 @@
   writer, offers it to the live view, and remembers the last CMM balls for the scene. It only queues.
 - `ScenePublisher` is a thread that samples the controller and the drives at `rate_hz` (never the control
   thread) and logs a `foxglove.SceneUpdate` on /scene plus the commanded frame on /tf.
-- `LiveView` serves the same topics with foxglove-sdk's WebSocket server (subprotocol foxglove.websocket.v1).
-  Its own thread publishes from a bounded queue: a slow or vanished client, or a full queue, costs the loop
-  nothing (the message is dropped and counted). It binds to 127.0.0.1 unless told otherwise.
+- `LiveView` serves the same topics with foxglove-sdk's WebSocket server in a process of its own, fed from a
+  bounded queue: a slow or vanished client, a dead server or a full queue costs the loop nothing (the message is
+  dropped and counted). It binds to 127.0.0.1 unless told otherwise.
 """
 
 from __future__ import annotations
 
 import contextlib
-import json
+import importlib.util
 import logging
+import multiprocessing
 import queue
 import sys
 import threading
@@ -24,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from hil import logformat as fmt
-from hil.scene import RigSnapshot, scene_update
+from hil.scene import RigSnapshot, SceneEncoder
 from kinematics import Geometry
 
 logger = logging.getLogger(__name__)
@@ -37,73 +38,89 @@ class LiveViewError(Exception):
     """The live view cannot start; says what to do."""
 
 
+def _serve(host: str, port: int, inbox: Any, ready: Any) -> None:
+    """The live view's own process: foxglove-sdk's WebSocket server, fed from `inbox` until None arrives."""
+    import foxglove
+
+    context = foxglove.Context()
+    try:
+        server = foxglove.start_server(name="stewart-hil", host=host, port=port, context=context)
+    except Exception as error:  # the SDK raises its own RuntimeError subclasses
+        ready.send(("error", str(error)))
+        return
+    ready.send(("port", int(server.port)))
+    channels: dict[str, Any] = {}
+    while (item := inbox.get()) is not None:
+        topic, payload, log_time_ns = item
+        channel = channels.get(topic)
+        if channel is None:
+            name = fmt.TOPIC_SCHEMAS.get(topic, "")
+            schema = foxglove.Schema(name=name, encoding="jsonschema", data=fmt.encode(fmt.SCHEMAS[name])) \
+                if name else None
+            channel = channels[topic] = foxglove.Channel(topic, schema=schema, message_encoding="json",
+                                                         context=context)
+        try:
+            channel.log(fmt.encode(payload), log_time=log_time_ns)
+        except Exception:  # a viewer problem must never end the live view
+            logger.exception("live view: publishing on %s failed", topic)
+    server.stop()
+
+
 class LiveView:
-    """The log's topics over the Foxglove WebSocket protocol, published off the control thread."""
+    """The log's topics over the Foxglove WebSocket protocol, served by a process of its own.
+
+    The controller's process only queues (a bounded multiprocessing queue; full means dropped and counted), so
+    the WebSocket server, its JSON and its clients never take the interpreter lock from the control loop.
+    """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8765, queue_size: int = 4096) -> None:
-        try:
-            import foxglove
-        except ImportError as error:
-            raise LiveViewError(f"the live view needs foxglove-sdk ({error}). Fix: pip install foxglove-sdk") from None
-        self._foxglove = foxglove
-        self._context = foxglove.Context()
-        try:
-            self._server = foxglove.start_server(name="stewart-hil", host=host, port=port, context=self._context)
-        except Exception as error:  # the SDK raises its own RuntimeError subclasses
-            raise LiveViewError(f"cannot serve the live view on {host}:{port}: {error}. Fix: choose another "
-                                "--live port, or stop what holds it") from None
-        self.host, self.port = host, int(self._server.port)
-        self._queue: queue.Queue[tuple[str, Mapping[str, Any], int] | None] = queue.Queue(queue_size)
-        self._channels: dict[str, Any] = {}
+        if importlib.util.find_spec("foxglove") is None:
+            raise LiveViewError("the live view needs foxglove-sdk. Fix: pip install foxglove-sdk")
+        context = multiprocessing.get_context("spawn")
+        self._inbox = context.Queue(queue_size)
+        ready, child_end = context.Pipe(duplex=False)
+        self._process = context.Process(target=_serve, args=(host, port, self._inbox, child_end),
+                                        name="stewart-live", daemon=True)
+        self._process.start()
+        if not ready.poll(30.0):
+            self._process.kill()
+            raise LiveViewError("the live view's server did not start within 30 s. Fix: run without --live")
+        kind, value = ready.recv()
+        if kind == "error":
+            self._process.join(5.0)
+            raise LiveViewError(f"cannot serve the live view on {host}:{port}: {value}. Fix: choose another "
+                                "--live port, or stop what holds it")
+        self.host, self.port = host, int(value)
         self._last_sent: dict[str, int] = {}
         self.dropped = 0
-        self.sent = 0
-        self._thread = threading.Thread(target=self._run, name="stewart-live", daemon=True)
-        self._thread.start()
 
     @property
     def url(self) -> str:
         """ws://host:port of the server."""
         return f"ws://{self.host}:{self.port}"
 
-    def offer(self, topic: str, payload: Mapping[str, Any], log_time_ns: int) -> None:
+    def offer(self, topic: str, payload: Mapping[str, Any] | bytes, log_time_ns: int) -> None:
         """Queue a message for viewers; never blocks. High-rate topics are thinned to LIVE_RATE_HZ."""
         if topic not in ALWAYS_LIVE:
-            last = self._last_sent.get(topic, 0)
-            if log_time_ns - last < 1e9 / LIVE_RATE_HZ:
+            if log_time_ns - self._last_sent.get(topic, 0) < 1e9 / LIVE_RATE_HZ:
                 return
             self._last_sent[topic] = log_time_ns
         try:
-            self._queue.put_nowait((topic, payload, log_time_ns))
+            self._inbox.put_nowait((topic, payload, log_time_ns))
         except queue.Full:
             self.dropped += 1
 
-    def _channel(self, topic: str) -> Any:
-        channel = self._channels.get(topic)
-        if channel is None:
-            name = fmt.TOPIC_SCHEMAS.get(topic, "")
-            schema = self._foxglove.Schema(name=name, encoding="jsonschema",
-                                           data=json.dumps(fmt.SCHEMAS[name]).encode()) if name else None
-            channel = self._foxglove.Channel(topic, schema=schema, message_encoding="json", context=self._context)
-            self._channels[topic] = channel
-        return channel
-
-    def _run(self) -> None:
-        while (item := self._queue.get()) is not None:
-            topic, payload, log_time_ns = item
-            try:
-                self._channel(topic).log(dict(payload), log_time=log_time_ns)
-                self.sent += 1
-            except Exception:  # a viewer problem must never end the campaign
-                logger.exception("live view: publishing on %s failed", topic)
-
     def close(self) -> None:
-        """Stop publishing and the server (idempotent)."""
-        if self._thread.is_alive():
-            self._queue.put(None)
-            self._thread.join(5.0)
-        with contextlib.suppress(Exception):
-            self._server.stop()
+        """Stop the server process (idempotent)."""
+        if self._process.is_alive():
+            with contextlib.suppress(Exception):
+                self._inbox.put(None, timeout=1.0)
+            self._process.join(5.0)
+            if self._process.is_alive():
+                self._process.kill()
+                self._process.join()
+        self._inbox.close()
+        self._inbox.join_thread()
 
 
 @contextlib.contextmanager
@@ -129,12 +146,12 @@ class LogFanout:
         self.balls_base_mm: np.ndarray | None = None
         self.sample_readings_mm: np.ndarray | None = None
 
-    def log(self, topic: str, payload: Mapping[str, Any], log_time_ns: int | None = None,
+    def log(self, topic: str, payload: Mapping[str, Any] | bytes, log_time_ns: int | None = None,
             wait_s: float = 0.0) -> bool:
         """Queue one message (log time default: now, ns), waiting at most `wait_s` for the writer's room."""
         t = time.time_ns() if log_time_ns is None else log_time_ns
         accepted: bool = self.writer.log(topic, payload, t, wait_s)
-        if topic == fmt.TOPIC_SAMPLES and payload.get("balls_base_mm"):
+        if topic == fmt.TOPIC_SAMPLES and isinstance(payload, Mapping) and payload.get("balls_base_mm"):
             self.balls_base_mm = np.asarray(payload["balls_base_mm"], dtype=np.float64)
             self.sample_readings_mm = np.asarray(payload["readings_mm"], dtype=np.float64)
         if self.live is not None:
@@ -161,7 +178,8 @@ class ScenePublisher:
 
     def __init__(self, log: LogFanout, geometry: Geometry, controller: Any, drive_states: Callable[[], list[Any]],
                  rate_hz: float = SCENE_RATE_HZ) -> None:
-        self.log, self.geometry, self.controller = log, geometry, controller
+        self.log, self.controller = log, controller
+        self.encoder = SceneEncoder(geometry)
         self.drive_states = drive_states
         self.period_s = 1.0 / rate_hz
         self.published = 0
@@ -190,7 +208,7 @@ class ScenePublisher:
             next_t += self.period_s
             try:
                 snap = self.snapshot()
-                self.log.log(fmt.TOPIC_SCENE, scene_update(self.geometry, snap), snap.time_ns)
+                self.log.log(fmt.TOPIC_SCENE, self.encoder.encode(snap), snap.time_ns)
                 if snap.commanded is not None:
                     self.log.log(fmt.TOPIC_TF, fmt.frame_transform(snap.commanded, snap.time_ns,
                                                                    fmt.COMMANDED_FRAME), snap.time_ns)

@@ -47,16 +47,16 @@ def test_the_scene_draws_six_legs_between_the_joints_in_metres() -> None:
     legs = entity(update, "legs")["lines"][0]
     assert legs["type"] == 2 and len(legs["points"]) == 12  # LINE_LIST: six segments
     points = np.array([[p["x"], p["y"], p["z"]] for p in legs["points"]]) * 1000.0
-    np.testing.assert_allclose(points[0::2], GEOMETRY.base, atol=1e-9)
-    np.testing.assert_allclose(points[1::2], platform_points(GEOMETRY.platform, POSE), atol=1e-9)
+    np.testing.assert_allclose(points[0::2], GEOMETRY.base, atol=1e-3)  # the scene resolves 1 µm
+    np.testing.assert_allclose(points[1::2], platform_points(GEOMETRY.platform, POSE), atol=1e-3)
     lengths = np.linalg.norm(points[1::2] - points[0::2], axis=1)
-    np.testing.assert_allclose(lengths - GEOMETRY.offset, readings_from_poses(GEOMETRY, POSE[None])[0], atol=1e-6)
+    np.testing.assert_allclose(lengths - GEOMETRY.offset, readings_from_poses(GEOMETRY, POSE[None])[0], atol=2e-3)
     assert {e["id"] for e in update["entities"]} == {"base", "platform", "legs", "balls/predicted", "balls/measured",
                                                       "commanded"}
     assert all(e["frame_id"] == fmt.BASE_FRAME for e in update["entities"])
     predicted, measured = (np.array([[b["pose"]["position"][k] for k in "xyz"] for b in entity(update, n)["spheres"]])
                            for n in ("balls/predicted", "balls/measured"))
-    np.testing.assert_allclose(predicted, measured, atol=1e-9)  # the geometry that made the readings: no gap
+    np.testing.assert_allclose(predicted, measured, atol=2e-6)  # the geometry that made the readings: no gap (m)
 
 
 def test_legs_are_coloured_by_drive_state_and_stroke_limit() -> None:
@@ -79,7 +79,7 @@ def test_a_calibrated_geometry_draws_the_calibrated_rig() -> None:
                                                                    "base")["lines"][0]["points"]])
     shifted = np.array([[p["x"], p["y"], p["z"]] for p in entity(scene_update(calibrated, snapshot),
                                                                    "base")["lines"][0]["points"]])
-    np.testing.assert_allclose((shifted - nominal) * 1000.0, [[1.5, -0.5, 0.25]] * 6, atol=1e-9)
+    np.testing.assert_allclose((shifted - nominal) * 1000.0, [[1.5, -0.5, 0.25]] * 6, atol=2e-3)
 
 
 def test_before_the_first_reading_only_the_base_and_the_balls_show() -> None:
