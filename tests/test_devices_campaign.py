@@ -1,0 +1,146 @@
+"""The whole job against each encoder layout, over slcan-pty to `stewart sim --rig` in its own process: a 12-pose
+campaign identifies the hidden truth within the noise, and each stale, frozen and alarm fault that applies to
+the layout ends in a controlled stop within its bound."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calibration.identify import identify
+from drivers.encoders import FROZEN_MM
+from hil import logformat as fmt
+from hil.controller import Controller, ControllerConfig, State
+from hil.demo import calibration_poses
+from hil.logwriter import LogWriter
+from hil.run import run_session
+from hil.session import Endpoints, SimProcess, open_hardware
+from kinematics import Geometry, load_geometry
+from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT
+from tests.test_hil_campaign import pose_error_rms
+from tests.test_reliability_faults import log_messages
+from tests.transports import ProcessRig
+
+NOMINAL = load_geometry(DEFAULT_GEOMETRY)
+POSES = calibration_poses(NOMINAL, 12, seed=4)
+LAYOUTS = {"ours": "rig-ours.toml", "cia406-linear": "rig-cia406-linear.toml",
+           "cia406-rotary": "rig-cia406-rotary.toml"}
+STALE_CYCLES = 5
+CONFIG = ControllerConfig(stale_cycles=STALE_CYCLES)
+
+
+def rig_path(layout: str) -> str:
+    """The shipped rig file of a layout."""
+    return str(REPO_ROOT / "configs" / LAYOUTS[layout])
+
+
+@pytest.fixture(params=list(LAYOUTS))
+def platform(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tuple[str, Endpoints, Geometry]]:
+    """`stewart sim --rig` impersonating the layout's devices; endpoints carrying the same rig file; the truth."""
+    truth = tmp_path / "truth.toml"
+    path = rig_path(request.param)
+    with SimProcess(seed=11, truth=truth, extra_args=("--cmm-time", "0.1", "--rig", path)) as endpoints:
+        yield request.param, dataclasses.replace(endpoints, rig=path), load_geometry(truth)
+
+
+def test_twelve_pose_campaign_against_each_layout_identifies_the_truth(
+        platform: tuple[str, Endpoints, Geometry], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    layout, endpoints, truth = platform
+    log = tmp_path / "run.mcap"
+    report = run_session(endpoints, NOMINAL, POSES, list(range(12)), log, controller_config=ControllerConfig(),
+                         progress=False)
+    assert report.result.taken == list(range(12)) and not report.result.interrupted
+    result = identify(NOMINAL, fmt.read_samples(log), "48")
+    before, after = pose_error_rms(NOMINAL, truth), pose_error_rms(result.geometry, truth)
+    with capsys.disabled():
+        print(f"\n  [{layout}] chi2/dof {result.reduced_chi2:.2f}, pose RMS {before:.3f} -> {after:.4f} mm")
+    assert 0.5 <= result.reduced_chi2 <= 2.0  # the residuals are the CMM noise, nothing else
+    assert after < 0.05 * before
+
+
+class DevicesRig(ProcessRig):
+    """`stewart sim --transport slcan --rig RIG` in its own process, faults through its control channel."""
+
+    def __init__(self, layout: str) -> None:
+        self.name, self.rig_path = layout, rig_path(layout)
+        super().__init__("--transport", "slcan", "--rig", self.rig_path)
+
+    def endpoints_for_host(self) -> Endpoints:
+        """How the controller opens it: the sim's endpoints and the same rig file."""
+        return dataclasses.replace(Endpoints.from_json(self.endpoints), rig=self.rig_path)
+
+
+# fault -> (sim call, words in the stop reason); all three apply to every layout: without a status byte the alarm
+# comes as the EMCY 0x7305 alone, and a frozen chain without a counter shows once the legs move.
+FAULTS = {
+    "encoder dropped": ("drop_encoder", "stale encoder data"),
+    "encoder frozen": ("freeze_encoder", "stale encoder data"),
+    "encoder alarm": ("encoder_alarm", "leg 3"),
+}
+HEALTH_EVERY = CONFIG.health_every  # EMCY (the alarm of every layout) is found at a node-health check
+FROZEN_MOVE_MM = 10.0  # the platform goes up this much after a freeze
+LEG = 3
+
+
+@pytest.fixture(scope="module", params=list(LAYOUTS))
+def devices_rig(request: pytest.FixtureRequest) -> Iterator[DevicesRig]:
+    """One sim process per layout for all its fault cases."""
+    rig = DevicesRig(request.param)
+    yield rig
+    rig.close()
+
+
+def _reference_ns(buffer: io.BytesIO, inject_ns: int, moves: bool) -> int:
+    """When the fault became detectable: the injection, or (frozen, no counter) when leg 3's set-point had moved
+    more than the plausibility threshold from where it was at the injection."""
+    if not moves:
+        return inject_ns
+    setpoints = [(m["t_ns"], m["setpoints_mm"][LEG - 1]) for m in log_messages(buffer, fmt.TOPIC_SETPOINTS)]
+    at_injection = next(v for t, v in reversed(setpoints) if t <= inject_ns)
+    return next(t for t, v in setpoints if t > inject_ns and abs(v - at_injection) > FROZEN_MM)
+
+
+@pytest.mark.parametrize("fault", list(FAULTS))
+def test_each_fault_stops_within_its_bound_on_each_layout(
+        devices_rig: DevicesRig, fault: str, capsys: pytest.CaptureFixture[str]) -> None:
+    call, expected = FAULTS[fault]
+    devices_rig.call("clear_faults")
+    moves = fault == "encoder frozen" and devices_rig.name != "ours"  # no counter: only motion shows it
+    buffer = io.BytesIO()
+    with open_hardware(devices_rig.endpoints_for_host()) as (_bus, legs, _cmm):
+        legs.reset_faults()
+        with LogWriter(buffer) as log, Controller(legs, NOMINAL, log, CONFIG) as controller:
+            controller.enable()
+            controller.move_to(NOMINAL.home + np.array([0.0, 0.0, 20.0, 0.0, 0.0, 0.0]))
+            controller.wait_settled(5.0)
+            time.sleep(0.05)
+            assert controller.state == State.HOLDING, controller.fault_reason
+            inject_ns = time.monotonic_ns()
+            devices_rig.call(call, LEG)
+            if moves:
+                controller.move_to(NOMINAL.home + np.array([0.0, 0.0, 20.0 + FROZEN_MOVE_MM, 0.0, 0.0, 0.0]))
+            deadline = time.monotonic() + 3.0
+            while controller.state != State.FAULT and time.monotonic() < deadline:
+                time.sleep(0.001)
+            stop_ns = time.monotonic_ns()
+            reason, state = controller.fault_reason, controller.state
+        legs.reset_faults()
+    devices_rig.call("clear_faults")
+    assert state == State.FAULT, f"{fault}: no controlled stop within 3 s"
+    assert expected in reason, reason
+    reference_ns = _reference_ns(buffer, inject_ns, moves)
+    after = [m for m in log_messages(buffer, fmt.TOPIC_SETPOINTS) if reference_ns < m["t_ns"] < stop_ns]
+    with capsys.disabled():
+        print(f"\n  [{devices_rig.name}] {fault}: stopped {(stop_ns - reference_ns) / 1e6:.1f} ms after it became "
+              f"detectable{' (platform moving)' if moves else ''}, {len(after)} set-points in between; "
+              f"reason: {reason[:100]}")
+    if fault == "encoder alarm":  # within two health checks: the EMCY may reach the host just after one
+        assert len(after) <= 2 * HEALTH_EVERY + 1, reason
+    else:  # k = stale_cycles: at most k set-points after the last good reading (one more for the pipeline)
+        assert len(after) <= STALE_CYCLES + 1, reason
