@@ -165,9 +165,12 @@ def _fit(pm: ParameterModel, samples: SampleSet, x0: FloatArray, loss: Loss | No
                            method="lm" if loss is None else "trf", x_scale=pm.scales(),
                            loss="linear" if loss is None else loss, xtol=1e-12, ftol=1e-12, gtol=1e-12,
                            max_nfev=max_evaluations)
-    residual = forward_residual(result.x, pm, samples)
+    if loss is None:  # MINPACK hands back the residual and the Jacobian at x: no second evaluation
+        residual, jacobian = np.asarray(result.fun, dtype=np.float64), np.asarray(result.jac, dtype=np.float64)
+    else:  # trf's jac is the loss-scaled one
+        residual, jacobian = forward_residual(result.x, pm, samples), forward_jacobian(result.x, pm, samples)
     _check_converged(result, residual, n_data)
-    return _Fit(result, residual, forward_jacobian(result.x, pm, samples), row_weights(loss, residual, n_data))
+    return _Fit(result, residual, jacobian, row_weights(loss, residual, n_data))
 
 
 def _scaled(samples: SampleSet, base: FloatArray, log_variance: float) -> SampleSet:
