@@ -2,16 +2,20 @@
 
 `can_sync_roundtrip`: 500 Hz for 30 s with FastSlcanBus (`stewart_slcan`) and SCHED_FIFO when allowed (as a
 HIL rig runs), then 10 s each at normal priority and with python-can's stock `slcan` as baselines.
-`pdo_decode`: µs per encoder TPDO, thin codec (LegNetwork) vs canopen's PDO map (RemoteNode.tpdo).
+`pdo_decode`: µs per encoder TPDO through LegNetwork's codecs generated from device files (ours, CiA 406 linear
+and rotary), against the hand-written codec they replaced (same run) and canopen's PDO map (RemoteNode.tpdo).
 """
 
 from __future__ import annotations
 
+import functools
+import math
 import os
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -114,17 +118,70 @@ def _per_call_us(fn: Callable[[], None], n: int = 20000, repeats: int = 5) -> fl
     return median_seconds(fn, repeats=repeats, inner=n) * 1e6
 
 
+class _HandWrittenEncoders:
+    """The encoder handler as it was before issue 17 (a hand-written `<iB` codec + counter freshness), kept as the
+    yardstick of the codecs generated from device files: same lock, same bookkeeping, no device file."""
+
+    def __init__(self, network: Any) -> None:
+        import struct
+        import threading
+
+        self._enc = struct.Struct("<iB")
+        self._cond = threading.Condition()
+        self._values, self._status = [math.nan] * 6, [0] * 6
+        self._rx_ns, self._fresh_ns, self._counter = [0] * 6, [0] * 6, [-1] * 6
+        self._wait_since: int | None = None
+        self._leg = {0x181 + i: i for i in range(6)}
+        for can_id in self._leg:
+            network.subscribe(can_id, self._on_encoder)
+
+    def _on_encoder(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        now = time.monotonic_ns()
+        leg = self._leg[can_id]
+        if len(data) != 5:
+            raise ValueError("5 bytes")
+        counts, status = self._enc.unpack(data)
+        with self._cond:
+            self._values[leg] = counts / 10_000
+            self._status[leg] = status
+            self._rx_ns[leg] = now
+            counter = status & 0x0F
+            if not status & 0x10 and counter != self._counter[leg]:
+                self._fresh_ns[leg] = now
+            self._counter[leg] = counter
+            since = self._wait_since
+            if since is not None and min(self._fresh_ns) >= since:
+                self._cond.notify_all()
+
+
 def pdo_decode() -> dict[str, float]:
-    """µs per received encoder TPDO: LegNetwork's thin codec vs canopen's PDO map (median of 5 runs)."""
+    """µs per received encoder TPDO: the codecs generated from device files (ours, CiA 406 linear and rotary),
+    the hand-written codec they replaced (same run, ratio) and canopen's PDO map (RemoteNode.tpdo)."""
     import canopen
 
     from drivers import LegNetwork
     from drivers import can_protocol as cp
+    from drivers.network import Network
+    from drivers.rig import load_rig
+
+    class _Sink(Network):
+        def send_message(self, can_id: int, data: Any, remote: bool = False) -> None:
+            """Nothing is sent."""
 
     data = bytearray(cp.encode_encoder_tpdo(565.4321, 3))
+    out: dict[str, float] = {}
     with can.Bus(interface="virtual", channel="bench-pdo") as bus:
+        reference = _Sink()
+        _HandWrittenEncoders(reference)
+        hand = _per_call_us(lambda: reference.notify(0x181, data, 0.0))
         legs = LegNetwork(bus, use_canopen_nodes=False)
-        thin = _per_call_us(lambda: legs.notify(0x181, data, 0.0))
+        generated = _per_call_us(lambda: legs.notify(0x181, data, 0.0))
+        hand_again = _per_call_us(lambda: reference.notify(0x181, data, 0.0))  # interleaved: drift shows
+        for layout in ("cia406-linear", "cia406-rotary"):
+            net = LegNetwork(bus, use_canopen_nodes=False, rig=load_rig(REPO_ROOT / "configs" / f"rig-{layout}.toml"))
+            frame = bytearray(net.rig.codecs[0].encode(565.4321, 0, 12.5))
+            out[f"pdo_decode.generated_{layout.replace('-', '_')}_us"] = _per_call_us(
+                functools.partial(net.notify, 0x181, frame, 0.0))
         network = canopen.Network(bus)  # never connect(): the bus is ours
         node = canopen.RemoteNode(1, str(cp.eds_path("encoder")))
         network.add_node(node)
@@ -136,8 +193,11 @@ def pdo_decode() -> dict[str, float]:
         via_canopen = _per_call_us(lambda: network.notify(0x181, data, 0.0))
         value = node.tpdo[1]["Position value (counts of 0.1 um)"].raw
         assert value == cp.mm_to_counts(565.4321), value
-    return {"pdo_decode.thin_us": thin, "pdo_decode.canopen_us": via_canopen,
-            "pdo_decode.canopen_over_thin_ratio": via_canopen / thin}
+    thin = min(hand, hand_again)
+    out.update({"pdo_decode.hand_written_us": thin, "pdo_decode.thin_us": generated,
+                "pdo_decode.generated_over_hand_written_ratio": generated / thin,
+                "pdo_decode.canopen_us": via_canopen, "pdo_decode.canopen_over_thin_ratio": via_canopen / generated})
+    return out
 
 
 BENCHMARKS: dict[str, Callable[[], dict[str, float]]] = {
