@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from drivers.errors import DriverError, StaleReadingError
+from drivers.errors import DriverError, HeartbeatLost, StaleReadingError
 from hil import logformat as fmt
 from hil.commands import VELOCITY_WINDOW, StateMachine, logger
 from hil.states import UNDER_CONTROL, Readings, State
@@ -120,11 +120,7 @@ class CycleController(StateMachine):
             self._command(now_ns)
         heartbeat_s = self.supervisor.heartbeat_limit(self._cycle)
         if heartbeat_s is not None and self._state != State.FAULT:
-            try:
-                self.legs.check_health(heartbeat_s)
-            except DriverError as error:
-                if self._state != State.IDLE:
-                    self.stop(f"node fault: {error}")
+            self._check_health(heartbeat_s, now_ns)
         if snapshot is None:  # node health is checked above even when the readings are stale
             return
         readings = np.asarray(snapshot.readings_mm, dtype=np.float64)
@@ -147,6 +143,22 @@ class CycleController(StateMachine):
             self._resync(pose, readings)
         self._supervise(readings, previous, sync_deadline_ns)
         self.recorder.readings(previous_sync_ns, readings, snapshot.age_s, pose)
+
+    def _check_health(self, heartbeat_s: float, now_ns: int) -> None:
+        """Node health; every heartbeat late together is the link's or the host's, not one node's loss."""
+        reason: str | None = None
+        try:
+            try:
+                self.legs.check_health(heartbeat_s)
+            except HeartbeatLost as error:
+                reason = self.supervisor.heartbeats_late(error, self.legs.health().nodes, heartbeat_s, now_ns)
+                self.legs.check_health(math.inf)  # EMCY and drive faults behind the first late heartbeat
+            else:
+                self.supervisor.heartbeats_fresh()
+        except DriverError as error:
+            reason = str(error)
+        if reason is not None and self._state != State.IDLE:
+            self.stop(f"node fault: {reason}")
 
     def _resync(self, pose: Pose, readings: Readings) -> None:
         """After a stall, once the readings show the platform at the set-point held meanwhile: the move goes

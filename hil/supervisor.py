@@ -5,7 +5,9 @@ the others are fresh, tracking error, FK failure, a limit. Host-timing events do
 (`late_fraction` of a period or more behind, skipped deadlines included), a stall (`stall_periods` periods
 or more behind, or as many cycles with no reading from any of the six encoders while the loop is on time,
 for up to `all_stale_timeout_s`), and all six readings late together within `stall_recovery_cycles` after a late
-cycle. They are counted, a stall's length is logged, and the controller rides them through; more than
+cycle. So are every node's heartbeat late together (a single node's loss stays a device fault), and six silent
+encoders or twelve silent heartbeats become a device fault after `all_stale_timeout_s` (the bus, the adapter
+or the supply). They are counted, a stall's length is logged, and the controller rides them through; more than
 `max_stalls_per_min` stalls in a minute, or one that lasts `max_stall_s`, stop it.
 
 It holds no thread, sends nothing and never stops the platform itself: each check returns the reason for a
@@ -16,11 +18,13 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from drivers.errors import StaleReadingError
+from drivers.errors import HeartbeatLost, StaleReadingError
 from hil.states import ControllerConfig, Readings
 
 LEGS = 6
@@ -58,6 +62,7 @@ class Supervisor:
         self.stalled_now = False  # a stall goes on in this cycle
         self._recover_until = 0  # cycle number up to which late readings count as the host's
         self._health_cycle = 0  # the last cycle whose heartbeats were checked
+        self._all_silent_since: int | None = None  # since when every node's heartbeat has been late (ns)
         self._recent: deque[int] = deque()  # start times of the stalls of the last minute (ns)
 
     # --- host timing -----------------------------------------------------------------------------------
@@ -179,6 +184,24 @@ class Supervisor:
             return math.inf
         self._health_cycle = cycle
         return config.heartbeat_timeout_s
+
+    def heartbeats_late(self, error: HeartbeatLost, nodes: Sequence[Any], limit_s: float, now_ns: int) -> str | None:
+        """A heartbeat is older than `limit_s`: a device fault if some node's is fresh (that node is lost), else
+        (all late together: the link or the host held up) None, for up to `all_stale_timeout_s`."""
+        if any(node.heartbeat_age_s <= limit_s for node in nodes):
+            self._all_silent_since = None
+            return str(error)
+        if self._all_silent_since is None:
+            self._all_silent_since = now_ns
+        silent_s = (now_ns - self._all_silent_since) / 1e9
+        if silent_s >= self.config.all_stale_timeout_s:
+            return (f"no heartbeat from any of the {len(nodes)} nodes for {silent_s:.2f} s more than "
+                    f"{limit_s} s: the bus, the adapter or the nodes' supply ({error})")
+        return None
+
+    def heartbeats_fresh(self) -> None:
+        """A health check passed."""
+        self._all_silent_since = None
 
     def enabled(self) -> None:
         """The platform is taken over."""
