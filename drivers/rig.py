@@ -116,6 +116,7 @@ def _node(settings: dict[str, Any], role: str, leg: int, node_id: int, folder: P
     identity = {sub: _int(settings[k], f"{where}: {k}") for k, sub in IDENTITY_KEYS.items() if k in settings}
     device_type = _int(settings.get("device_type", device.device_type), f"{where}: device_type")
     if role == "drive":
+        _check_drive_layout(device, where)
         return NodeSpec(node_id, role, leg, device, device_type, identity)
     try:
         position = parse_object(settings.get("position", "0x6004:0"))
@@ -130,6 +131,20 @@ def _node(settings: dict[str, Any], role: str, leg: int, node_id: int, folder: P
     return NodeSpec(node_id, role, leg, device, device_type, identity, codec,
                     None if ttype is None else _int(ttype, f"{where}: transmission_type"),
                     None if timer is None else _int(timer, f"{where}: event_timer_ms"))
+
+
+# the drive codecs are can_protocol's: status word + actual value out, set-point and control word in
+DRIVE_MAPPINGS = {(0x1A00, 1): (cp.OD_STATUS_WORD << 16) | 16, (0x1A00, 2): (cp.OD_ACTUAL_VALUE << 16) | 32,
+                  (0x1600, 1): (cp.OD_SETPOINT << 16) | 32, (0x1601, 1): (cp.OD_CONTROL_WORD << 16) | 16}
+
+
+def _check_drive_layout(device: DeviceFile, where: str) -> None:
+    for (index, sub), value in DRIVE_MAPPINGS.items():
+        found = device.value(index, sub)
+        if found != value:
+            raise RigFileError(f"{where}: {device.path.name} maps 0x{index:04X}:{sub} = "
+                               f"{'nothing' if found is None else f'0x{found:08X}'}, the drive codecs need "
+                               f"0x{value:08X}; drives with other PDO layouts are not supported yet")
 
 
 def build_rig(table: dict[str, Any], folder: Path, source: str = "") -> Rig:
