@@ -269,8 +269,8 @@ def _aggregate(nominal: Geometry, outcomes: list[TrialOutcome], poses: dict[int,
                                    parameter_sigmas(prior_geometry))
                 comparable = (PARAMETER_SETS.get(name) == variance and definitions[pose_set] == POSE_SETS.get(pose_set)
                               and noise in NOISE_VARIANCES)
-                rows.append(StudyRow(name, pose_set, noise, est, pos, ori, 1 - est / init[0], 1 - pos / init[1],
-                                     1 - ori / init[2], floor.position_mm, floor.orientation_deg, extra,
+                rows.append(StudyRow(name, pose_set, noise, est, pos, ori, float(1 - est / init[0]),
+                                     float(1 - pos / init[1]), float(1 - ori / init[2]), floor.position_mm, floor.orientation_deg, extra,
                                      int(sum(v[4] for v in values)), comparable))
     nai = {k: pose_set_figures(nominal, p).nai for k, p in poses.items()}
     settings = {"trials": trials, "seed": ctx.seed, "validation_poses": ctx.validation_poses,
