@@ -18,9 +18,12 @@ from drivers.errors import (
     StaleReadingError,
 )
 from drivers.legs import LegNetwork, LegReadings, NetworkHealth, NodeHealth
+from drivers.pdo_layout import DeviceFileError
+from drivers.rig import Rig, RigFileError, load_rig
+from drivers.startup import StartupCheckError
 
 __all__ = [
-    "CMM", "BusError", "CMMError", "CMMMeasurement", "CMMTimeout", "ConfigMismatch", "DriverError", "HeartbeatLost", "LegNetwork",
-    "LegReadings", "NetworkHealth", "NodeFault", "NodeHealth", "NodeStateError", "ProtocolError",
-    "StaleReadingError",
+    "CMM", "BusError", "CMMError", "CMMMeasurement", "CMMTimeout", "ConfigMismatch", "DeviceFileError", "DriverError",
+    "HeartbeatLost", "LegNetwork", "LegReadings", "NetworkHealth", "NodeFault", "NodeHealth", "NodeStateError",
+    "ProtocolError", "Rig", "RigFileError", "StaleReadingError", "StartupCheckError", "load_rig",
 ]

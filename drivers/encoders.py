@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from drivers import can_protocol as cp
 from drivers.errors import ProtocolError, StaleReadingError
@@ -115,9 +115,9 @@ class EncoderBank:
             return
         self._fresh_ns[leg] = now + self._grace[leg]
 
-    def note_setpoints(self, setpoints_mm: Sequence[float]) -> None:
+    def note_setpoints(self, setpoints_mm: ArrayLike) -> None:
         """The set-points just sent (mm): the plausibility check of layouts without a counter compares with them."""
-        values = [float(v) for v in setpoints_mm]
+        values = [float(v) for v in np.asarray(setpoints_mm, dtype=np.float64)]
         with self._cond:
             self._setpoint = values
             moved = self._moved_from

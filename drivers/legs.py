@@ -131,7 +131,7 @@ class LegNetwork(BusNetwork):
     def send_setpoints(self, readings_mm: ArrayLike) -> None:
         """Send six position set-points in sensor-reading mm (drives follow them only when ACTIVE)."""
         self.drives.send_setpoints(readings_mm)
-        self.encoders.note_setpoints(readings_mm)  # type: ignore[arg-type]
+        self.encoders.note_setpoints(readings_mm)
 
     # --- drive states -----------------------------------------------------------------------------------
 
