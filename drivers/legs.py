@@ -32,6 +32,7 @@ failure or handler failure since the previous check, and when the receive thread
 
 from __future__ import annotations
 
+import dataclasses
 import struct
 import time
 from collections.abc import Sequence
@@ -69,8 +70,11 @@ class LegNetwork(BusNetwork):
         self.drive_ids = tuple(drive_ids)
         self._roles = {nid: ("encoder", i + 1) for i, nid in enumerate(self.encoder_ids)}
         self._roles.update({nid: ("drive", i + 1) for i, nid in enumerate(self.drive_ids)})
-        codecs = self.rig.codecs if self.encoder_ids == self.rig.encoder_ids else None
-        self.encoders = EncoderBank(self, self.encoder_ids, codecs, _graces(self.rig) if codecs else None)
+        codecs = self.rig.codecs
+        if self.encoder_ids != self.rig.encoder_ids:  # other node ids, same layout: TPDO1 of those ids
+            codecs = tuple(dataclasses.replace(c, tpdo=dataclasses.replace(c.tpdo, cob_id=cp.TPDO1_BASE + nid))
+                           for c, nid in zip(codecs, self.encoder_ids, strict=True))
+        self.encoders = EncoderBank(self, self.encoder_ids, codecs, _graces(self.rig))
         self.drives = DriveBank(self, self.drive_ids)
         self.emcy = EmcyMonitor(self, self._roles)
         devices = {n.node_id: n.device.od for n in (*self.rig.encoders, *self.rig.drives)}

@@ -69,6 +69,14 @@ def test_unusable_device_and_rig_files_say_what_to_fix(tmp_path: Path) -> None:
         load_rig(bad)
 
 
+def test_other_node_ids_keep_the_layout_on_their_own_tpdos() -> None:
+    with can.Bus(interface="virtual", channel="devices-ids") as bus:
+        net = LegNetwork(bus, encoder_ids=(0x21, 0x22, 0x23, 0x24, 0x25, 0x26), use_canopen_nodes=False)
+        for leg in range(cp.LEGS):
+            net.notify(0x1A1 + leg, cp.encode_encoder_tpdo(10.0 + leg, 1), 0.0)
+        np.testing.assert_allclose(net.latest_readings().readings_mm, 10.0 + np.arange(6))
+
+
 @pytest.fixture
 def unit_net(request: pytest.FixtureRequest) -> Iterator[LegNetwork]:
     with can.Bus(interface="virtual", channel="devices-unit") as bus:
