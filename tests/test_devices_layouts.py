@@ -4,6 +4,8 @@ wrong device file with one line per object (node, index:subindex, expected, foun
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -197,3 +199,13 @@ def test_the_right_files_pass_and_the_rig_files_identity_is_checked(tmp_path: Pa
                    .replace('"cia406-linear.eds"', f'"{CONFIGS / "cia406-linear.eds"}"'))
     with pytest.raises(StartupCheckError, match=r"node 0x01 .* 0x1018:2 product code: expected 0x00000999, found 0x00000406"):
         _check(rig, linear_sim)
+
+
+def test_stewart_sim_impersonates_a_rig_and_refuses_a_device_file_it_cannot_scale() -> None:
+    def sim(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "hil.cli", "sim", "--transport", "virtual", "--duration", "0",
+                               *args], capture_output=True, text=True, cwd=REPO_ROOT, timeout=120)
+
+    assert sim("--rig", str(LAYOUTS["linear"])).returncode == 0
+    refused = sim("--devices", str(CONFIGS / "cia406-rotary.eds"))
+    assert refused.returncode == 2 and "no position step 0x6005:1; give mm_per_count" in refused.stderr
