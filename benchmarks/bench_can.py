@@ -118,6 +118,14 @@ def _per_call_us(fn: Callable[[], None], n: int = 20000, repeats: int = 5) -> fl
     return median_seconds(fn, repeats=repeats, inner=n) * 1e6
 
 
+def _cpu_per_call_us(fn: Callable[[], None], n: int = 10000) -> float:
+    """µs of this thread's CPU time per call (time.thread_time: time spent descheduled by other jobs is not counted)."""
+    start = time.thread_time()
+    for _ in range(n):
+        fn()
+    return (time.thread_time() - start) / n * 1e6
+
+
 class _HandWrittenEncoders:
     """The encoder handler as it was before issue 17 (a hand-written `<iB` codec + counter freshness), kept as the
     yardstick of the codecs generated from device files: same lock, same bookkeeping, no device file."""
@@ -173,10 +181,13 @@ def pdo_decode() -> dict[str, float]:
     with can.Bus(interface="virtual", channel="bench-pdo") as bus:
         reference = _Sink()
         _HandWrittenEncoders(reference)
-        hand = _per_call_us(lambda: reference.notify(0x181, data, 0.0))
         legs = LegNetwork(bus, use_canopen_nodes=False)
-        generated = _per_call_us(lambda: legs.notify(0x181, data, 0.0))
-        hand_again = _per_call_us(lambda: reference.notify(0x181, data, 0.0))  # interleaved: drift shows
+        # interleaved, best of 9 rounds each: other load on the machine only ever adds time
+        hands, gens = [], []
+        for _ in range(9):
+            hands.append(_cpu_per_call_us(functools.partial(reference.notify, 0x181, data, 0.0)))
+            gens.append(_cpu_per_call_us(functools.partial(legs.notify, 0x181, data, 0.0)))
+        hand, generated = min(hands), min(gens)
         for layout in ("cia406-linear", "cia406-rotary"):
             net = LegNetwork(bus, use_canopen_nodes=False, rig=load_rig(REPO_ROOT / "configs" / f"rig-{layout}.toml"))
             frame = bytearray(net.rig.codecs[0].encode(565.4321, 0, 12.5))
@@ -193,7 +204,7 @@ def pdo_decode() -> dict[str, float]:
         via_canopen = _per_call_us(lambda: network.notify(0x181, data, 0.0))
         value = node.tpdo[1]["Position value (counts of 0.1 um)"].raw
         assert value == cp.mm_to_counts(565.4321), value
-    thin = min(hand, hand_again)
+    thin = hand
     out.update({"pdo_decode.hand_written_us": thin, "pdo_decode.thin_us": generated,
                 "pdo_decode.generated_over_hand_written_ratio": generated / thin,
                 "pdo_decode.canopen_us": via_canopen, "pdo_decode.canopen_over_thin_ratio": via_canopen / generated})

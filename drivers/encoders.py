@@ -68,8 +68,10 @@ class EncoderBank:
         self._moved_from = [math.nan] * cp.LEGS  # set-point when the raw position last changed
         self.frozen_mm, self.frozen_speed_mm_s = frozen_mm, frozen_speed_mm_s
         self.codecs = tuple(codecs)
-        self._fast = [(c.tpdo.size, c.frame.unpack, c.position, c.counts_per_mm, c.status, c.speed,
-                       c.mm_s_per_count, c.tpdo.number) for c in self.codecs]
+        # per COB-ID, all the hot path needs in one lookup
+        self._fast = {c.tpdo.cob_id: (leg, c.tpdo.size, c.frame.unpack, c.position, c.counts_per_mm, c.status,
+                                      c.speed, c.mm_s_per_count) for leg, c in enumerate(self.codecs)}
+        self._plausibility = any(not c.has_counter for c in self.codecs)  # needs the set-points
         self._wait_since: int | None = None
         self._leg = {c.tpdo.cob_id: i for i, c in enumerate(self.codecs)}
         for can_id in self._leg:
@@ -77,11 +79,11 @@ class EncoderBank:
 
     def _on_encoder(self, can_id: int, data: bytearray, timestamp: float) -> None:
         now = time.monotonic_ns()
-        leg = self._leg[can_id]
-        size, unpack, pos, per_mm, status_slot, speed_slot, speed_scale, number = self._fast[leg]
+        leg, size, unpack, pos, per_mm, status_slot, speed_slot, speed_scale = self._fast[can_id]
         if len(data) != size:
-            raise ProtocolError(f"encoder of leg {leg + 1} sent {len(data)} bytes, its TPDO{number} has {size}; "
-                                "check its PDO mapping (0x1A00-) against its device file in the rig file")
+            raise ProtocolError(f"encoder of leg {leg + 1} sent {len(data)} bytes, its TPDO"
+                                f"{self.codecs[leg].tpdo.number} has {size}; check its PDO mapping (0x1A00-) "
+                                "against its device file in the rig file")
         fields = unpack(data)
         with self._cond:
             self._values[leg] = fields[pos] / per_mm
@@ -117,6 +119,8 @@ class EncoderBank:
 
     def note_setpoints(self, setpoints_mm: ArrayLike) -> None:
         """The set-points just sent (mm): the plausibility check of layouts without a counter compares with them."""
+        if not self._plausibility:  # every layout has a counter: nothing to compare
+            return
         values = [float(v) for v in np.asarray(setpoints_mm, dtype=np.float64)]
         with self._cond:
             self._setpoint = values
