@@ -20,8 +20,6 @@ from typing import Any
 import can
 import numpy as np
 
-from benchmarks.common import median_seconds
-
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -114,10 +112,6 @@ def can_sync_roundtrip() -> dict[str, float]:
     return out
 
 
-def _per_call_us(fn: Callable[[], None], n: int = 20000, repeats: int = 5) -> float:
-    return median_seconds(fn, repeats=repeats, inner=n) * 1e6
-
-
 def _cpu_per_call_us(fn: Callable[[], None], n: int = 10000) -> float:
     """µs of this thread's CPU time per call (time.thread_time: time spent descheduled by other jobs is not counted)."""
     start = time.thread_time()
@@ -191,8 +185,8 @@ def pdo_decode() -> dict[str, float]:
         for layout in ("cia406-linear", "cia406-rotary"):
             net = LegNetwork(bus, use_canopen_nodes=False, rig=load_rig(REPO_ROOT / "configs" / f"rig-{layout}.toml"))
             frame = bytearray(net.rig.codecs[0].encode(565.4321, 0, 12.5))
-            out[f"pdo_decode.generated_{layout.replace('-', '_')}_us"] = _per_call_us(
-                functools.partial(net.notify, 0x181, frame, 0.0))
+            out[f"pdo_decode.generated_{layout.replace('-', '_')}_us"] = min(
+                _cpu_per_call_us(functools.partial(net.notify, 0x181, frame, 0.0)) for _ in range(5))
         network = canopen.Network(bus)  # never connect(): the bus is ours
         node = canopen.RemoteNode(1, str(cp.eds_path("encoder")))
         network.add_node(node)
@@ -201,7 +195,8 @@ def pdo_decode() -> dict[str, float]:
         # a consumer needs the values: read both mapped variables, as LegNetwork does
         node.tpdo[1].add_callback(lambda pdo: sink.extend((pdo[0].raw, pdo[1].raw)))
         node.tpdo.subscribe()
-        via_canopen = _per_call_us(lambda: network.notify(0x181, data, 0.0))
+        via_canopen = min(_cpu_per_call_us(functools.partial(network.notify, 0x181, data, 0.0), n=2000)
+                          for _ in range(5))
         value = node.tpdo[1]["Position value (counts of 0.1 um)"].raw
         assert value == cp.mm_to_counts(565.4321), value
     thin = hand
