@@ -13,6 +13,8 @@ import numpy as np
 from calibration.errors import IdentifiabilityError
 from calibration.identify import DEFAULT_BALL_SIGMA_MM, ROBUST_LOSSES, identify
 from calibration.model import model_mask
+from calibration.noise import NOISE_MODES
+from calibration.report import parameter_table, summary, to_dict
 from calibration.samples import SampleSet, read_samples_csv
 from calibration.validate import cross_validate
 from hil import logformat
@@ -67,8 +69,12 @@ def add_subparser(subparsers: Any) -> None:
     cal.add_argument("--json", metavar="REPORT.json", help="also write the full report as JSON")
     cal.add_argument("--figures", metavar="DIR", help="also write PNG figures here: pose errors before and after, "
                                                       "corrections ±σ, singular values of the error Jacobian")
-    cal.add_argument("--ball-sigma", type=float, default=DEFAULT_BALL_SIGMA_MM,
-                     help="CMM ball noise in mm, used when the samples carry no pose covariance (default %(default)s)")
+    cal.add_argument("--ball-sigma", type=float, default=None,
+                     help="CMM ball noise in mm to start from when the samples carry no pose covariance; the fit "
+                          f"estimates the noise from the residuals (default {DEFAULT_BALL_SIGMA_MM})")
+    cal.add_argument("--noise", choices=NOISE_MODES, default="auto",
+                     help="auto: estimate the noise scale when the samples carry no covariance, check it when they "
+                          "do; estimate: always; fixed: take it as given (default auto)")
     cal.add_argument("--folds", type=int, default=5, help="k of the k-fold validation; 0 skips it (default 5)")
     cal.add_argument("--seed", type=int, default=0, help="seed of the fold split")
     add_force(cal)
@@ -84,7 +90,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     geometry = load_geometry(args.geometry)
     samples = load_samples(args.samples)
     prior = not args.no_prior
-    result = identify(geometry, samples, args.model, prior, args.robust, ball_sigma_mm=args.ball_sigma)
+    result = identify(geometry, samples, args.model, prior, args.robust, ball_sigma_mm=args.ball_sigma,
+                      noise=args.noise)
     report = None
     if args.folds:
         models: list[Any] = ["42", "48"]
@@ -92,7 +99,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
             models.append(model_mask(args.model))
         try:
             report = cross_validate(geometry, samples, models, args.folds, prior, args.robust, args.seed,
-                                    args.ball_sigma)
+                                    args.ball_sigma, args.noise)
         except IdentifiabilityError as error:  # the fit itself succeeded; only the folds are too small
             print(f"cross-validation skipped: {error}\n")
     comment = (f"calibrated by stewart calibrate from {Path(args.samples).name}: {len(samples)} samples, "
@@ -101,14 +108,14 @@ def run_calibrate(args: argparse.Namespace) -> int:
                f"condition {result.observability.condition:.4g}")
     save_geometry(result.geometry, args.output, comment)
     if args.json:
-        write_json(args.json, {"calibration": result.to_dict(),
+        write_json(args.json, {"calibration": to_dict(result),
                                "validation": None if report is None else report.to_dict()})
     if report is not None:
         print(report.table())
         print()
-    print(result.parameter_table())
+    print(parameter_table(result))
     print()
-    print(result.summary())
+    print(summary(result))
     written = [args.output, *([args.json] if args.json else [])]
     if args.figures:
         written += [str(p) for p in write_calibration_figures(args.figures, result, samples)]
