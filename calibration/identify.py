@@ -16,7 +16,6 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import OptimizeResult, least_squares
 
-from calibration import report
 from calibration.errors import CalibrationError, ConvergenceError
 from calibration.frames import pose_covariances
 from calibration.initial import inverse_identify
@@ -95,19 +94,6 @@ class CalibrationResult:
     def reduced_chi2(self) -> float:
         """χ²/(6N − n) against the covariances the fit used: near 1 when they describe the noise."""
         return self.chi2 / max(self.dof, 1)
-
-    # Kept only until the calibrate command calls `calibration.report` itself.
-    def parameter_table(self) -> str:
-        """See `calibration.report.parameter_table`."""
-        return report.parameter_table(self)
-
-    def summary(self) -> str:
-        """See `calibration.report.summary`."""
-        return report.summary(self)
-
-    def to_dict(self) -> dict[str, Any]:
-        """See `calibration.report.to_dict`."""
-        return report.to_dict(self)
 
 
 def with_default_covariances(nominal: Geometry, samples: SampleSet,
