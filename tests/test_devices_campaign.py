@@ -55,7 +55,7 @@ def test_twelve_pose_campaign_against_each_layout_identifies_the_truth(
     log = tmp_path / "run.mcap"
     report = run_session(endpoints, NOMINAL, POSES, list(range(12)), log, controller_config=ControllerConfig(),
                          progress=False)
-    assert report.result.taken == list(range(12)) and not report.result.interrupted
+    assert report.result.taken == list(range(12)) and not report.result.interrupted, report.result.interrupted
     result = identify(NOMINAL, fmt.read_samples(log), "48")
     before, after = pose_error_rms(NOMINAL, truth), pose_error_rms(result.geometry, truth)
     with capsys.disabled():
@@ -96,11 +96,18 @@ def devices_rig(request: pytest.FixtureRequest) -> Iterator[DevicesRig]:
     rig.close()
 
 
-def _reference_ns(buffer: io.BytesIO, inject_ns: int, moves: bool) -> int:
-    """When the fault became detectable: the injection, or (frozen, no counter) when leg 3's set-point had moved
-    more than the plausibility threshold from where it was at the injection."""
+def _reference_ns(buffer: io.BytesIO, fault: str, inject_ns: int, stop_ns: int, moves: bool) -> int:
+    """When the fault became detectable, on the host's clock from the logged frames (/can/rx): the last frame of
+    leg 3's encoder (dropped), its last changed frame (frozen), the first EMCY of it (alarm); for a frozen chain
+    without a counter, when leg 3's set-point had moved more than the plausibility threshold since the injection."""
+    rx = [f for m in log_messages(buffer, fmt.TOPIC_CAN_RX) for f in m["frames"] if f["t_ns"] <= stop_ns]
+    tpdo = [f for f in rx if f["id"] == 0x180 + LEG]
+    if fault == "encoder alarm":
+        return next(f["t_ns"] for f in rx if f["id"] == 0x080 + LEG and f["t_ns"] >= inject_ns)
+    if fault == "encoder dropped":
+        return tpdo[-1]["t_ns"]
     if not moves:
-        return inject_ns
+        return next(f["t_ns"] for f, g in zip(reversed(tpdo), reversed(tpdo[:-1]), strict=False) if f["data"] != g["data"])
     setpoints = [(m["t_ns"], m["setpoints_mm"][LEG - 1]) for m in log_messages(buffer, fmt.TOPIC_SETPOINTS)]
     at_injection = next(v for t, v in reversed(setpoints) if t <= inject_ns)
     return next(t for t, v in setpoints if t > inject_ns and abs(v - at_injection) > FROZEN_MM)
@@ -134,7 +141,7 @@ def test_each_fault_stops_within_its_bound_on_each_layout(
     devices_rig.call("clear_faults")
     assert state == State.FAULT, f"{fault}: no controlled stop within 3 s"
     assert expected in reason, reason
-    reference_ns = _reference_ns(buffer, inject_ns, moves)
+    reference_ns = _reference_ns(buffer, fault, inject_ns, stop_ns, moves)
     after = [m for m in log_messages(buffer, fmt.TOPIC_SETPOINTS) if reference_ns < m["t_ns"] < stop_ns]
     with capsys.disabled():
         print(f"\n  [{devices_rig.name}] {fault}: stopped {(stop_ns - reference_ns) / 1e6:.1f} ms after it became "
