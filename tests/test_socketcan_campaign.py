@@ -1,0 +1,300 @@
+"""A whole campaign over SocketCAN, with outside witnesses on the bus (Debian can-utils).
+
+`stewart sim --transport socketcan` and `stewart run --can-interface socketcan --can-channel vcan0` run as
+separate processes, as on a rig with real legs on can0; `candump -L vcan0` records the bus meanwhile. Then:
+- `stewart calibrate` on the log fits with chi2/dof in [0.5, 2], as over the other transports;
+- every frame of /can/rx and /can/tx in the log is in candump's record (same id, data and order), and nothing
+  that candump saw on the bus while the controller ran is missing from the log;
+- `cansend` injects an EMCY from outside: a controlled stop, in the log;
+- `cangen` floods the bus with foreign low-priority frames at a stated load: the loop keeps its deadlines or
+  stops cleanly, and the test says which.
+Runs on vcan0 here or in the guest (tests/socketcan_plugin.py). Under emulation the loop rate is scaled
+down by the measured timing factor (the guest runs Python many times slower than the host).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from hil import logformat as fmt
+from tests.helpers import REPO_ROOT, stewart
+from tests.transports import start_sim_process, stop_sim_process
+from tests.vcan_guest import inside_guest, timing_factor
+
+pytestmark = pytest.mark.socketcan
+CHANNEL = "vcan0"
+POSES = 12
+FLOOD_ID = 0x7E5  # foreign and low-priority: above every id of the leg protocol (heartbeats end at 0x716)
+FLOOD_GAP_MS = 1  # cangen -g: one 8-byte frame per ms = 1000 frames/s
+FLOOD_BITS = 47 + 8 * 8  # classic 11-bit frame, 8 bytes, no stuffing (docs/can-protocol.md)
+EMCY_NODE = 0x03  # encoder of leg 3: EMCY id 0x083
+EMCY_DATA = "1000010000000000"  # code 0x1000 (generic error), register 0x01
+
+
+def rate_hz() -> int:
+    """The loop rate: 500 Hz, scaled down by the timing factor under emulation (not below 25 Hz)."""
+    return int(max(25.0, min(500.0, 500.0 / timing_factor())))
+
+
+# SCHED_FIFO for the controller (its default) and a lower one for the sim, as on a rig: under emulation the
+# other processes (candump, pytest) would otherwise starve them of the guest's two CPUs. Needs root (the
+# guest is); without the right both say so and run at normal priority.
+CONTROLLER_PRIORITY, SIM_PRIORITY = 20, 10
+
+
+def run_args(rate: int) -> list[str]:
+    """Thresholds in cycles that keep their meaning in seconds at the scaled rate."""
+    return ["--rate", str(rate), "--realtime", str(CONTROLLER_PRIORITY), "--no-progress",
+            "--stale-cycles", str(max(5, rate // 10)), "--overrun-limit", str(rate * 2)]
+
+
+@pytest.fixture(scope="module")
+def can_utils() -> None:
+    """candump, cansend and cangen (Debian can-utils); in the guest their absence is an error."""
+    missing = [t for t in ("candump", "cansend", "cangen") if shutil.which(t) is None]
+    if missing and inside_guest():
+        pytest.fail(f"can-utils missing in the guest: {missing}; apt-get install can-utils")
+    if missing:
+        pytest.skip(f"needs can-utils ({', '.join(missing)}): apt-get install can-utils")
+
+
+class Candump:
+    """`candump -L vcan0` into a file while in the with-block; `frames()` parses its record."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def __enter__(self) -> Candump:
+        self.handle = self.path.open("wb")
+        self.proc = subprocess.Popen(["candump", "-L", CHANNEL], stdout=self.handle, stderr=subprocess.PIPE)
+        time.sleep(0.2 * timing_factor())  # its socket is bound before anything is sent
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGINT)  # candump flushes and exits on SIGINT
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        self.handle.close()
+
+    def frames(self) -> list[tuple[int, str]]:
+        """(id, data hex) of every frame, in bus order."""
+        out = []
+        for line in self.path.read_text().splitlines():
+            parts = line.split()  # "(1700000000.123456) vcan0 181#0102030405"
+            if len(parts) == 3 and "#" in parts[2]:
+                can_id, data = parts[2].split("#", 1)
+                out.append((int(can_id, 16), data.lower()))
+        return out
+
+
+@pytest.fixture
+def sim() -> Iterator[dict[str, Any]]:
+    """`stewart sim --transport socketcan` in its own process; its endpoints."""
+    proc, endpoints = start_sim_process("--transport", "socketcan", "--channel", CHANNEL, "--seed", "11",
+                                        "--cmm-time", "0.1", "--realtime", str(SIM_PRIORITY))
+    try:
+        yield endpoints
+    finally:
+        stop_sim_process(proc)
+
+
+def write_plan(path: Path, count: int) -> Path:
+    """The first `count` poses of the shipped 120-pose plan."""
+    lines = (REPO_ROOT / "configs" / "poses-120.csv").read_text().splitlines()
+    path.write_text("\n".join(lines[: count + 1]) + "\n")
+    return path
+
+
+def start_run(endpoints: dict[str, Any], plan: Path, log: Path, rate: int) -> subprocess.Popen[str]:
+    """`stewart run` over socketcan in its own process."""
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--can-interface", "socketcan", "--can-channel",
+                             CHANNEL, "--cmm", endpoints["cmm_port"], "--poses", str(plan), "-o", str(log),
+                             *run_args(rate)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=REPO_ROOT, env=env)
+
+
+def logged_frames(contents: fmt.LogContents, topic: str) -> list[tuple[int, int, str]]:
+    """(t_ns, id, data hex) of one direction, in log order."""
+    return [(f["t_ns"], f["id"], f["data"]) for m in contents.topic(topic) for f in m.payload["frames"]]
+
+
+def find_run(record: list[tuple[int, str]], run: list[tuple[int, str]]) -> int:
+    """Index in `record` where `run` occurs as a contiguous block, or -1."""
+    if not run:
+        return -1
+    for start in range(len(record) - len(run) + 1):
+        if record[start] == run[0] and record[start:start + len(run)] == run:
+            return start
+    return -1
+
+
+def show(capsys: pytest.CaptureFixture[str], text: str) -> None:
+    """A figure on the terminal (the guest's log too)."""
+    with capsys.disabled():
+        print(f"\n  [socketcan] {text}")
+
+
+def test_campaign_over_socketcan_calibrates_and_candump_saw_every_logged_frame(
+        can_utils: None, sim: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    plan, log, rate = write_plan(tmp_path / "poses.csv", POSES), tmp_path / "run.mcap", rate_hz()
+    start = time.monotonic()
+    with Candump(tmp_path / "candump.log") as dump:
+        run = start_run(sim, plan, log, rate)
+        out, err = run.communicate(timeout=1200)
+    campaign_s = time.monotonic() - start
+    assert run.returncode == 0, err[-3000:]
+    assert f"{POSES} samples (0 carried over), 0 skipped" in out, out
+
+    report = tmp_path / "cal.json"
+    calibrate = stewart("calibrate", str(log), "-o", str(tmp_path / "cal.toml"), "--json", str(report), timeout=600)
+    assert calibrate.returncode == 0, calibrate.stderr[-3000:]
+    chi2 = json.loads(report.read_text())["calibration"]["reduced_chi2"]
+    assert 0.5 <= chi2 <= 2.0, chi2
+
+    contents = fmt.read_log(log, [fmt.TOPIC_CAN_RX, fmt.TOPIC_CAN_TX])
+    rx, tx = logged_frames(contents, fmt.TOPIC_CAN_RX), logged_frames(contents, fmt.TOPIC_CAN_TX)
+    assert rx and tx
+    bus = dump.frames()
+    tx_ids, rx_ids = {i for _, i, _ in tx}, {i for _, i, _ in rx}
+    assert not tx_ids & rx_ids, "a CAN id both sent and received by the controller"
+    # per direction: the log's frames are one contiguous block of candump's record, same ids, data, order;
+    # contiguous means no frame on the bus between the first and the last logged one is missing from the log
+    matched = 0
+    for name, logged, ids in (("rx", rx, rx_ids), ("tx", tx, tx_ids)):
+        seen = [(i, d) for i, d in bus if i in ids]
+        block = [(i, d) for _, i, d in logged]
+        at = find_run(seen, block)
+        assert at >= 0, f"{name}: the logged frames are not one block of candump's record " \
+                        f"({len(block)} logged, {len(seen)} on the bus)"
+        matched += len(block)
+    # frames on the bus while the controller ran that are of neither direction (nobody else is on this bus)
+    first = min(bus.index((i, d)) for _, i, d in (rx[0], tx[0]))
+    others = [(i, d) for i, d in bus[first:] if i not in rx_ids | tx_ids]
+    assert not others, f"frames on the bus that the log lacks: {others[:5]}"
+    show(capsys, f"campaign {POSES} poses at {rate} Hz (timing factor {timing_factor():.1f}) in {campaign_s:.0f} s; "
+                 f"chi2/dof {chi2:.3f}; candump {len(bus)} frames, log {matched} frames, all {matched} in "
+                 f"candump's record in order (100 %), none on the bus missing from the log")
+
+
+def wait_for_samples(log: Path, count: int, proc: subprocess.Popen[str], timeout_s: float) -> bool:
+    """Until the log holds `count` samples (True), or the campaign ended (False)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            return False
+        try:
+            if len(fmt.read_log(log, [fmt.TOPIC_SAMPLES]).topic(fmt.TOPIC_SAMPLES)) >= count:
+                return True
+        except fmt.LogFormatError:
+            pass
+        time.sleep(0.5)
+    raise AssertionError(f"fewer than {count} samples within {timeout_s:.0f} s")
+
+
+def states_of(contents: fmt.LogContents) -> list[tuple[int, str, str]]:
+    """(t_ns, state, reason) of every state change in the log."""
+    return [(m.payload["t_ns"], m.payload["state"], m.payload.get("reason", ""))
+            for m in contents.topic(fmt.TOPIC_STATE)]
+
+
+def finish(run: subprocess.Popen[str], timeout_s: float = 300) -> tuple[str, str]:
+    """The campaign's output once it ended (killed if it does not)."""
+    try:
+        return run.communicate(timeout=timeout_s)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+
+
+def send_emcy_and_check_the_stop(run: subprocess.Popen[str], log: Path, rate: int) -> str:
+    """cansend an EMCY from outside into a running campaign: a controlled stop, in the log; its figure."""
+    emcy_ns = time.monotonic_ns()
+    subprocess.run(["cansend", CHANNEL, f"{0x80 + EMCY_NODE:03X}#{EMCY_DATA}"], check=True)
+    _, err = finish(run)
+    assert run.returncode != 0, f"the campaign went on after an EMCY: {err[-2000:]}"
+    contents = fmt.read_log(log)
+    assert contents.complete, contents.damage  # closed cleanly
+    states = states_of(contents)
+    after = [(t, s, r) for t, s, r in states if t >= emcy_ns]
+    assert [s for _, s, _ in after][:2] == ["STOPPING", "FAULT"] and "EMCY" in after[1][2], states[-4:]
+    rx = logged_frames(contents, fmt.TOPIC_CAN_RX)
+    assert any(i == 0x80 + EMCY_NODE and d == EMCY_DATA for _, i, d in rx), "the outside EMCY is not in /can/rx"
+    return (f"cansend EMCY 0x{0x80 + EMCY_NODE:03X}#{EMCY_DATA} from outside: STOPPING -> FAULT "
+            f"{(after[1][0] - emcy_ns) / 1e6:.0f} ms later at {rate} Hz, exit {run.returncode}; "
+            f"reason: {after[1][2][:80]}")
+
+
+def test_a_foreign_flood_then_an_outside_emcy(can_utils: None, sim: dict[str, Any], tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """cangen floods the bus: the loop keeps its deadlines or stops cleanly (which, is printed); then an EMCY
+    from cansend stops the campaign (in a second campaign if the flood had stopped the first)."""
+    plan, log, rate = write_plan(tmp_path / "poses.csv", POSES), tmp_path / "run.mcap", rate_hz()
+    load = 1000 / FLOOD_GAP_MS * FLOOD_BITS / 1e6
+    run = start_run(sim, plan, log, rate)
+    try:
+        assert wait_for_samples(log, 1, run, 900), finish(run)[1][-3000:]
+        flood_ns = time.monotonic_ns()
+        flood = subprocess.Popen(["cangen", CHANNEL, "-I", f"{FLOOD_ID:X}", "-L", "8", "-D", "r",
+                                  "-g", str(FLOOD_GAP_MS)], stderr=subprocess.PIPE)
+        try:
+            running = wait_for_samples(log, 3, run, 900)
+        finally:
+            flood.send_signal(signal.SIGINT)
+            flood.wait(timeout=10)
+        flood_end_ns = time.monotonic_ns()
+        if running:
+            emcy = send_emcy_and_check_the_stop(run, log, rate)
+        else:
+            finish(run)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    contents = fmt.read_log(log)
+    assert contents.complete, contents.damage
+    states = states_of(contents)
+    period_ns = 1e9 / rate
+    during = [m.payload for m in contents.topic(fmt.TOPIC_TIMING) if flood_ns <= m.payload["t_ns"] <= flood_end_ns]
+    before = [m.payload for m in contents.topic(fmt.TOPIC_TIMING) if m.payload["t_ns"] < flood_ns]
+    missed = sum(t["lateness_ns"] > period_ns for t in during)
+    missed_before = sum(t["lateness_ns"] > period_ns for t in before)
+    foreign = sum(1 for _, i, _ in logged_frames(contents, fmt.TOPIC_CAN_RX) if i == FLOOD_ID)
+    assert during and foreign > 0
+    if running:
+        assert not [s for t, s, _ in states if s == "FAULT" and t <= flood_end_ns], states[-4:]
+        verdict = (f"kept its deadlines: {missed} of {len(during)} cycles late by over a period "
+                   f"({missed / len(during):.2%}; before the flood {missed_before / max(1, len(before)):.2%})")
+    else:
+        faults = [(t, r) for t, s, r in states if s == "FAULT" and t >= flood_ns]
+        assert faults and "STOPPING" in [s for _, s, _ in states], states[-4:]
+        verdict = f"stopped cleanly (STOPPING -> FAULT): {faults[0][1][:100]}"
+        run = start_run(sim, plan, tmp_path / "emcy.mcap", rate)
+        try:
+            assert wait_for_samples(tmp_path / "emcy.mcap", 1, run, 900), finish(run)[1][-3000:]
+            emcy = send_emcy_and_check_the_stop(run, tmp_path / "emcy.mcap", rate)
+        finally:
+            if run.poll() is None:
+                run.kill()
+                run.wait()
+    show(capsys, f"cangen flood 0x{FLOOD_ID:X}, 8 bytes every {FLOOD_GAP_MS} ms = {load:.1%} of 1 Mbit/s for "
+                 f"{(flood_end_ns - flood_ns) / 1e9:.0f} s at {rate} Hz (timing factor {timing_factor():.1f}), "
+                 f"{foreign} foreign frames logged: the loop {verdict}")
+    show(capsys, emcy)
