@@ -97,7 +97,9 @@ def _run_guest(config: pytest.Config, state: dict[str, Any]) -> None:
         reporter.write_line(f"socketcan: {len(nodeids)} tests in {state['why']} ...")
     start = time.monotonic()
     try:
-        run = vcan_guest.run_pytest_in_guest(["--rootdir", str(config.rootpath), *nodeids])
+        # a generous bound on the whole guest: boot, numba compiles for its CPU, ~1 min per test under TCG
+        timeout_s = min(4 * 3600.0, 600.0 + 180.0 * len(nodeids))
+        run = vcan_guest.run_pytest_in_guest(["--rootdir", str(config.rootpath), *nodeids], timeout_s=timeout_s)
     except vcan_guest.GuestError as exc:
         state["error"] = str(exc)
     else:
