@@ -22,6 +22,8 @@ from typing import Any
 import can
 import pytest
 
+pytest_plugins = ["tests.socketcan_plugin"]  # socketcan tests on vcan0 here or in a qemu guest
+
 # node ids (or their prefixes) of the slow tier; keep it to the tests that take seconds, and add new ones here
 SLOW_TESTS = (
     "tests/test_hil_cli.py::test_demo_writes_every_promised_file",
