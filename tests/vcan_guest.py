@@ -46,6 +46,8 @@ CAN_MODULES = ("vcan", "can_raw", "can_bcm")  # loaded in the guest from the sha
 BOOT_MARK = "stewart-guest: vcan0 up"
 KVM_PROBE_S = 25.0  # a KVM guest that has not printed the mark by then is hung (nested virtualisation)
 RUNS_KEPT = 5
+# The guest's own temporary files, in its RAM; the host's /tmp stays shared (a checkout may live there).
+GUEST_TMP = "/run/guest-tmp"
 
 
 class GuestError(RuntimeError):
@@ -177,7 +179,7 @@ mkdir -p /dev/pts /dev/shm
 mount -t devpts -o newinstance,ptmxmode=0666 devpts /dev/pts && ln -sf pts/ptmx /dev/ptmx
 mount -t tmpfs shm /dev/shm
 grep -q ' /run ' /proc/mounts || mount -t tmpfs run /run
-mount -t tmpfs -o size=1g tmp /tmp
+mkdir -p {tmp} && mount -t tmpfs -o size=1g guest-tmp {tmp}
 ip link set lo up
 for m in {modules}; do modprobe $m || echo "modprobe $m failed"; done
 ip link add dev vcan0 type vcan && ip link set up vcan0 && echo "{mark} $(cut -d' ' -f1 /proc/uptime)"
@@ -245,11 +247,11 @@ def run_in_guest(command: list[str], env: dict[str, str] | None = None, cwd: Pat
     initrd = build_initrd(tools)
     folder = _new_run_folder()
     base = {"HOME": os.environ.get("HOME", "/root"), "PATH": os.environ.get("PATH", "/usr/bin:/bin"),
-            "LANG": "C.UTF-8", "TERM": "dumb", ENV_INSIDE: "1"}
+            "LANG": "C.UTF-8", "TERM": "dumb", ENV_INSIDE: "1", "TMPDIR": GUEST_TMP}
     full_env = {**base, **(env or {})}
     init = folder / "init.sh"
     init.write_text(_INIT.format(
-        modules=" ".join(CAN_MODULES), mark=BOOT_MARK, cwd=shlex.quote(str(cwd)),
+        modules=" ".join(CAN_MODULES), mark=BOOT_MARK, tmp=GUEST_TMP, cwd=shlex.quote(str(cwd)),
         env="env -i " + " ".join(shlex.quote(f"{k}={v}") for k, v in full_env.items()),
         command=" ".join(shlex.quote(c) for c in command), log=shlex.quote(str(folder / "command.log")),
         status=shlex.quote(str(folder / "status"))))
