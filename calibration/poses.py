@@ -15,15 +15,17 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from calibration.errors import CalibrationError
+from calibration.executors import Done, Executor, SerialExecutor, run_map
 from calibration.model import ModelSpec, model_mask
 from calibration.observability import INDEX_KINDS, contributions, index_from_eigenvalues, information
-from kinematics import Geometry, readings_from_poses
+from kinematics import Geometry, readings_from_poses, warm_up
 
 Poses = NDArray[np.float64]  # (N, 6) mm, rad
 MARGIN_FRACTION = 10.0 / 1180.0  # of the stroke span
@@ -141,6 +143,54 @@ def coordinate_exchange(geometry: Geometry, count: int, rng: np.random.Generator
         if changed == 0:
             break
     return ExchangeResult(poses, history, passes)
+
+
+class MultiStart(NamedTuple):
+    """The best of several independent exchanges: its result, its start, and every start's final index."""
+
+    best: ExchangeResult
+    best_start: int
+    values: list[float]
+
+
+@dataclass(frozen=True)
+class _ExchangeJob:
+    geometry: Geometry
+    count: int
+    seed: int
+    index: str
+    model: ModelSpec
+    margin_mm: float | None
+    max_passes: int
+
+
+def start_rng(seed: int, start: int) -> np.random.Generator:
+    """The generator of one start: start 0 is `default_rng(seed)` (the single exchange), others their own."""
+    return np.random.default_rng(seed if start == 0 else [seed, start])
+
+
+def _setup_exchange(job: _ExchangeJob) -> None:
+    warm_up(job.geometry)
+
+
+def _exchange_start(job: _ExchangeJob, start: int) -> ExchangeResult:
+    return coordinate_exchange(job.geometry, job.count, start_rng(job.seed, start), job.index, job.model,
+                               margin_mm=job.margin_mm, max_passes=job.max_passes)
+
+
+def multistart_exchange(geometry: Geometry, count: int, seed: int, starts: int, index: str = "nai",
+                        model: ModelSpec = "48", margin_mm: float | None = None, executor: Executor | None = None,
+                        done: Done | None = None, max_passes: int = 30) -> MultiStart:
+    """`starts` independent coordinate exchanges (on `executor`, default this process); the best by `index`."""
+    if starts < 1:
+        raise CalibrationError(f"--starts must be at least 1, got {starts}")
+    if index not in INDEX_KINDS:
+        raise CalibrationError(f"unknown index {index!r}. Fix: use one of {', '.join(INDEX_KINDS)}")
+    job = _ExchangeJob(geometry, count, seed, index, model, margin_mm, max_passes)
+    results = run_map(executor or SerialExecutor(), _setup_exchange, _exchange_start, job, list(range(starts)), done)
+    values = [r.history[-1] for r in results]
+    best = int(np.argmax(values))  # ties: the lowest start
+    return MultiStart(results[best], best, values)
 
 
 def generate_poses(method: str, geometry: Geometry, count: int | None, rng: np.random.Generator,

@@ -3,16 +3,23 @@
 from __future__ import annotations
 
 import argparse
+import statistics
 from typing import Any
 
 import numpy as np
 
+from calibration.executors import make_executor
+from calibration.frames import pose_covariances
 from calibration.observability import INDEX_KINDS, pose_set_figures
-from calibration.poses import DEFAULT_MARGIN_MM, METHODS, generate_poses
+from calibration.poses import DEFAULT_MARGIN_MM, METHODS, generate_poses, multistart_exchange, random_poses
 from calibration.samples import write_poses_csv
-from hil.cli.options import add_force, add_geometry
+from calibration.validate import cramer_rao
+from hil.cli.options import add_force, add_geometry, add_progress
 from hil.cli.outputs import OutputPlan
-from kinematics import load_geometry
+from hil.cli.study import add_backend
+from kinematics import Geometry, load_geometry, parameter_sigmas
+
+RANDOM_SETS = 9  # random sets the chosen one is compared with (their median index)
 
 
 def add_subparser(subparsers: Any) -> None:
@@ -27,11 +34,18 @@ def add_subparser(subparsers: Any) -> None:
     add_geometry(poses, "nominal geometry TOML")
     poses.add_argument("--index", default="nai", choices=INDEX_KINDS,
                        help="what coordinate exchange maximises (default nai)")
+    poses.add_argument("--starts", type=int, default=1,
+                       help="coordinate exchange: independent starts, the best by --index is kept (default 1)")
+    add_backend(poses)
+    poses.add_argument("--ball-noise", type=float, default=None, metavar="MM",
+                       help="also print the Cramér–Rao floor of the post-calibration pose error for CMM ball "
+                            "noise σ (mm), with the geometry's [tolerance] as the prior")
     poses.add_argument("--margin", type=float, default=DEFAULT_MARGIN_MM,
                        help="stroke margin in mm every reading keeps (default %(default)s)")
     poses.add_argument("--model", default="48", help="parameters the figures refer to (default 48)")
     poses.add_argument("-o", "--output", required=True, help="poses CSV to write")
     add_force(poses)
+    add_progress(poses)
     poses.set_defaults(run=run_poses)
 
 
@@ -39,9 +53,44 @@ def run_poses(args: argparse.Namespace) -> int:
     """Generate the poses, print their figures, write the CSV."""
     OutputPlan().read(args.geometry).write(args.output, "poses CSV").check(args.force)
     geometry = load_geometry(args.geometry)
-    rng = np.random.default_rng(args.seed)
-    poses = generate_poses(args.method, geometry, args.n, rng, args.index, args.model, args.margin)
+    if args.method == "coordinate-exchange":
+        poses = _exchange(args, geometry)
+    else:
+        if args.starts != 1:
+            print(f"--starts {args.starts} ignored: {args.method} poses have no start to choose")
+        poses = generate_poses(args.method, geometry, args.n, np.random.default_rng(args.seed), args.index,
+                               args.model, args.margin)
+    figures = pose_set_figures(geometry, poses, args.model)
+    print(f"{args.method}: {figures.describe()}")
+    randoms = [pose_set_figures(geometry, random_poses(geometry, len(poses), np.random.default_rng([args.seed, 9000 + k]),
+                                                      args.margin), args.model).nai for k in range(RANDOM_SETS)]
+    print(f"O is {figures.nai / statistics.median(randoms):.3g}x the median of {RANDOM_SETS} random sets of "
+          f"{len(poses)} poses")
+    if args.ball_noise is not None:
+        validation = random_poses(geometry, 400, np.random.default_rng([args.seed, 2000]))
+        floor = cramer_rao(geometry, poses, pose_covariances(geometry.balls_platform, poses, args.ball_noise),
+                           validation, args.model, parameter_sigmas(geometry))
+        print(f"Cramér–Rao floor after calibration at ball noise {args.ball_noise:g} mm: position "
+              f"{floor.position_mm:.4g} mm, orientation {floor.orientation_deg:.4g}° (rms over 400 random poses)")
     write_poses_csv(args.output, poses)
-    print(f"{args.method}: {pose_set_figures(geometry, poses, args.model).describe()}")
     print(f"wrote {args.output}")
     return 0
+
+
+def _exchange(args: argparse.Namespace, geometry: Geometry) -> Any:
+    from calibration.study_trials import progress_bar
+
+    count = 100 if args.n is None else args.n
+    executor = make_executor(args.jobs, args.dask)
+    bar = progress_bar(total=args.starts, desc=f"coordinate exchange, {count} poses, {args.starts} starts",
+                       enabled=not args.no_progress and args.starts > 1)
+    try:
+        result = multistart_exchange(geometry, count, args.seed, args.starts, args.index, args.model, args.margin,
+                                     executor, done=lambda key, _: bar.update())
+    finally:
+        bar.close()
+        executor.close()
+    if args.starts > 1:
+        print(f"{args.starts} starts on {executor.description}: {args.index} "
+              + ", ".join(f"{v:.4g}" for v in result.values) + f"; kept start {result.best_start}")
+    return result.best.poses
