@@ -10,6 +10,7 @@ Dask's scheduler recomputes them on the remaining or restarted workers (tasks al
 from __future__ import annotations
 
 import multiprocessing
+import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -105,6 +106,21 @@ class ProcessExecutor:
 
     def close(self) -> None:
         pass  # each map owns its pool
+
+
+def _no_setup(context: Any) -> None:
+    pass
+
+
+def _echo(context: Any, key: Any) -> Any:
+    return key
+
+
+def overhead_per_task(executor: Executor, tasks: int = 200) -> float:
+    """The backend's own cost per task (s): `tasks` empty tasks mapped, start-up of the map included."""
+    start = time.perf_counter()
+    run_map(executor, _no_setup, _echo, None, list(range(tasks)))
+    return (time.perf_counter() - start) / tasks
 
 
 def make_executor(jobs: int = 1, dask: str | None = None) -> Executor:

@@ -151,6 +151,7 @@ class MultiStart(NamedTuple):
     best: ExchangeResult
     best_start: int
     values: list[float]
+    results: list[ExchangeResult]  # every start's, in start order
 
 
 @dataclass(frozen=True)
@@ -190,7 +191,7 @@ def multistart_exchange(geometry: Geometry, count: int, seed: int, starts: int, 
     results = run_map(executor or SerialExecutor(), _setup_exchange, _exchange_start, job, list(range(starts)), done)
     values = [r.history[-1] for r in results]
     best = int(np.argmax(values))  # ties: the lowest start
-    return MultiStart(results[best], best, values)
+    return MultiStart(results[best], best, values, results)
 
 
 def generate_poses(method: str, geometry: Geometry, count: int | None, rng: np.random.Generator,
