@@ -32,10 +32,9 @@ class ContextPlugin(WorkerPlugin):
 
 
 def _dask_call(task: Task, token: str, key: Any) -> Any:
-    context = _CONTEXTS.get(token)
-    if context is None:
+    if token not in _CONTEXTS:
         raise RuntimeError(f"context {token} not installed on this worker yet")  # retried
-    return task(context, key)
+    return task(_CONTEXTS[token], key)
 
 
 class DaskExecutor:
