@@ -62,6 +62,9 @@ class Supervisor:
         self.stalled_now = False  # a stall goes on in this cycle
         self._recover_until = 0  # cycle number up to which late readings count as the host's
         self._health_cycle = 0  # the last cycle whose heartbeats were checked
+        self._grace_s = 0.0  # the last stall's length: no node could be heard meanwhile
+        self._grace_until = 0  # cycle up to which heartbeats get that much longer
+        self._cycle = 0
         self._all_silent_since: int | None = None  # since when every node's heartbeat has been late (ns)
         self._recent: deque[int] = deque()  # start times of the stalls of the last minute (ns)
 
@@ -98,12 +101,17 @@ class Supervisor:
 
     def end_cycle(self) -> Stall | None:
         """At the end of every cycle: the stall that ended (no stall went on in this cycle), or None."""
+        config = self.config
+        self._cycle += 1
         stalled, self.stalled_now = self.stalled_now, False
         stall = self.stall
         if stalled or stall is None or stall.ended:
             return None
         stall.ended = True
-        self.longest_stall_ns = max(self.longest_stall_ns, stall.length_ns(self.config.period_ns))
+        length_ns = stall.length_ns(config.period_ns)
+        self.longest_stall_ns = max(self.longest_stall_ns, length_ns)
+        self._grace_s = length_ns / 1e9
+        self._grace_until = self._cycle + round(config.heartbeat_timeout_s * config.rate_hz)
         return stall
 
     def recovering(self, cycle: int) -> bool:
@@ -175,7 +183,8 @@ class Supervisor:
 
         Right after a late cycle the receive thread is still catching up with the heartbeats that came
         meanwhile: their age is not checked (EMCY, drive faults and bus errors are), unless it went unchecked
-        for twice the recovery window (a heartbeat loss is then found at most that much later).
+        for twice the recovery window (a heartbeat loss is then found at most that much later). For one
+        heartbeat timeout after a stall, the limit is longer by the stall: no node could be heard during it.
         """
         config = self.config
         if cycle % config.health_every:
@@ -183,7 +192,8 @@ class Supervisor:
         if self.recovering(cycle) and cycle - self._health_cycle < 2 * config.stall_recovery_cycles:
             return math.inf
         self._health_cycle = cycle
-        return config.heartbeat_timeout_s
+        grace = self._grace_s if self._cycle <= self._grace_until else 0.0
+        return config.heartbeat_timeout_s + grace
 
     def heartbeats_late(self, error: HeartbeatLost, nodes: Sequence[Any], limit_s: float, now_ns: int) -> str | None:
         """A heartbeat is older than `limit_s`: a device fault if some node's is fresh (that node is lost), else
