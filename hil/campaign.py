@@ -220,10 +220,13 @@ def _visit(controller: Controller, cmm: CMM, registration: FrameFit, target: Pos
         except (CMMError, CalibrationError) as exc:  # no or unusable balls: the pose is skipped
             controller.end_average(0)
             return str(exc)
-        mean, _, _ = controller.end_average(config.min_average_cycles)
+        mean, _, count = controller.end_average(0)
         if controller.stalls == stalls:
+            if count < config.min_average_cycles:
+                raise ControllerError(f"only {count} fresh readings while sampling, {config.min_average_cycles} "
+                                      "needed, and no host stall to explain it; check the encoders")
             return fit, mean, balls
-        result.repeated += 1
+        result.repeated += 1  # a stall took the readings (or the settle) away: measure again
         if log is not None:
             log.event(f"pose {pose_id}: a host stall fell into its settle or measurement; settling and "
                       "measuring it again", fmt.LOG_WARNING)

@@ -174,6 +174,8 @@ class StateMachine:
             raise ControllerError(f"controller stopped while sampling: {reason}")
         if len(values) < min_cycles:
             raise ControllerError(f"only {len(values)} fresh readings while sampling, {min_cycles} needed")
+        if not len(values):
+            return np.full(6, np.nan), np.full(6, np.nan), 0
         return values.mean(axis=0), values.std(axis=0), len(values)
 
     def stop(self, reason: str, fault: bool = True) -> None:
