@@ -30,8 +30,8 @@ from calibration.validate import cramer_rao
 from kinematics import Geometry, default_geometry_path, load_geometry, parameter_sigmas, warm_up
 
 PAPER_NAI_RATIO = 6.71e-5 / 3.26e-6  # the paper's coordinate exchange over random at 100 poses: 20.6x
-TRIALS = 12
-NOOP_TASKS = 200
+TRIALS = 8
+ROUNDS = 2
 
 
 def _context(geometry: Geometry, pose_sets: dict[int, Any], noise: tuple[float, ...]) -> StudyContext:
@@ -39,7 +39,11 @@ def _context(geometry: Geometry, pose_sets: dict[int, Any], noise: tuple[float, 
 
 
 def run_study_backends() -> dict[str, float]:
-    """Trials/s of one small study (set II, pose sets 1 and 3, two noise levels) on each backend; same numbers."""
+    """Trials/s of one small study (set II, pose sets 1 and 3, two noise levels) per backend; same numbers.
+
+    The backends take turns, ROUNDS times, and each keeps its fastest round: on a shared machine the least
+    disturbed one. The overhead per task is the marginal cost of an empty task (250 minus 50 of them).
+    """
     geometry = load_geometry(default_geometry_path())
     warm_up(geometry)
     context = _context(geometry, build_pose_sets(geometry, 0, (1, 3)), (0.001, 0.01))
@@ -50,22 +54,25 @@ def run_study_backends() -> dict[str, float]:
     figures["dask_local_cluster_start_s"] = time.perf_counter() - start
     backends: list[tuple[str, Executor]] = [("jobs1", SerialExecutor()), ("jobs2", ProcessExecutor(2)),
                                             ("dask_local2", dask)]
-    outcomes = {}
+    outcomes, best = {}, {name: math.inf for name, _ in backends}
     try:
-        for name, executor in backends:
-            start = time.perf_counter()
-            outcomes[name] = run_map(executor, setup_worker, run_trial, context, keys)
-            elapsed = time.perf_counter() - start
-            figures[f"study_{name}_trials_per_s"] = TRIALS / elapsed
-            figures[f"study_{name}_s"] = elapsed
+        for _ in range(ROUNDS):
+            for name, executor in backends:
+                start = time.perf_counter()
+                outcomes[name] = run_map(executor, setup_worker, run_trial, context, keys)
+                best[name] = min(best[name], time.perf_counter() - start)
         for name, executor in backends[1:]:
-            figures[f"{name}_overhead_per_task_ms"] = overhead_per_task(executor, NOOP_TASKS) * 1e3
+            few, many = overhead_per_task(executor, 50) * 50, overhead_per_task(executor, 250) * 250
+            figures[f"{name}_overhead_per_task_ms"] = (many - few) / 200 * 1e3
+            figures[f"{name}_map_startup_s"] = few - (many - few) / 4
     finally:
         dask.close()
     assert outcomes["jobs1"] == outcomes["jobs2"] == outcomes["dask_local2"], "backends disagree"
-    figures["study_trial_s_serial"] = figures["study_jobs1_s"] / TRIALS
+    for name, seconds in best.items():
+        figures[f"study_{name}_trials_per_s"] = TRIALS / seconds
+        figures[f"study_{name}_s"] = seconds
     figures["dask_overhead_per_trial_ms"] = figures["dask_local2_overhead_per_task_ms"]
-    figures["dask_vs_jobs2_extra_per_trial_ms"] = (figures["study_dask_local2_s"] - figures["study_jobs2_s"]) / TRIALS * 1e3
+    figures["dask_vs_jobs2_extra_per_trial_ms"] = (best["dask_local2"] - best["jobs2"]) / TRIALS * 1e3
     return figures
 
 
