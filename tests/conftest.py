@@ -40,9 +40,11 @@ SLOW_TESTS = (
     "tests/test_install.py::",
     "tests/test_user_files.py::test_sigterm",
     "tests/test_hil_live.py::",
+    "tests/test_devices_campaign.py::",
 )
-RIG_MODULES = ("tests/test_sim_hardware.py", "tests/test_hil_controller.py", "tests/test_reliability_faults.py",
-               "tests/test_sim_cli.py", "tests/test_reliability_resume.py", "tests/test_hil_campaign.py")
+RIG_MODULES = ("tests/test_sim_hardware.py", "tests/test_devices_campaign.py", "tests/test_hil_controller.py",
+               "tests/test_reliability_faults.py", "tests/test_sim_cli.py", "tests/test_reliability_resume.py",
+               "tests/test_hil_campaign.py")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
