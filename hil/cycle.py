@@ -76,12 +76,15 @@ class CycleController(StateMachine):
         self._host_event(self.supervisor.timing(self._cycle, behind_ns, now_ns))
 
     def _host_event(self, reason: str | None) -> None:
-        """While a stall goes on: hold the set-point, restart the settle window; over the budget, a stop."""
-        if self.supervisor.stalled_now:
+        """While a stall goes on: restart the settle window; if the loop itself was held up, hold the set-point
+        the drives kept and re-plan once it is over (readings missing while the loop runs change no set-point:
+        the trajectory goes on, as the drives can follow it). Over the budget, a stop."""
+        supervisor = self.supervisor
+        if supervisor.stalled_now:
             with self.lock:  # a settle window or a velocity estimate must not span a stall
                 self._settled_since_ns = None
                 self._history.clear()
-                if self._state in UNDER_CONTROL:
+                if supervisor.loop_stalled_now and self._state in UNDER_CONTROL:
                     self._resync_cycle = self._cycle  # hold the set-point; re-plan once it is over
                 self.lock.notify_all()
         if reason is not None and self._state in UNDER_CONTROL:

@@ -60,6 +60,7 @@ class Supervisor:
         self.host_stale_cycles = 0  # cycles whose six readings were all late right after a late cycle
         self.stall: Stall | None = None  # the stall in progress, or the last one
         self.stalled_now = False  # a stall goes on in this cycle
+        self.loop_stalled_now = False  # ... and the loop itself was held up (no set-point could be sent)
         self._recover_until = 0  # cycle number up to which late readings count as the host's
         self._health_cycle = 0  # the last cycle whose heartbeats were checked
         self._grace_s = 0.0  # the last stall's length: no node could be heard meanwhile
@@ -83,6 +84,7 @@ class Supervisor:
         """A stall begins or goes on in this cycle; the budget is checked when one begins."""
         config, period = self.config, self.config.period_ns
         self.stalled_now = True
+        self.loop_stalled_now = self.loop_stalled_now or behind_ns > 0
         stall, reason = self.stall, None
         if stall is None or stall.ended:
             stall = self.stall = Stall(now_ns)
@@ -103,7 +105,7 @@ class Supervisor:
         """At the end of every cycle: the stall that ended (no stall went on in this cycle), or None."""
         config = self.config
         self._cycle += 1
-        stalled, self.stalled_now = self.stalled_now, False
+        stalled, self.stalled_now, self.loop_stalled_now = self.stalled_now, False, False
         stall = self.stall
         if stalled or stall is None or stall.ended:
             return None

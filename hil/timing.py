@@ -41,14 +41,20 @@ class CycleTimer:
         deadline = self._start_ns + self._index * self.period_ns
         clock = self._clock
         now = clock()
-        if now >= deadline + self.period_ns:  # missed whole cycles: resynchronise to the grid
-            missed = (now - deadline) // self.period_ns
-            self.skipped += int(missed)
-            self._index += int(missed)
-            deadline = self._start_ns + self._index * self.period_ns
+        deadline = self._skip_missed(deadline, now)
         remaining = deadline - now
         if remaining > self.spin_ns:
             self._sleep((remaining - self.spin_ns) / 1e9)
         while (now := clock()) < deadline:
             pass
+        deadline = self._skip_missed(deadline, now)  # the sleep itself may have overslept whole periods
         return CycleTick(self._index, deadline, now - deadline)
+
+    def _skip_missed(self, deadline: int, now: int) -> int:
+        """Missed whole cycles (`now` a period or more past `deadline`): resynchronise to the grid."""
+        if now < deadline + self.period_ns:
+            return deadline
+        missed = (now - deadline) // self.period_ns
+        self.skipped += int(missed)
+        self._index += int(missed)
+        return self._start_ns + self._index * self.period_ns

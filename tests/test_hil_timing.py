@@ -46,6 +46,23 @@ def test_a_stall_skips_missed_deadlines_instead_of_bunching() -> None:
     assert following.index == 27 and following.deadline_ns == tick.deadline_ns + timer.period_ns
 
 
+def test_a_sleep_that_overshoots_whole_periods_skips_them_too() -> None:
+    clock = FakeClock()
+    oversleep = [0]
+
+    def sleep(seconds: float) -> None:  # the process was not woken for 30 ms more than asked
+        clock.sleep(seconds)
+        clock.now_ns += oversleep.pop() if oversleep else 0
+
+    timer = CycleTimer(500.0, clock=clock, sleep=sleep)
+    first = timer.wait()
+    oversleep.append(30_000_000)
+    tick = timer.wait()
+    assert timer.skipped == 14 and tick.index == first.index + 15  # woke 29.7 ms after its deadline: on the grid
+    assert tick.deadline_ns == first.deadline_ns + 15 * timer.period_ns  # after the stall, not before it
+    assert 0 <= tick.lateness_ns < timer.period_ns
+
+
 def test_rate_out_of_range_is_refused() -> None:
     with pytest.raises(ValueError, match="outside"):
         CycleTimer(5000.0)

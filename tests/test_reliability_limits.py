@@ -165,7 +165,29 @@ def drive_targets(rig: VirtualRig, commands: Sequence[tuple[NDArray[np.float64],
     messages = log_messages(buffer, fmt.TOPIC_SETPOINTS)
     t_ns = np.array([m["t_ns"] for m in messages], dtype=np.int64)
     setpoints = np.array([m["setpoints_mm"] for m in messages])
-    return setpoint_rates(t_ns, setpoints), counts
+    return commanded_rates(t_ns, setpoints), counts
+
+
+def commanded_rates(t_ns: NDArray[np.int64], setpoints: NDArray[np.float64]) -> dict[str, float]:
+    """`setpoint_rates` of what the controller commanded: across a stall of the host (no set-point for
+    `stall_periods` periods or more) the drives held and nothing was commanded, so the runs on either side
+    are differenced on their own. After a stall the held set-point is sent until the move is re-planned
+    from rest at the measured pose (hil.cycle): where a drive's watchdog held it short of that set-point,
+    the first re-planned one is where the leg is, not a step of the command. Each run after a stall is
+    differenced from its first re-planned set-point on."""
+    gap_ns = ControllerConfig().stall_periods * PERIOD_NS
+    cuts = np.flatnonzero(np.diff(t_ns) >= gap_ns) + 1
+    worst = {"velocity": 0.0, "acceleration": 0.0, "outside": 0.0}
+    for k, (times, values) in enumerate(zip(np.split(t_ns, cuts), np.split(setpoints.reshape(-1, 6), cuts),
+                                            strict=True)):
+        worst["outside"] += float(np.count_nonzero((values < GEOMETRY.stroke[:, 0]) | (values > GEOMETRY.stroke[:, 1])))
+        if k:  # after a stall: from the first set-point that is not the held one
+            moved = np.flatnonzero(np.abs(values - values[0]).max(axis=1) > 0)
+            start = int(moved[0]) if len(moved) else len(values)
+            times, values = times[start:], values[start:]
+        rates = setpoint_rates(times, values)
+        worst = {key: max(worst[key], rates[key]) if key != "outside" else worst[key] for key in worst}
+    return worst
 
 
 @settings(max_examples=3, deadline=None, phases=[Phase.explicit, Phase.generate], database=None,
