@@ -159,6 +159,7 @@ class Stepper:
         self.core, self.legs = core, legs
         self.now_ns = time.monotonic_ns()
         self.silent: set[int] = set()  # legs (1-based) that are not expected to answer a SYNC
+        self.syncs = 0  # SYNCs sent (one a cycle)
         self.setpoints: list[tuple[int, np.ndarray]] = []  # (cycle time, set-points) of every set-point sent
         send = legs.send_setpoints
 
@@ -184,6 +185,7 @@ class Stepper:
             assert self.answers_arrived(), "the simulator did not answer the SYNC"
             self.now_ns += PERIOD_NS + (gap_ns if k == 0 else 0)
             self.core.update(self.now_ns)
+            self.syncs += 1
 
     def until(self, state: State, most: int = 5000) -> None:
         """Step until `state` (at most `most` cycles)."""
@@ -195,11 +197,19 @@ class Stepper:
                              f"({self.core.fault_reason})")
 
     def silence(self, rig: VirtualRig, legs: set[int], on: bool = True) -> None:
-        """Encoders of `legs` stop (or resume) answering SYNC, from the next SYNC on."""
+        """Encoders of `legs` stop answering SYNC from the next SYNC on; or resume, with one cycle that takes
+        the readings of the last SYNC they did not answer."""
         assert self.answers_arrived()
+        deadline = time.monotonic() + 2.0  # the simulator has seen every SYNC sent so far (an event, not a pause)
+        while rig.sim.nodes.sync_count < self.syncs and time.monotonic() < deadline:
+            time.sleep(0.0002)
         for leg in legs:
             rig.call("drop_encoder", leg, on)
-        self.silent = self.silent | legs if on else self.silent - legs
+        if on:
+            self.silent = self.silent | legs
+        else:
+            self.step()
+            self.silent = self.silent - legs
 
 
 @pytest.fixture
@@ -282,8 +292,7 @@ def test_cycle_by_cycle_a_host_stall_mid_move_is_ridden_through_and_the_move_res
     held = stepper.setpoints[-1][1]
     stepper.silence(rig, ALL_LEGS)  # the whole machine paused: the simulator does not answer either
     stepper.step(gap_ns=100_000_000)  # the loop wakes 100 ms late
-    stepper.step()  # all six readings late, right after the loop was late: the host's, not a device's
-    stepper.silence(rig, ALL_LEGS, on=False)
+    stepper.silence(rig, ALL_LEGS, on=False)  # its cycle: all six late right after the loop was: the host's
     assert core.state == State.MOVING and core.supervisor.stale_in_a_row == 0
     assert core.supervisor.host_stale_cycles == 1 and core.stalls == 1
     first = len(stepper.setpoints)
