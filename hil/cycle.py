@@ -200,10 +200,11 @@ class CycleController(StateMachine):
     def _command(self, deadline_ns: int) -> None:
         """Set-point of this cycle's deadline from the trajectory, through IK and the guards, to the drives."""
         if self._resync_cycle is not None:  # after a stall the drives keep the set-point they hold
-            if self._setpoints is not None:
-                self.legs.send_setpoints(self._setpoints)
+            held = self._setpoints  # read once: a command on another thread may clear it meanwhile
+            if held is not None:
+                self.legs.send_setpoints(held)
                 self._setpoint_deadline_ns = deadline_ns
-                self.recorder.setpoints(deadline_ns, self._setpoints, self._commanded)
+                self.recorder.setpoints(deadline_ns, held, self._commanded)
             return
         with self.lock:
             move = self._move
