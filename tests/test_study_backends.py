@@ -104,3 +104,16 @@ def test_without_dask_the_option_names_the_extra(monkeypatch: pytest.MonkeyPatch
                  "--no-progress"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: --dask needs Dask") and '".[dask]"' in err[0]
+
+
+def test_stewart_study_dask_local_writes_the_tables_of_jobs_1(tmp_path: Path) -> None:
+    common = ["study", "--trials", "2", "--seed", "6", "--sets", "I", "--noise", "0.001", "--pose-sets", "1",
+              "--validation", "20", "--no-progress"]
+    assert main([*common, "--jobs", "1", "--markdown", str(tmp_path / "serial.md")]) == 0
+    assert main([*common, "--dask", "local", "--jobs", "2", "--markdown", str(tmp_path / "dask.md")]) == 0
+
+    def tables(name: str) -> str:
+        text = (tmp_path / name).read_text(encoding="utf-8")
+        return text[: text.index("2 trials per row")]  # the summary line names the backend and the time
+
+    assert tables("serial.md") == tables("dask.md") and "dask local (2 workers)" in (tmp_path / "dask.md").read_text()
