@@ -40,11 +40,9 @@ from kinematics.pose import Poses
 MODELS = ("nominal", "42", "48")
 OUTPUT_FILES = ("run.mcap", "truth.toml", "calibrated-42.toml", "calibrated-48.toml", "report.json",
                 "pose-errors.png", "figures-42", "figures-48", *(f"validate-{m}.mcap" for m in MODELS))
-# The simulator shares two cores with the controller and whatever else runs; a stall of its process reads as
-# stale encoder data. The demo widens the stale and overrun thresholds and resets such faults itself (each is
-# logged as an event) to retry the pose; a real rig keeps the defaults and no automatic resets.
-DEMO_CAMPAIGN = CampaignConfig(fault_resets=20)
-DEMO_CONTROLLER = ControllerConfig(stale_cycles=10, overrun_limit=25)
+# The demo runs with a rig's defaults: host stalls of a shared machine are ridden through, no fault is reset.
+DEMO_CAMPAIGN = CampaignConfig()
+DEMO_CONTROLLER = ControllerConfig()
 
 
 def calibration_poses(nominal: Geometry, count: int, seed: int) -> Poses:

@@ -45,7 +45,6 @@ class ControllerConfig:
 
     rate_hz: float = 500.0
     stale_cycles: int = 5  # controlled stop after this many cycles in a row without fresh readings
-    overrun_limit: int = 10  # deprecated, ignored: overruns are host-timing events, ridden through
     heartbeat_timeout_s: float = 0.35
     health_every: int = 5  # cycles between node-health checks
     tracking_error_mm: float = 40.0  # |set-point − reading| bound on any leg (the servo lag at speed is ~8 mm)

@@ -29,8 +29,9 @@ def write_poses(path: Path, rows: Sequence[Sequence[float]]) -> Path:
     return path
 
 
-# The tests share two cores with whatever else runs: thresholds that a loaded machine cannot trip by accident.
-TOLERANT = ("--stale-cycles", "50", "--overrun-limit", "1000", "--fault-resets", "3")
+# The tests share two cores with whatever else runs: a stale bound a loaded machine cannot trip by accident
+# (host stalls are ridden through by the controller itself; no fault is reset, no run retried).
+TOLERANT = ("--stale-cycles", "50")
 FOUR = [[0, 0, 1800, 0, 0, 0], [100, -50, 1750, 3, -2, 5], [-120, 80, 1880, -4, 5, -3], [50, 150, 1700, 6, 2, -6]]
 
 

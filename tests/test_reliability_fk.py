@@ -198,7 +198,7 @@ def scripted() -> Iterator[tuple[ScriptedEncoders, LegNetwork]]:
 def test_an_fk_failure_in_the_loop_is_a_controlled_stop_with_no_setpoint_from_a_bad_pose(
         scripted: tuple[ScriptedEncoders, LegNetwork]) -> None:
     device, legs = scripted
-    with Controller(legs, GEOMETRY, None, ControllerConfig(stale_cycles=25, overrun_limit=50)) as controller:
+    with Controller(legs, GEOMETRY, None, ControllerConfig(stale_cycles=25)) as controller:
         controller.enable()
         time.sleep(0.05)
         home = readings_of(GEOMETRY, GEOMETRY.home)

@@ -56,7 +56,7 @@ CONTROLLER_PRIORITY, SIM_PRIORITY = 20, 10
 def run_args(rate: int) -> list[str]:
     """Thresholds in cycles that keep their meaning in seconds at the scaled rate."""
     return ["--rate", str(rate), "--realtime", str(CONTROLLER_PRIORITY), "--no-progress",
-            "--stale-cycles", str(max(5, rate // 10)), "--overrun-limit", str(rate * 2)]
+            "--stale-cycles", str(max(5, rate // 10))]
 
 
 @pytest.fixture(scope="module")

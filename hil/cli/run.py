@@ -59,13 +59,15 @@ def add_subparser(subparsers: Any) -> None:
     limits = parser.add_argument_group("fault thresholds")
     limits.add_argument("--stale-cycles", type=int, default=ControllerConfig.stale_cycles,
                         help=f"stop after this many cycles without fresh readings (default {ControllerConfig.stale_cycles})")
-    limits.add_argument("--overrun-limit", type=int, default=ControllerConfig.overrun_limit,
-                        help=f"stop after this many overruns in a row (default {ControllerConfig.overrun_limit})")
+    limits.add_argument("--max-stalls-per-min", type=int, default=ControllerConfig.max_stalls_per_min,
+                        help="host stalls the loop rides through in a minute before it stops the platform and says "
+                             f"what to try (default {ControllerConfig.max_stalls_per_min})")
     limits.add_argument("--tracking-error", type=float, default=ControllerConfig.tracking_error_mm,
                         help=f"stop when a leg lags its set-point by more, mm (default {ControllerConfig.tracking_error_mm:g})")
     parser.add_argument("--fault-resets", type=int, default=0,
-                        help="faults the campaign may reset by itself, retrying the pose (default 0: a fault "
-                             "stops the campaign; use --resume after fixing the cause)")
+                        help="device faults the campaign may reset by itself, retrying the pose (default 0: a fault "
+                             "stops the campaign; use --resume after fixing the cause). Host stalls need none: "
+                             "they are ridden through")
     parser.add_argument("--scene-rate", type=float, default=SCENE_RATE_HZ,
                         help=f"rate of the 3D scene on /scene in Hz (default {SCENE_RATE_HZ:g}; 0 = none)")
     add_live(parser)
@@ -113,7 +115,8 @@ def run_command(args: argparse.Namespace) -> int:
         report = run_session(endpoints, geometry, poses, pose_ids, Path(output), resume,
                              CampaignConfig(ball_sigma_mm=args.ball_sigma, fault_resets=args.fault_resets),
                              ControllerConfig(rate_hz=args.rate, stale_cycles=args.stale_cycles,
-                                              overrun_limit=args.overrun_limit, tracking_error_mm=args.tracking_error),
+                                              max_stalls_per_min=args.max_stalls_per_min,
+                                              tracking_error_mm=args.tracking_error),
                              progress=not args.no_progress, geometry_source=args.geometry, live=live,
                              scene_hz=args.scene_rate)
     result = report.result
