@@ -11,7 +11,7 @@ import numpy as np
 from calibration.executors import make_executor
 from calibration.frames import pose_covariances
 from calibration.observability import INDEX_KINDS, pose_set_figures
-from calibration.poses import DEFAULT_MARGIN_MM, METHODS, generate_poses, multistart_exchange, random_poses
+from calibration.poses import METHODS, generate_poses, multistart_exchange, random_poses
 from calibration.samples import write_poses_csv
 from calibration.validate import cramer_rao
 from hil.cli.options import add_force, add_geometry, add_progress
@@ -40,8 +40,9 @@ def add_subparser(subparsers: Any) -> None:
     poses.add_argument("--ball-noise", type=float, default=None, metavar="MM",
                        help="also print the Cramér–Rao floor of the post-calibration pose error for CMM ball "
                             "noise σ (mm), with the geometry's [tolerance] as the prior")
-    poses.add_argument("--margin", type=float, default=DEFAULT_MARGIN_MM,
-                       help="stroke margin in mm every reading keeps (default %(default)s)")
+    poses.add_argument("--margin", type=float, default=None,
+                       help="stroke margin in mm every reading keeps (default: 1/118 of the shortest stroke span, "
+                            "10 mm on the shipped rig)")
     poses.add_argument("--model", default="48", help="parameters the figures refer to (default 48)")
     poses.add_argument("-o", "--output", required=True, help="poses CSV to write")
     add_force(poses)
