@@ -29,7 +29,6 @@ from kinematics import Geometry, readings_from_poses, warm_up
 
 Poses = NDArray[np.float64]  # (N, 6) mm, rad
 MARGIN_FRACTION = 10.0 / 1180.0  # of the stroke span
-DEFAULT_MARGIN_MM: float | None = None  # None: the rig's own, `stroke_margin`
 METHODS = ("factorial", "random", "coordinate-exchange")
 
 
