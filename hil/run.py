@@ -160,8 +160,8 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
             scene = ScenePublisher(log, geometry, controller, legs.drive_states, scene_hz) if scene_hz > 0 else None
             with controller, bar, stop_on_signals(stop, lambda why: controller.stop(why, fault=False)), \
                     scene or contextlib.nullcontext():
+                registration = register_cmm(cmm, geometry, campaign, log)  # before the loop takes the drives
                 controller.enable()
-                registration = register_cmm(cmm, geometry, campaign, log)
 
                 def step(done: int, text: str) -> None:
                     bar.update(1)
@@ -175,7 +175,9 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
                     result.interrupted = "stopped by signal"
                 loop = {"cycles": controller.stats.cycles, "overruns": controller.stats.overruns,
                         "stale_cycles": controller.stats.stale_cycles, "state": controller.state.value,
-                        "fault": controller.fault_reason}
+                        "fault": controller.fault_reason, "stalls": controller.stalls,
+                        "longest_stall_ms": controller.stats.longest_stall_ns / 1e6,
+                        "poses_repeated": result.repeated}
                 controller.stop("campaign over", fault=False)  # no-op unless it is still under control
                 controller.wait_stopped(2.0)
                 controller.disable()

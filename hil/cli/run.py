@@ -124,6 +124,10 @@ def run_command(args: argparse.Namespace) -> int:
     print(f"{output}: {len(result.taken) + report.carried_over} samples "
           f"({report.carried_over} carried over), {len(result.skipped)} skipped, "
           f"{time.monotonic() - start:.1f} s")
+    loop = report.loop
+    if loop.get("stalls"):
+        print(f"host stalls ridden through: {loop['stalls']} (longest {loop['longest_stall_ms']:.1f} ms), "
+              f"{loop['poses_repeated']} measurements taken again")
     for pose_id, why in result.skipped.items():
         print(f"  pose {pose_id} skipped: {why}")
     if result.interrupted:
