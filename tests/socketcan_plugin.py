@@ -139,8 +139,8 @@ def _summary(state: dict[str, Any]) -> str:
 def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> bool | None:
     """A socketcan test run in the guest: report the guest's outcome here instead of running it."""
     state = item.config.stash[STATE_KEY]
-    if item.config.stash[MODE_KEY] != "guest" or not is_socketcan(item):
-        return None
+    if item.config.stash[MODE_KEY] != "guest" or not is_socketcan(item) or item not in state["items"]:
+        return None  # not sent to the guest (a real-time-only test): pytest's own protocol skips it
     item.ihook.pytest_runtest_logstart(nodeid=item.nodeid, location=item.location)
     for report in _reports_for(item, state):
         item.ihook.pytest_runtest_logreport(report=report)
