@@ -29,27 +29,10 @@ from kinematics import default_geometry_path, load_geometry
 SECONDS = float(os.environ.get("STEWART_BENCH_VIEWER_S", "30"))
 REPEATS = int(os.environ.get("STEWART_BENCH_VIEWER_REPEATS", "2"))
 MODES = ("none", "scene", "live")
-CLIENT = """
-import asyncio, json, sys, websockets
-async def main(url, seconds):
-    async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"]) as ws:
-        loop = asyncio.get_running_loop(); end = loop.time() + seconds; subscribed = 0; received = 0
-        while (left := end - loop.time()) > 0:
-            try:
-                message = await asyncio.wait_for(ws.recv(), left)
-            except TimeoutError:
-                break
-            if isinstance(message, str):
-                op = json.loads(message)
-                if op["op"] == "advertise":
-                    subs = [{"id": subscribed + k, "channelId": c["id"]} for k, c in enumerate(op["channels"])]
-                    subscribed += len(subs)
-                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
-            else:
-                received += 1
-        print(received)
-asyncio.run(main(sys.argv[1], float(sys.argv[2])))
-"""
+REPO_ROOT = Path(__file__).resolve().parents[1]
+# a Foxglove WebSocket client in its own process, subscribed to every topic (the live-view test's client)
+CLIENT = ("import asyncio, sys; from tests.test_hil_live import watch; "
+          "print(sum(map(len, asyncio.run(watch(sys.argv[1], float(sys.argv[2]), None)).values())))")
 
 
 def one_mode(mode: str, legs: LegNetwork, folder: Path) -> dict[str, float]:
@@ -59,7 +42,7 @@ def one_mode(mode: str, legs: LegNetwork, folder: Path) -> dict[str, float]:
                               max_stalls_per_min=10**9, max_stall_s=math.inf)
     live = LiveView("127.0.0.1", 0) if mode == "live" else None
     client = subprocess.Popen([sys.executable, "-c", CLIENT, live.url, str(SECONDS + 2)], stdout=subprocess.PIPE,
-                              text=True) if live is not None else None
+                              text=True, cwd=REPO_ROOT) if live is not None else None
     try:
         with contextlib.ExitStack() as stack:
             log = LogFanout(stack.enter_context(LogWriter(folder / f"{mode}.mcap")), live)

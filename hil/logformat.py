@@ -178,10 +178,11 @@ def encode(payload: Mapping[str, Any] | bytes) -> bytes:
     """JSON bytes of a message payload (numpy scalars allowed); bytes are taken as JSON already encoded."""
     if isinstance(payload, bytes):
         return payload
-    return json.dumps(payload, separators=(",", ":"), default=_json_default).encode()
+    return json.dumps(payload, separators=(",", ":"), default=json_default).encode()
 
 
-def _json_default(value: Any) -> Any:
+def json_default(value: Any) -> Any:
+    """json.dumps default for numpy scalars and arrays."""
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, np.ndarray):

@@ -24,9 +24,9 @@ SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk's server speaks (the succes
 WANTED = (fmt.TOPIC_POSE, fmt.TOPIC_SCENE)
 
 
-async def watch(url: str, seconds: float) -> dict[str, list[dict[str, Any]]]:
-    """Subscribe to WANTED and collect their messages (decoded JSON) for `seconds`."""
-    received: dict[str, list[dict[str, Any]]] = {t: [] for t in WANTED}
+async def watch(url: str, seconds: float, wanted: tuple[str, ...] | None = WANTED) -> dict[str, list[dict[str, Any]]]:
+    """Subscribe to the `wanted` topics (None: every one) and collect their messages (decoded JSON) for `seconds`."""
+    received: dict[str, list[dict[str, Any]]] = {t: [] for t in wanted or ()}
     subscriptions: dict[int, str] = {}
     async with websockets.connect(url, subprotocols=[SUBPROTOCOL]) as ws:  # type: ignore[list-item]
         assert ws.subprotocol == SUBPROTOCOL
@@ -35,20 +35,19 @@ async def watch(url: str, seconds: float) -> dict[str, list[dict[str, Any]]]:
         while (left := end - loop.time()) > 0:
             try:
                 message = await asyncio.wait_for(ws.recv(), left)
-            except TimeoutError:
+            except (TimeoutError, websockets.ConnectionClosed):  # time is up, or the campaign ended
                 break
             if isinstance(message, str):
                 op = json.loads(message)
                 if op["op"] == "advertise":
-                    new = [{"id": len(subscriptions) + k, "channelId": c["id"]}
-                           for k, c in enumerate(c for c in op["channels"] if c["topic"] in WANTED)]
-                    wanted = [c for c in op["channels"] if c["topic"] in WANTED]
-                    subscriptions.update({s["id"]: c["topic"] for s, c in zip(new, wanted, strict=True)})
+                    chosen = [c for c in op["channels"] if wanted is None or c["topic"] in wanted]
+                    new = [{"id": len(subscriptions) + k, "channelId": c["id"]} for k, c in enumerate(chosen)]
+                    subscriptions.update({s["id"]: c["topic"] for s, c in zip(new, chosen, strict=True)})
                     if new:
                         await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
             elif message[0] == 0x01:  # message data: opcode, subscription id (u32), log time (u64), payload
                 subscription = struct.unpack_from("<I", message, 1)[0]
-                received[subscriptions[subscription]].append(json.loads(message[13:]))
+                received.setdefault(subscriptions[subscription], []).append(json.loads(message[13:]))
     return received
 
 

@@ -8,8 +8,6 @@ import os
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from calibration.errors import IdentifiabilityError
 from calibration.identify import DEFAULT_BALL_SIGMA_MM, ROBUST_LOSSES, identify
 from calibration.model import model_mask
@@ -37,18 +35,9 @@ def load_samples(path: str | os.PathLike[str]) -> SampleSet:
                       f"{' or '.join(SAMPLE_SUFFIXES)} file (a log from 'stewart run' or 'stewart export')")
 
 
-def json_default(value: Any) -> Any:
-    """json.dumps default for numpy arrays and scalars."""
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
-
-
 def write_json(path: str | os.PathLike[str], data: Any) -> None:
     """Write `data` as indented JSON, atomically."""
-    atomic_write_text(path, json.dumps(data, indent=2, default=json_default) + "\n")
+    atomic_write_text(path, json.dumps(data, indent=2, default=logformat.json_default) + "\n")
 
 
 def add_subparser(subparsers: Any) -> None:
