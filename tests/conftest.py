@@ -3,8 +3,9 @@
 Tiers (markers, set here so every module gets them the same way):
 - `unit`: pure functions and in-process objects; the default;
 - `rig`: a simulator behind a real transport (the `rig` fixture, a sim process, a pty);
-- `slow`: whole campaigns, the demo, lint and type checks: the tests over ~2.5 s on two cores; and the
-  socketcan variants, which run in a guest under emulation where the host has no vcan0.
+- `slow`: whole campaigns, the demo, lint and type checks, subprocess CLI runs, the reliability suites: the
+  tests over ~1.5 s on two cores; and the socketcan tests, which run in a guest under emulation where the
+  host has no vcan0.
 `python3 -m pytest -m "not slow"` is the fast tier; plain `python3 -m pytest` runs everything (CI).
 """
 
@@ -41,6 +42,16 @@ SLOW_TESTS = (
     "tests/test_user_files.py::test_sigterm",
     "tests/test_hil_live.py::",
     "tests/test_devices_campaign.py::",
+    "tests/test_reliability_faults.py::",
+    "tests/test_reliability_limits.py::test_random_targets_through_the_controller",
+    "tests/test_hil_cli.py::test_help_of_every_hil_command",
+    "tests/test_calibration_cli.py::test_help",
+    "tests/test_kinematics_cli.py::",
+    "tests/test_devices_layouts.py::test_stewart_sim_impersonates",
+    "tests/test_drivers_watchdog.py::test_the_watchdog_holds_the_drives_when_the_controller_falls_silent",
+    "tests/test_drivers_legs.py::test_setpoints_over_fast_slcan_are_one_write_of_what_stock_slcan_sends",
+    "tests/test_reliability_logs.py::",
+    "tests/test_reliability_cmm.py::test_faults_of_the_simulated_cmm_are_rejected_counted_and_retried",
 )
 RIG_MODULES = ("tests/test_sim_hardware.py", "tests/test_devices_campaign.py", "tests/test_hil_controller.py",
                "tests/test_reliability_faults.py", "tests/test_sim_cli.py", "tests/test_reliability_resume.py",
@@ -52,7 +63,9 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         node = item.nodeid
         callspec = getattr(item, "callspec", None)
-        if node.startswith(SLOW_TESTS) or (callspec is not None and callspec.params.get("rig") == "socketcan"):
+        socketcan = item.get_closest_marker("socketcan") is not None or (
+            callspec is not None and callspec.params.get("rig") == "socketcan")
+        if node.startswith(SLOW_TESTS) or socketcan:
             item.add_marker(pytest.mark.slow)
         if "rig" in getattr(item, "fixturenames", ()) or node.startswith(RIG_MODULES):
             item.add_marker(pytest.mark.rig)
