@@ -64,7 +64,7 @@ class Supervisor:
         self._recover_until = 0  # cycle number up to which late readings count as the host's
         self._health_cycle = 0  # the last cycle whose heartbeats were checked
         self._grace_s = 0.0  # the last stall's length: no node could be heard meanwhile
-        self._grace_until = 0  # cycle up to which heartbeats get that much longer
+        self._grace_until: float = 0  # cycle up to which heartbeats get that much longer
         self._cycle = 0
         self._all_silent_since: int | None = None  # since when every node's heartbeat has been late (ns)
         self._recent: deque[int] = deque()  # start times of the stalls of the last minute (ns)
@@ -113,7 +113,8 @@ class Supervisor:
         length_ns = stall.length_ns(config.period_ns)
         self.longest_stall_ns = max(self.longest_stall_ns, length_ns)
         self._grace_s = length_ns / 1e9
-        self._grace_until = self._cycle + round(config.heartbeat_timeout_s * config.rate_hz)
+        grace_cycles = config.heartbeat_timeout_s * config.rate_hz  # infinite with heartbeat checks off
+        self._grace_until = self._cycle + round(grace_cycles) if math.isfinite(grace_cycles) else math.inf
         return stall
 
     def recovering(self, cycle: int) -> bool:
