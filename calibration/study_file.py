@@ -38,6 +38,7 @@ from calibration.poses import METHODS
 from calibration.study import StudyResult
 from calibration.study_trials import POSE_SETS, TrialOutcome, outcome_from_json, outcome_to_json
 from configs import shipped_path
+from kinematics import atomic_write_text
 
 JOURNAL_FORMAT = "stewart-study-trials/1"
 TABLE_FORMATS = ("csv", "parquet")
@@ -153,7 +154,7 @@ class Journal:
             kept = self.path.read_text(encoding="utf-8")
             if kept and not kept.endswith("\n"):
                 kept = kept[: kept.rfind("\n") + 1]  # drop a torn last line before appending
-                self.path.write_text(kept, encoding="utf-8")
+                atomic_write_text(self.path, kept)
             self._handle = self.path.open("a", encoding="utf-8")
         return self
 
@@ -214,8 +215,6 @@ def table_csv(result: StudyResult) -> str:
 
 def write_table(path: str | os.PathLike[str], result: StudyResult) -> None:
     """The rows as CSV or, for a .parquet name, Parquet (needs pyarrow); written atomically."""
-    from kinematics import atomic_write_text
-
     target = Path(path)
     if target.suffix != ".parquet":
         atomic_write_text(target, table_csv(result))

@@ -19,7 +19,6 @@ from numpy.typing import NDArray
 
 from configs import DEFAULT_GEOMETRY, shipped_path
 from kinematics.errors import GeometryError
-from kinematics.mechanism import check_mechanism
 
 LEG_COUNT = 6
 FloatArray = NDArray[np.float64]
@@ -218,9 +217,7 @@ def geometry_from_dict(doc: dict[str, Any], source: str = "<geometry>", text: st
         scale=reader.number(tolerance_doc, "scale", "tolerance.scale", True) if "scale" in tolerance_doc else defaults.scale,
     )
     to_rad = np.array([1.0, 1.0, 1.0, math.pi / 180, math.pi / 180, math.pi / 180])
-    check_mechanism(np.array(base), np.array(platform), np.array(offset), np.array(scale), np.array(stroke),
-                    home * to_rad, reader.fail)
-    return Geometry(
+    geometry = Geometry(
         name=name,
         base=np.array(base), platform=np.array(platform), offset=np.array(offset), scale=np.array(scale),
         stroke=np.array(stroke),
@@ -229,6 +226,11 @@ def geometry_from_dict(doc: dict[str, Any], source: str = "<geometry>", text: st
         balls_base=reader.points(balls, "base", "tooling_balls.base", 3),
         tolerance=tolerance,
     )
+    # here, not at the top: the check uses IK and the leg Jacobian, which import this module
+    from kinematics.mechanism import check_mechanism
+
+    check_mechanism(geometry, reader.fail)
+    return geometry
 
 
 def load_geometry(path: str | os.PathLike[str]) -> Geometry:

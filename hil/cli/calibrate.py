@@ -8,7 +8,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from calibration.errors import IdentifiabilityError
+from calibration.errors import CalibrationError, IdentifiabilityError
 from calibration.identify import DEFAULT_BALL_SIGMA_MM, ROBUST_LOSSES, identify
 from calibration.model import model_mask
 from calibration.noise import NOISE_MODES
@@ -17,7 +17,7 @@ from calibration.samples import SampleSet, read_samples_csv
 from calibration.validate import cross_validate
 from hil import logformat
 from hil.cli.options import add_force, add_geometry
-from hil.cli.outputs import OutputError, OutputPlan, check_output_folder
+from hil.cli.outputs import OutputPlan, check_output_folder
 from hil.figures import CALIBRATION_FIGURES, write_calibration_figures
 from kinematics import atomic_write_text, load_geometry, save_geometry
 
@@ -31,7 +31,7 @@ def load_samples(path: str | os.PathLike[str]) -> SampleSet:
         return read_samples_csv(path)
     if suffix == ".mcap":
         return logformat.read_samples(path)
-    raise OutputError(f"{os.fspath(path)}: cannot read '{suffix or 'no suffix'}' sample files. Fix: give a "
+    raise CalibrationError(f"{os.fspath(path)}: cannot read '{suffix or 'no suffix'}' sample files. Fix: give a "
                       f"{' or '.join(SAMPLE_SUFFIXES)} file (a log from 'stewart run' or 'stewart export')")
 
 
