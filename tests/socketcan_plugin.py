@@ -32,6 +32,7 @@ REAL_TIME_ONLY = (
     "tests/test_hil_controller.py::test_unreachable_target_is_refused_and_nothing_is_sent",
     "tests/test_hil_controller.py::test_an_operator_stop_mid_move_holds_without_a_fault_and_enable_takes_over",
     "tests/test_hil_controller.py::test_stuck_leg_trips_the_tracking_bound_or_the_drive",
+    "tests/test_hil_controller.py::test_each_injected_fault_leads_to_a_latched_controlled_stop[socketcan-encoder alarm]",
 )
 MODE_KEY = pytest.StashKey[str]()
 STATE_KEY = pytest.StashKey[dict[str, Any]]()

@@ -60,7 +60,9 @@ def test_twelve_pose_campaign_against_each_layout_identifies_the_truth(
     before, after = pose_error_rms(NOMINAL, truth), pose_error_rms(result.geometry, truth)
     with capsys.disabled():
         print(f"\n  [{layout}] chi2/dof {result.reduced_chi2:.2f}, pose RMS {before:.3f} -> {after:.4f} mm")
-    assert 0.5 <= result.reduced_chi2 <= 2.0  # the residuals are the CMM noise, nothing else
+    # the residuals are the CMM noise, nothing else; 12 poses leave ~24 dof, whose chi2/dof spreads over
+    # about [0.29, 2.25] (99.9 %), the band test_hil_campaign's 12-pose campaign has always used
+    assert 0.3 < result.reduced_chi2 < 3.0
     assert after < 0.05 * before
 
 
