@@ -64,7 +64,7 @@ class StateMachine:
         self._cycle = 0
         self._last_sync_ns = 0
         self._last_deadline_ns = 0
-        self._resync_cycle: int | None = None  # after a host stall: hold, then re-plan (hil.cycle)
+        self._resync_cycle: int | None = None  # after a host stall: hold (or brake), then re-plan (hil.cycle)
         self._host_fault = False  # the latched fault is the host's timing, not a device's
 
     # --- what the commands and the waits read ------------------------------------------------------------

@@ -17,11 +17,11 @@ from drivers.errors import DriverError, HeartbeatLost, StaleReadingError
 from hil import logformat as fmt
 from hil.commands import VELOCITY_WINDOW, StateMachine, logger
 from hil.states import UNDER_CONTROL, Readings, State
-from hil.trajectory import plan_move
+from hil.trajectory import BrakingMove, plan_move
 from kinematics import FKError, LimitError, forward_kinematics, readings_for_pose, warm_up
 from kinematics.pose import Pose, pose_to_display
 
-RESYNC_TIMEOUT_S = 0.25  # after a stall, at most this long for the platform to reach the held set-point
+RESYNC_TIMEOUT_S = 0.25  # after a stall or a brake's stop, at most this long to reach the held set-point
 
 
 class CycleController(StateMachine):
@@ -73,19 +73,32 @@ class CycleController(StateMachine):
         """Host stalls of the loop: ridden through; over the budget, a stop."""
         last = self._last_deadline_ns
         behind_ns = (now_ns - last - self.config.period_ns if last else 0) + late_ns
-        self._host_event(self.supervisor.timing(self._cycle, behind_ns, now_ns))
+        self._host_event(self.supervisor.timing(self._cycle, behind_ns, now_ns), now_ns)
 
-    def _host_event(self, reason: str | None) -> None:
-        """While a stall goes on: restart the settle window; if the loop itself was held up, hold the set-point
-        the drives kept and re-plan once it is over (readings missing while the loop runs change no set-point:
-        the trajectory goes on, as the drives can follow it). Over the budget, a stop."""
+    def _host_event(self, reason: str | None, now_ns: int) -> None:
+        """While a stall goes on: restart the settle window. If the loop itself was held up, hold the set-point
+        the drives kept (a brake under way included) and re-plan once it is over. If only the readings are
+        missing while the loop runs (the far end may stand still: a simulator's process, an adapter), a move in
+        progress is braked from this cycle's deadline to rest on its path within the motion limits, held there,
+        and re-planned to its target once readings show the legs at that set-point. Over the budget, a stop."""
         supervisor = self.supervisor
         if supervisor.stalled_now:
             with self.lock:  # a settle window or a velocity estimate must not span a stall
                 self._settled_since_ns = None
                 self._history.clear()
+                move = self._move
                 if supervisor.loop_stalled_now and self._state in UNDER_CONTROL:
+                    if isinstance(move, BrakingMove):  # the drives kept the last set-point: no brake to finish
+                        self._move = move.original  # the re-plan goes to its target
                     self._resync_cycle = self._cycle  # hold the set-point; re-plan once it is over
+                elif self._state == State.MOVING and move is not None:
+                    if self._resync_cycle is None:  # the set-points follow the move: bring it to rest
+                        start_ns = self._move_start_ns or now_ns  # not started yet: braked at its start
+                        self._move = move.braking((now_ns - start_ns) / 1e9)
+                        self._move_start_ns = now_ns  # bumpless: this cycle's set-point is the move's own
+                        self._resync_cycle = self._cycle
+                    elif isinstance(move, BrakingMove):  # braking or braked already: the wait restarts
+                        self._resync_cycle = self._cycle
                 self.lock.notify_all()
         if reason is not None and self._state in UNDER_CONTROL:
             self._host_fault = True
@@ -113,7 +126,7 @@ class CycleController(StateMachine):
             snapshot = None
             self.stats.stale_cycles += 1
             reason, host = self.supervisor.stale(error, self._cycle, now_ns)
-            self._host_event(reason if host else None)
+            self._host_event(reason if host else None, now_ns)
             if reason is not None and not host and self._state not in (State.FAULT, State.STOPPING):
                 self.stop(reason)
         else:
@@ -143,7 +156,7 @@ class CycleController(StateMachine):
                 self._collector.append(readings)
             self.lock.notify_all()
         if self._resync_cycle is not None and self._cycle > self._resync_cycle:  # readings from after the stall
-            self._resync(pose, readings)
+            self._resync(pose, readings, now_ns)
         self._supervise(readings, previous, sync_deadline_ns)
         self.recorder.readings(previous_sync_ns, readings, snapshot.age_s, pose)
 
@@ -163,12 +176,19 @@ class CycleController(StateMachine):
         if reason is not None and self._state != State.IDLE:
             self.stop(f"node fault: {reason}")
 
-    def _resync(self, pose: Pose, readings: Readings) -> None:
+    def _resync(self, pose: Pose, readings: Readings, now_ns: int) -> None:
         """After a stall, once the readings show the platform at the set-point held meanwhile: the move goes
         on, re-planned from rest at the measured pose (bumpless: the next set-point is where the legs are).
 
-        Drives that their own watchdog put in HOLD (at their actual position) are enabled again first.
+        A brake (a stall of the readings alone) is finished first: re-planned from rest mid-brake, the path rate
+        would jump to 0. Drives that their own watchdog put in HOLD (at their actual position) are enabled
+        again first.
         """
+        with self.lock:
+            move = self._move
+            if isinstance(move, BrakingMove) and now_ns - self._move_start_ns < move.duration * 1e9:
+                self._resync_cycle = self._cycle  # still braking: the wait for the legs starts at its stop
+                return
         held, since = self._setpoints, self._resync_cycle or 0
         tripped = self.legs.watchdog_tripped()
         converged = bool(tripped) or held is None or float(np.abs(held - readings).max()) <= self.config.settle_error_mm
@@ -199,7 +219,8 @@ class CycleController(StateMachine):
 
     def _command(self, deadline_ns: int) -> None:
         """Set-point of this cycle's deadline from the trajectory, through IK and the guards, to the drives."""
-        if self._resync_cycle is not None:  # after a stall the drives keep the set-point they hold
+        braking = isinstance(self._move, BrakingMove)  # a brake is followed to its stop, and held there
+        if self._resync_cycle is not None and not braking:  # after a stall the drives keep the set-point they hold
             held = self._setpoints  # read once: a command on another thread may clear it meanwhile
             if held is not None:
                 self.legs.send_setpoints(held)
@@ -213,7 +234,7 @@ class CycleController(StateMachine):
                     self._move_start_ns = deadline_ns
                 elapsed = (deadline_ns - self._move_start_ns) / 1e9
                 self._commanded = move.pose_at(elapsed)
-                if elapsed >= move.duration:
+                if elapsed >= move.duration and not isinstance(move, BrakingMove):  # a brake's stop: still MOVING
                     self._move = None
             commanded = self._commanded
         setpoints, inside = readings_for_pose(self.geometry, commanded)

@@ -5,6 +5,11 @@ parameter s ∈ [0, 1], so all six axes start and arrive together. The profile i
 readings are checked by IK along the whole path, respect their own velocity and acceleration limits and stay
 inside the stroke. A target outside the workspace or a path outside the stroke raises LimitError before
 anything is sent.
+
+A move in progress can be braked (`PoseMove.braking(t)`): from its path parameter and rate at t it decelerates
+at the move's own path acceleration to rest on the same straight path, and stays there. The profile's limits
+hold for every rate up to its cruise rate and every path acceleration up to its own, so the brake keeps the
+axes and legs within their velocity and acceleration limits too.
 """
 
 from __future__ import annotations
@@ -70,9 +75,57 @@ class PoseMove:
         left = self.duration - t
         return 1.0 - 0.5 * self.a * left * left
 
+    def rate(self, t: float) -> float:
+        """Path rate ds/dt (1/s) at t seconds; 0 before the start and after the end."""
+        if t <= 0.0 or t >= self.duration:
+            return 0.0
+        if t < self.t_ramp:
+            return self.a * t
+        if t < self.t_ramp + self.t_cruise:
+            return self.v
+        return self.a * (self.duration - t)
+
     def pose_at(self, t: float) -> Pose:
         """Set-point pose (mm, rad) t seconds after the start of the move."""
         return self.start + self.progress(t) * self.delta
+
+    def braking(self, t: float) -> BrakingMove:
+        """This move braked from t seconds after its start: to rest on its path at its path acceleration."""
+        return BrakingMove(self, t)
+
+
+class BrakingMove(PoseMove):
+    """A move brought to rest on its path: `pose_at(t)` is t seconds after the brake began.
+
+    At t = 0 the pose and the path rate are the braked move's at the time it was braked; the rate then falls at
+    the move's path acceleration `a` to 0 at `duration`, at `stop`, where the brake stays. `target` is still the
+    braked move's target (where a re-plan from the stop goes) and `original` the move itself.
+    """
+
+    def __init__(self, move: PoseMove, t: float) -> None:
+        self.original: PoseMove = move.original if isinstance(move, BrakingMove) else move
+        self.start, self.target, self.delta = move.start, move.target, move.delta
+        self.v, self.a = move.v, move.a
+        self.s0 = move.progress(t)  # where the brake begins on the path ...
+        self.rate0 = move.rate(t)  # ... and at what rate (1/s)
+        self.t_ramp, self.t_cruise = self.rate0 / self.a, 0.0  # a deceleration ramp only
+        self.duration = self.t_ramp
+        self.s_stop = min(1.0, self.s0 + 0.5 * self.rate0 * self.duration)  # s0 + ṡ0²/(2a), never past the end
+        self.stop = self.start + self.s_stop * self.delta
+
+    def progress(self, t: float) -> float:
+        """Path parameter s at t seconds after the brake began: s0 + ṡ0·t − a·t²/2 until the stop."""
+        if t <= 0.0:
+            return self.s0
+        if t >= self.duration:
+            return self.s_stop
+        return min(self.s_stop, self.s0 + t * (self.rate0 - 0.5 * self.a * t))
+
+    def rate(self, t: float) -> float:
+        """Path rate ds/dt (1/s) at t seconds after the brake began; 0 from the stop on."""
+        if t >= self.duration:
+            return 0.0
+        return self.rate0 - self.a * max(t, 0.0)
 
 
 def check_target(geometry: Geometry, target: Pose) -> None:

@@ -52,6 +52,7 @@ SLOW_TESTS = (
     "tests/test_drivers_legs.py::test_setpoints_over_fast_slcan_are_one_write_of_what_stock_slcan_sends",
     "tests/test_reliability_logs.py::",
     "tests/test_reliability_cmm.py::test_faults_of_the_simulated_cmm_are_rejected_counted_and_retried",
+    "tests/test_hil_controller.py::test_a_simulator_process_stopped_mid_move",
 )
 RIG_MODULES = ("tests/test_sim_hardware.py", "tests/test_devices_campaign.py", "tests/test_hil_controller.py",
                "tests/test_reliability_faults.py", "tests/test_sim_cli.py", "tests/test_reliability_resume.py",

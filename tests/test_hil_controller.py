@@ -355,3 +355,170 @@ def test_cycle_by_cycle_more_stalls_than_the_budget_stop_and_say_what_to_try(
     assert core.state == State.FAULT and core.host_fault
     assert "3 stalls of the control loop in the last minute (budget 2" in core.fault_reason
     assert "--rate" in core.fault_reason and "--realtime" in core.fault_reason
+
+
+def leg_rates(stepper: Stepper) -> tuple[np.ndarray, np.ndarray]:
+    """The worst leg rate (mm/s) between set-points sent, and the worst leg acceleration (mm/s²) of each three
+    in a row (second differences over the cycle times)."""
+    times = np.array([t for t, _ in stepper.setpoints]) / 1e9
+    sent = np.array([v for _, v in stepper.setpoints])
+    dt = np.diff(times)
+    velocity = np.diff(sent, axis=0) / dt[:, None]
+    acceleration = 2 * np.diff(velocity, axis=0) / (dt[1:] + dt[:-1])[:, None]
+    return np.abs(velocity).max(axis=1), np.abs(acceleration).max(axis=1)
+
+
+def readings_for(pose: np.ndarray) -> np.ndarray:
+    """The leg readings (mm) of a pose on the nominal geometry."""
+    from kinematics import readings_for_pose
+
+    readings, inside = readings_for_pose(GEOMETRY, np.array(pose, dtype=np.float64))
+    assert inside
+    return np.asarray(readings)
+
+
+def test_cycle_by_cycle_six_silent_encoders_mid_move_brake_it_to_rest_then_it_resumes_to_its_target(
+        cycle_rig: tuple[VirtualRig, LegNetwork]) -> None:
+    rig, legs = cycle_rig
+    stepper = enabled(legs)
+    core = stepper.core
+    limits = core.config.limits
+    target = GEOMETRY.home + np.array([0.0, 0.0, 100.0, 0.0, 0.0, 0.0])
+    move = core.move_to(target)
+    stepper.step(60)  # cruising
+    assert core.state == State.MOVING
+    first = len(stepper.setpoints)
+    stepper.silence(rig, ALL_LEGS)  # a stall of the link: the loop stays on time, no encoder answers
+    stepper.step(60)
+    assert core.state == State.MOVING and not core.fault_reason and core.stalls == 1
+    velocity, _ = leg_rates(stepper)
+    silent = velocity[first:]  # from the first set-point of the silence on
+    assert silent[0] > 0.5 * limits.leg_velocity  # still moving at the cruise rate until the stall begins, ...
+    peak = int(np.argmax(silent))
+    assert peak < core.config.stall_periods
+    assert np.all(np.diff(silent[peak:]) <= 1e-9)  # ... then slower cycle by cycle, ...
+    sent = np.array([v for _, v in stepper.setpoints])
+    np.testing.assert_array_equal(sent[-8:], np.broadcast_to(sent[-1], (8, 6)))  # ... to rest, held there
+    stop_cycles = 60 + 60 + 1  # the move would still be under way at the original's time
+    assert stop_cycles * PERIOD_NS / 1e9 < move.duration
+    assert np.abs(sent[-1] - readings_for(target)).max() > 1.0  # stopped on the path, short of the target
+    stepper.silence(rig, ALL_LEGS, on=False)
+    stepper.until(State.HOLDING)
+    np.testing.assert_allclose(core.commanded_pose, target, atol=1e-12)
+    for _ in range(3000):  # the plant follows in real time; the controller waits for it cycle by cycle
+        if (since := core.settled_since_ns()) is not None and stepper.now_ns - since >= 50_000_000:
+            break
+        stepper.step()
+    measured = core.measured_pose
+    assert core.settled_since_ns() is not None and measured is not None
+    np.testing.assert_allclose(measured[:3], target[:3], atol=0.01)
+    assert core.state == State.HOLDING and core.stalls == 1 and not core.fault_reason
+    velocity, acceleration = leg_rates(stepper)  # before, during and after the stall
+    assert velocity.max() <= limits.leg_velocity
+    assert acceleration.max() <= limits.leg_acceleration * 1.02  # second differences at the profile's kinks
+
+
+
+def test_cycle_by_cycle_a_loop_stall_while_braking_holds_the_last_set_point_and_the_move_still_arrives(
+        cycle_rig: tuple[VirtualRig, LegNetwork]) -> None:
+    from hil.trajectory import BrakingMove
+
+    rig, legs = cycle_rig
+    stepper = enabled(legs)
+    core = stepper.core
+    target = GEOMETRY.home + np.array([0.0, 0.0, 100.0, 0.0, 0.0, 0.0])
+    core.move_to(target)
+    stepper.step(60)
+    stepper.silence(rig, ALL_LEGS)
+    stepper.step(10)  # the stall began on the fifth silent cycle: braking since
+    assert isinstance(core._move, BrakingMove) and core._move.duration > 0.02  # not at rest yet
+    last = len(stepper.setpoints)
+    stepper.step(gap_ns=50_000_000)  # the loop itself held up meanwhile: the drives kept their last set-point
+    stepper.step(10)
+    sent = np.array([v for _, v in stepper.setpoints])
+    np.testing.assert_array_equal(sent[last - 1:], np.broadcast_to(sent[last - 1], (len(sent) - last + 1, 6)))
+    assert core.state == State.MOVING and not isinstance(core._move, BrakingMove)  # held, not braked on
+    stepper.silence(rig, ALL_LEGS, on=False)
+    stepper.until(State.HOLDING)
+    np.testing.assert_allclose(core.commanded_pose, target, atol=1e-12)  # re-planned to the original target
+    velocity, _ = leg_rates(stepper)
+    assert velocity.max() <= core.config.limits.leg_velocity
+    assert not core.fault_reason
+
+
+def test_cycle_by_cycle_readings_back_and_gone_again_while_braking_do_not_brake_twice_and_a_stop_clears_it(
+        cycle_rig: tuple[VirtualRig, LegNetwork]) -> None:
+    from hil.trajectory import BrakingMove
+
+    rig, legs = cycle_rig
+    stepper = enabled(legs)
+    core = stepper.core
+    limits = core.config.limits
+    target = GEOMETRY.home + np.array([0.0, 0.0, 100.0, 0.0, 0.0, 0.0])
+    core.move_to(target)
+    stepper.step(60)
+    stepper.silence(rig, ALL_LEGS)
+    stepper.step(8)
+    brake = core._move
+    assert isinstance(brake, BrakingMove) and brake.duration > 0.04
+    stepper.silence(rig, ALL_LEGS, on=False)
+    stepper.step(2)  # readings again, mid-brake: the brake goes on (no re-plan from rest at a non-zero rate)
+    assert core._move is brake
+    stepper.silence(rig, ALL_LEGS)
+    stepper.step(10)  # a second stall: still the same brake
+    assert core._move is brake and core.state == State.MOVING and core.stalls == 2
+    velocity, acceleration = leg_rates(stepper)
+    assert velocity.max() <= limits.leg_velocity and acceleration.max() <= limits.leg_acceleration * 1.02
+    core.stop("operator stop", fault=False)  # mid-brake: nothing of it is left
+    assert core.state == State.IDLE and core._move is None and core._resync_cycle is None
+    stepper.silence(rig, ALL_LEGS, on=False)
+    stepper.step(3)
+    legs.enable()
+    core.take_over()
+    core.move_to(target)
+    stepper.until(State.HOLDING)
+    np.testing.assert_allclose(core.commanded_pose, target, atol=1e-12)
+
+
+def test_a_simulator_process_stopped_mid_move_is_ridden_through_and_the_move_completes() -> None:
+    """The far end stands still (SIGSTOP of the sim process, which runs the drives too) for 300 ms while the
+    loop runs on time: the set-points are braked to rest instead of running on ahead of the frozen legs (60 mm
+    at this speed, over the 40 mm tracking bound), and once the readings are back the move goes on to its target.
+
+    The legs move at up to 200 mm/s here, not 450: the brake begins `stall_periods` cycles after the readings
+    stop, later when the loop itself runs late meanwhile (those cycles are the host's, hil/supervisor.py), and
+    the set-points go that much further at full speed (docs/controller.md)."""
+    import dataclasses
+    import os
+    import signal
+
+    from hil.session import SimProcess
+    from hil.trajectory import MotionLimits
+
+    config = dataclasses.replace(CONFIG, limits=MotionLimits(leg_velocity=200.0))
+    buffer = io.BytesIO()
+    sim = SimProcess(seed=5, extra_args=("--cmm-time", "0.1"))
+    with sim as endpoints, open_hardware(endpoints) as (_bus, legs, _cmm), LogWriter(buffer) as log:
+        legs.reset_faults()
+        controller = Controller(legs, GEOMETRY, log, config)
+        with controller:
+            controller.enable()
+            target = GEOMETRY.home + np.array([0.0, 0.0, 150.0, 0.0, 0.0, 0.0])
+            move = controller.move_to(target)
+            assert move.duration > 0.6
+            time.sleep(0.1)  # cruising
+            assert sim.process is not None
+            os.kill(sim.process.pid, signal.SIGSTOP)
+            try:
+                time.sleep(0.3)
+                assert controller.state == State.MOVING
+            finally:
+                os.kill(sim.process.pid, signal.SIGCONT)
+            controller.wait_settled(10.0)
+            assert controller.state == State.HOLDING and not controller.fault_reason and controller.stalls >= 1
+            np.testing.assert_allclose(controller.commanded_pose, target, atol=1e-12)
+            measured = controller.measured_pose
+            assert measured is not None and np.abs(measured[:3] - target[:3]).max() < 0.01
+            controller.disable()
+    events = [m["message"] for m in messages(buffer, fmt.TOPIC_EVENTS)]
+    assert any("host stall ridden through" in e and "cycles without readings" in e for e in events), events
