@@ -15,7 +15,7 @@ import os
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -55,6 +55,11 @@ class CampaignConfig:
     reset_pause_s: float = 0.5
     fault_resets: int = 0  # device faults the campaign may reset on its own, retrying the pose; 0 on a real rig
     max_pose_repeats: int = 10  # a pose whose measurement host stalls spoil more often than this is skipped
+
+    def slowed(self, factor: float) -> CampaignConfig:
+        """The timeouts `factor` times longer, for a slow machine (ControllerConfig.slowed)."""
+        return replace(self, settle_timeout_s=self.settle_timeout_s * factor,
+                       cmm_timeout_s=self.cmm_timeout_s * factor, reset_pause_s=self.reset_pause_s * factor)
 
 
 @dataclass

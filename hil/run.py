@@ -129,9 +129,10 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
                 resume: Path | None = None, campaign: CampaignConfig | None = None,
                 controller_config: ControllerConfig | None = None, progress: bool = True,
                 geometry_source: str = "", on_sample: Callable[[int, str], None] | None = None,
-                live: LiveView | None = None, scene_hz: float = SCENE_RATE_HZ) -> RunReport:
+                live: LiveView | None = None, scene_hz: float = SCENE_RATE_HZ, time_scale: float = 1.0) -> RunReport:
     """Run (or resume) a campaign over `poses` and log it to `output` (and to `live` viewers); returns what was
-    done. `scene_hz` 0 logs no /scene."""
+    done. `scene_hz` 0 logs no /scene; `time_scale`: start-up waits and the drives' watchdog that many times
+    longer (the configurations carry their own, ControllerConfig.slowed and CampaignConfig.slowed)."""
     campaign = campaign or CampaignConfig()
     controller_config = controller_config or ControllerConfig()
     carried: set[int] = set()
@@ -153,7 +154,7 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
         if previous is not None:
             carried = carry_over(previous, writer)
         todo = [i for i, pid in enumerate(pose_ids) if pid not in carried]
-        with open_hardware(endpoints, campaign.cmm_timeout_s) as (_bus, legs, cmm):
+        with open_hardware(endpoints, campaign.cmm_timeout_s, time_scale) as (_bus, legs, cmm):
             controller = Controller(legs, geometry, log, controller_config)
             bar = tqdm(total=len(pose_ids), initial=len(pose_ids) - len(todo), desc="campaign", unit="pose",
                        disable=not progress, file=sys.stderr, dynamic_ncols=True)
@@ -161,7 +162,7 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
             with controller, bar, stop_on_signals(stop, lambda why: controller.stop(why, fault=False)), \
                     scene or contextlib.nullcontext():
                 registration = register_cmm(cmm, geometry, campaign, log)  # before the loop takes the drives
-                controller.enable()
+                controller.enable(2.0 * time_scale)
 
                 def step(done: int, text: str) -> None:
                     bar.update(1)
@@ -179,7 +180,7 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
                         "longest_stall_ms": controller.stats.longest_stall_ns / 1e6,
                         "poses_repeated": result.repeated}
                 controller.stop("campaign over", fault=False)  # no-op unless it is still under control
-                controller.wait_stopped(2.0)
+                controller.wait_stopped(2.0 * time_scale)
                 controller.disable()
             log.event(f"campaign {'interrupted: ' + result.interrupted if result.interrupted else 'complete'}: "
                       f"{len(result.taken) + len(carried)} samples, {len(result.skipped)} skipped")

@@ -38,6 +38,7 @@ SLCAN_READ_TIMEOUT_S = 0.05
 FAST_INTERFACES = {"slcan": "stewart_slcan"}  # drivers.slcan.FastSlcanBus
 CONTROLLER_HEARTBEAT_S = 0.1
 DRIVE_WATCHDOG_MS = 500  # 5 heartbeats: longer than the stalls this machine rides through, far below a person
+NMT_WAIT_S = 3.0  # start-up: every node in the NMT state asked for
 
 
 class SessionError(Exception):
@@ -64,8 +65,12 @@ class Endpoints:
 
 
 @contextlib.contextmanager
-def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0) -> Iterator[tuple[can.BusABC, LegNetwork, CMM]]:
-    """Open the bus, start the leg network (nodes OPERATIONAL) and open the CMM; closes all on exit."""
+def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0,
+                  time_scale: float = 1.0) -> Iterator[tuple[can.BusABC, LegNetwork, CMM]]:
+    """Open the bus, start the leg network (nodes OPERATIONAL) and open the CMM; closes all on exit.
+
+    `time_scale`: the start-up waits and the drives' watchdog that many times longer (a slow machine).
+    """
     rig = load_rig(endpoints.rig) if endpoints.rig else None  # a bad rig or device file: before the bus opens
     # Same wire protocol and arguments; python-can's own slcan reader costs ~0.3 ms of CPU per SYNC.
     interface = FAST_INTERFACES.get(endpoints.can_interface, endpoints.can_interface)
@@ -85,13 +90,13 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0) -> Iterator[
             # PDO layouts are configured and checked by SDO before any PDO flows (docs/can-protocol.md,
             # "Bringing your own devices"): a mismatch stops here with one line per object.
             legs.preoperational_nodes()
-            legs.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, 3.0)
+            legs.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, NMT_WAIT_S * time_scale)
             legs.check_devices()
             legs.start_nodes()
-            legs.wait_nmt_state(cp.NMTState.OPERATIONAL, 3.0)
+            legs.wait_nmt_state(cp.NMTState.OPERATIONAL, NMT_WAIT_S * time_scale)
             # The drives hold on their own if this process falls silent (docs/can-protocol.md, "Drive
             # watchdog"); started here, before the loop takes the drives, like every other thread.
-            legs.configure_drive_watchdog(DRIVE_WATCHDOG_MS)
+            legs.configure_drive_watchdog(min(round(DRIVE_WATCHDOG_MS * time_scale), 0xFFFF))
             legs.start_heartbeat(CONTROLLER_HEARTBEAT_S)
             yield bus, legs, cmm
     finally:

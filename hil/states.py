@@ -9,7 +9,7 @@ composes them into the `Controller` façade.
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -60,6 +60,23 @@ class ControllerConfig:
     max_stalls_per_min: int = 120  # more stalls than this in a minute stop the platform (host timing)
     max_stall_s: float = 2.0  # a loop behind its deadlines this long without a break stops it (host timing)
     limits: MotionLimits = field(default_factory=MotionLimits)
+
+    def slowed(self, factor: float) -> ControllerConfig:
+        """This configuration for a machine `factor` times slower (a small board, an emulator): every bound in
+        seconds `factor` times longer; bounds in cycles keep their meaning at the same rate."""
+        return replace(self, heartbeat_timeout_s=self.heartbeat_timeout_s * factor,
+                       all_stale_timeout_s=self.all_stale_timeout_s * factor, max_stall_s=self.max_stall_s * factor)
+
+    def at_speed(self, fraction: float) -> ControllerConfig:
+        """Moves at `fraction` (0..1] of the motion limits: velocities times it, accelerations times its square
+        (the same paths, `1 / fraction` times slower), as for the first runs on a new rig."""
+        if not 0.0 < fraction <= 1.0:
+            raise ValueError(f"speed fraction {fraction} outside (0, 1]")
+        limits = self.limits
+        return replace(self, limits=replace(limits, velocity=limits.velocity * fraction,
+                                            acceleration=limits.acceleration * fraction**2,
+                                            leg_velocity=limits.leg_velocity * fraction,
+                                            leg_acceleration=limits.leg_acceleration * fraction**2))
 
     @property
     def period_s(self) -> float:

@@ -5,7 +5,9 @@ they run here. Where it has not but the guest tools are installed, the session b
 first test, runs exactly the selected socketcan tests there, and each of them reports the guest's outcome
 here (a guest that did not boot is an error that says why). Without either they skip with the fix.
 Inside the guest (`STEWART_VCAN_GUEST=1`) they run directly on vcan0 and their reports go to a JSON file.
-`STEWART_SOCKETCAN_GUEST=0` turns the guest off.
+`STEWART_SOCKETCAN_GUEST=0` turns the guest off. Python in the emulated guest runs 11-29x slower than on
+the host: the tests take their loop rate, motion speed and bounds in seconds from its measured timing
+factor (tests.vcan_guest.scaled_config, scaled_s), so every socketcan test runs there, none is skipped.
 """
 
 from __future__ import annotations
@@ -21,19 +23,6 @@ from _pytest.reports import TestReport
 
 from tests import vcan_guest
 
-# Tests whose bounds are real-time ones (a 500 Hz loop, 0.35 s heartbeats, 2 s stalls): under TCG emulation
-# Python runs 11-29x slower, so in the guest they would measure the emulator, not the code. They run for real
-# where the host has vcan0 (`modprobe vcan`); in the guest they are skipped with that reason. Scaling their
-# bounds by the guest's timing factor is the way to bring them in.
-REAL_TIME_ONLY = (
-    "tests/test_reliability_faults.py::",
-    "tests/test_socketcan_campaign.py::",
-    "tests/test_hil_controller.py::test_moves_to_a_target_and_settles_there",
-    "tests/test_hil_controller.py::test_unreachable_target_is_refused_and_nothing_is_sent",
-    "tests/test_hil_controller.py::test_an_operator_stop_mid_move_holds_without_a_fault_and_enable_takes_over",
-    "tests/test_hil_controller.py::test_stuck_leg_trips_the_tracking_bound_or_the_drive",
-    "tests/test_hil_controller.py::test_each_injected_fault_leads_to_a_latched_controlled_stop[socketcan-encoder alarm]",
-)
 MODE_KEY = pytest.StashKey[str]()
 STATE_KEY = pytest.StashKey[dict[str, Any]]()
 
@@ -90,11 +79,6 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         item.add_marker(pytest.mark.socketcan)
         if mode == "skip":
             item.add_marker(pytest.mark.skip(reason=f"socketcan: {state['why']}"))
-        elif mode == "guest" and item.nodeid.startswith(REAL_TIME_ONLY):
-            item.add_marker(pytest.mark.skip(reason=(
-                "socketcan: this test's bounds are real-time ones, which the emulated guest (11-29x slower) cannot "
-                "hold; it runs for real on a host with vcan0: modprobe vcan && ip link add dev vcan0 type vcan && "
-                "ip link set up vcan0")))
         elif mode == "guest":
             state["items"].append(item)
 

@@ -13,10 +13,13 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from hil import logformat as fmt
 from hil.canlog import frames_from_log, read_can_log
 from hil.figures import CALIBRATION_FIGURES
+from hil.states import ControllerConfig
+from hil.trajectory import plan_move
 from kinematics import load_geometry
 from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, stewart
 
@@ -81,6 +84,32 @@ def test_run_refuses_missing_targets_and_bad_poses(tmp_path: Path) -> None:
     result = stewart("run", "--sim", "--poses", str(metres), "-o", str(tmp_path / "x.mcap"), "--realtime", "0")
     assert result.returncode == 1 and f"{metres}, line 2" in result.stderr and "outside the workspace" in result.stderr
     assert not (tmp_path / "x.mcap").exists()
+    for option, value, error in (("--speed", "0", "--speed must be within (0, 1]"),
+                                 ("--speed", "1.5", "--speed must be within (0, 1]"),
+                                 ("--time-scale", "0.5", "--time-scale must be within 1..100")):
+        result = stewart("run", "--sim", option, value, "-o", str(tmp_path / "x.mcap"))
+        assert result.returncode == 2 and error in result.stderr, result.stderr
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_slowed_and_at_speed_configurations_keep_their_meaning() -> None:
+    base = ControllerConfig()
+    slow = base.slowed(4.0)
+    assert (slow.heartbeat_timeout_s, slow.all_stale_timeout_s, slow.max_stall_s) == pytest.approx(
+        (4 * base.heartbeat_timeout_s, 4 * base.all_stale_timeout_s, 4 * base.max_stall_s))
+    assert (slow.rate_hz, slow.stale_cycles, slow.tracking_error_mm) == (base.rate_hz, base.stale_cycles,
+                                                                         base.tracking_error_mm)
+    half = base.at_speed(0.5)
+    np.testing.assert_allclose(half.limits.velocity, base.limits.velocity / 2)
+    np.testing.assert_allclose(half.limits.acceleration, base.limits.acceleration / 4)
+    assert (half.limits.leg_velocity, half.limits.leg_acceleration) == (base.limits.leg_velocity / 2,
+                                                                        base.limits.leg_acceleration / 4)
+    geometry = load_geometry(DEFAULT_GEOMETRY)
+    target = geometry.home + np.array([40.0, 0, 30.0, 0, 0, 0.02])
+    full, slower = (plan_move(geometry, geometry.home, target, c.limits) for c in (base, half))
+    assert slower.duration == pytest.approx(2 * full.duration)  # the same path, twice the time
+    with pytest.raises(ValueError, match="outside"):
+        base.at_speed(0.0)
 
 
 def test_sigint_stops_the_platform_and_closes_the_log(tmp_path: Path) -> None:

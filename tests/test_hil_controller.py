@@ -22,9 +22,12 @@ from hil.session import Endpoints, open_hardware
 from kinematics import LimitError, load_geometry
 from tests.helpers import DEFAULT_GEOMETRY
 from tests.transports import Rig, VirtualRig
+from tests.vcan_guest import scaled_config, scaled_s, timing_factor
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
-CONFIG = ControllerConfig()  # the defaults: stalls of this shared machine are ridden through, not tolerated
+# The defaults: stalls of this shared machine are ridden through, not tolerated. In the emulated guest the
+# rate and every bound in seconds follow its timing factor (tests/vcan_guest.py).
+CONFIG = scaled_config(ControllerConfig())
 
 
 @pytest.fixture
@@ -32,12 +35,12 @@ def session(rig: Rig) -> Iterator[tuple[Controller, io.BytesIO]]:
     """An enabled controller on a fresh connection, logging to memory; faults cleared before and after."""
     rig.call("clear_faults")
     buffer = io.BytesIO()
-    with open_hardware(Endpoints.from_json(rig.endpoints)) as (_bus, legs, _cmm):
+    with open_hardware(Endpoints.from_json(rig.endpoints), time_scale=timing_factor()) as (_bus, legs, _cmm):
         legs.reset_faults()
         log = LogWriter(buffer)
         controller = Controller(legs, GEOMETRY, log, CONFIG)
         with controller:
-            controller.enable()
+            controller.enable(scaled_s(2.0))
             yield controller, buffer
             controller.disable()
         log.finish()
@@ -55,7 +58,7 @@ def test_moves_to_a_target_and_settles_there(session: tuple[Controller, io.Bytes
     target = GEOMETRY.home + np.array([60.0, -40.0, 80.0, 0.05, -0.03, 0.04])
     move = controller.move_to(target)
     assert controller.state == State.MOVING and move.duration > 0
-    controller.wait_settled(10.0)
+    controller.wait_settled(scaled_s(10.0))
     assert controller.state == State.HOLDING
     measured = controller.measured_pose
     assert measured is not None
@@ -65,14 +68,14 @@ def test_moves_to_a_target_and_settles_there(session: tuple[Controller, io.Bytes
 
 def test_unreachable_target_is_refused_and_nothing_is_sent(session: tuple[Controller, io.BytesIO]) -> None:
     controller, buffer = session
-    time.sleep(0.1)
+    time.sleep(scaled_s(0.1))
     before = controller.commanded_pose
     far = GEOMETRY.workspace_max + np.array([1.0, 0, 0, 0, 0, 0])
     with pytest.raises(LimitError, match="refused, nothing sent"):
         controller.move_to(far)
     assert controller.state in (State.ENABLED, State.HOLDING)
     np.testing.assert_array_equal(controller.commanded_pose, before)
-    time.sleep(0.1)
+    time.sleep(scaled_s(0.1))
     controller.log.finish()  # type: ignore[union-attr]
     setpoints = np.array([m["setpoints_mm"] for m in messages(buffer, fmt.TOPIC_SETPOINTS)])
     assert len(setpoints) > 10
@@ -87,7 +90,7 @@ FAULTS = {
     "stale encoder": (("drop_encoder", 3), "stale encoder data"),
     "frozen encoder": (("freeze_encoder", 2), "stale encoder data"),
     "encoder alarm": (("encoder_alarm", 5), "leg 5"),  # its EMCY, or its alarmed readings: whichever first
-    "heartbeat loss": (("stop_heartbeat", cp.DRIVE_NODE_IDS[4]), "heartbeat"),
+    "heartbeat loss": (("stop_heartbeat", cp.DRIVE_NODE_IDS[4]), "no heartbeat"),
     "EMCY": (("send_emcy", cp.ENCODER_NODE_IDS[1]), "EMCY"),
 }
 
@@ -99,9 +102,12 @@ def test_each_injected_fault_leads_to_a_latched_controlled_stop(rig: Rig, sessio
     (call, *args), expected = FAULTS[fault]
     rig.call(call, *args)
     with pytest.raises(ControllerError, match=expected):
-        controller.move_to(GEOMETRY.home + np.array([0, 0, 50.0, 0, 0, 0]))
-        controller.wait_settled(5.0)
-    controller.wait_stopped(2.0)
+        deadline = time.monotonic() + scaled_s(5.0)
+        while time.monotonic() < deadline:  # the stop ends a move, or the next: a heartbeat timeout outlasts one
+            for lift in (50.0, 0.0):
+                controller.move_to(GEOMETRY.home + np.array([0, 0, lift, 0, 0, 0]))
+                controller.wait_settled(scaled_s(5.0))
+    controller.wait_stopped(scaled_s(2.0))
     assert controller.state == State.FAULT and expected in controller.fault_reason
     with pytest.raises(ControllerError, match="needs ENABLED or HOLDING, not FAULT"):
         controller.move_to(GEOMETRY.home)  # latched
@@ -120,17 +126,17 @@ def test_an_operator_stop_mid_move_holds_without_a_fault_and_enable_takes_over(
         session: tuple[Controller, io.BytesIO]) -> None:
     controller, _ = session
     controller.move_to(GEOMETRY.home + np.array([150.0, 0, 100.0, 0, 0, 0]))
-    time.sleep(0.1)
+    time.sleep(scaled_s(0.1))
     controller.stop("operator stop", fault=False)
-    assert controller.wait_stopped(2.0) == State.IDLE and controller.fault_reason == ""
-    time.sleep(0.05)
+    assert controller.wait_stopped(scaled_s(2.0)) == State.IDLE and controller.fault_reason == ""
+    time.sleep(scaled_s(0.05))
     assert controller.state == State.IDLE  # no spurious fault from the frozen set-point
     with pytest.raises(ControllerError, match="stopped while settling: operator stop"):
-        controller.wait_settled(1.0)
-    controller.enable()
+        controller.wait_settled(scaled_s(1.0))
+    controller.enable(scaled_s(2.0))
     target = GEOMETRY.home + np.array([0, 50.0, 0, 0, 0, 0])
     controller.move_to(target)
-    controller.wait_settled(10.0)
+    controller.wait_settled(scaled_s(10.0))
     measured = controller.measured_pose
     assert measured is not None and np.abs(measured[:3] - target[:3]).max() < 0.01
 
@@ -140,8 +146,8 @@ def test_stuck_leg_trips_the_tracking_bound_or_the_drive(rig: Rig, session: tupl
     rig.call("stick_leg", 4)
     with pytest.raises(ControllerError):
         controller.move_to(GEOMETRY.home + np.array([0, 0, 120.0, 0, 0, 0]))
-        controller.wait_settled(5.0)
-    controller.wait_stopped(2.0)
+        controller.wait_settled(scaled_s(5.0))
+    controller.wait_stopped(scaled_s(2.0))
     assert controller.state == State.FAULT
     assert "leg 4" in controller.fault_reason or "0x14" in controller.fault_reason
 

@@ -37,10 +37,11 @@ from hil.session import Endpoints, SimProcess, open_hardware
 from kinematics import load_geometry
 from tests.helpers import DEFAULT_GEOMETRY
 from tests.transports import Rig, VirtualRig
+from tests.vcan_guest import scaled_config, scaled_s, timing_factor
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
 STALE_CYCLES = 5  # k: the default ControllerConfig.stale_cycles
-CONFIG = ControllerConfig(stale_cycles=STALE_CYCLES)
+CONFIG = scaled_config(ControllerConfig(stale_cycles=STALE_CYCLES))  # the guest's rate and bounds: its timing factor
 HOLD = cp.encode_control(cp.CONTROL_HOLD).hex()
 DRIVE_STATUS_IDS = {cp.drive_status_id(leg) for leg in range(cp.LEGS)}
 CONTROL_IDS = {cp.drive_control_id(leg) for leg in range(cp.LEGS)}
@@ -117,7 +118,7 @@ FAULTS: dict[str, tuple[Injector, Reference, str]] = {
     "encoder alarm": (_call("encoder_alarm", 5), (cp.encoder_tpdo_id(4), lambda d, p: not int(d[8:10], 16)
                                                   & cp.ENC_ALARM), "leg 5"),
     "heartbeat lost": (_call("stop_heartbeat", cp.DRIVE_NODE_IDS[4]),
-                       (cp.HEARTBEAT_BASE + cp.DRIVE_NODE_IDS[4], lambda d, p: True), "heartbeat"),
+                       (cp.HEARTBEAT_BASE + cp.DRIVE_NODE_IDS[4], lambda d, p: True), "no heartbeat"),
     "EMCY": (_call("send_emcy", cp.ENCODER_NODE_IDS[1]), (cp.EMCY_BASE + cp.ENCODER_NODE_IDS[1], lambda d, p: True),
              "EMCY"),
     "handler exception": (_handler_exception, None, "handlers failed"),
@@ -168,28 +169,28 @@ def run_fault(rig: Rig, fault: str, config: ControllerConfig = CONFIG) -> FaultF
     inject, reference, expected = EXTRA_FAULTS.get(fault) or FAULTS[fault]
     rig.call("clear_faults")
     buffer = io.BytesIO()
-    with open_hardware(Endpoints.from_json(rig.endpoints)) as (_bus, legs, _cmm):
+    with open_hardware(Endpoints.from_json(rig.endpoints), time_scale=timing_factor()) as (_bus, legs, _cmm):
         legs.reset_faults()
         log = LogWriter(buffer)
         controller = Controller(legs, GEOMETRY, log, config)
         with controller:
-            controller.enable()
+            controller.enable(scaled_s(2.0))
             controller.move_to(GEOMETRY.home + np.array([0.0, 0.0, 20.0, 0.0, 0.0, 0.0]))
-            controller.wait_settled(5.0)
-            time.sleep(0.05)
+            controller.wait_settled(scaled_s(5.0))
+            time.sleep(scaled_s(0.05))
             before, early = controller.state, controller.fault_reason
             inject_ns = inject(rig, legs)
-            deadline = time.monotonic() + 3.0
+            deadline = time.monotonic() + scaled_s(3.0)
             while controller.state != State.FAULT and time.monotonic() < deadline:
                 time.sleep(0.005)
             reason = controller.fault_reason
             state = controller.state
-            time.sleep(0.1)  # the drives' HOLD status frames reach the log
+            time.sleep(scaled_s(0.1))  # the drives' HOLD status frames reach the log
         log.finish()
         legs.reset_faults()
     rig.call("clear_faults")
     assert before == State.HOLDING, f"{fault}: {before.value} before the injection: {early}"
-    assert state == State.FAULT, f"{fault}: no controlled stop within 3 s (state {state.value})"
+    assert state == State.FAULT, f"{fault}: no controlled stop within {scaled_s(3.0):g} s (state {state.value})"
     assert expected in reason, f"{fault}: stopped for another reason: {reason}"
     return _analyse(fault, buffer, inject_ns, reference, reason)
 

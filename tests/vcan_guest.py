@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import shlex
@@ -29,9 +30,12 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tests.helpers import REPO_ROOT
+
+if TYPE_CHECKING:
+    from hil.states import ControllerConfig
 
 ENV_INSIDE = "STEWART_VCAN_GUEST"  # "1" inside the guest: use vcan0 directly
 ENV_REPORT = "STEWART_GUEST_REPORT"  # inside the guest: where the pytest plugin writes the per-test reports
@@ -48,6 +52,8 @@ KVM_PROBE_S = 25.0  # a KVM guest that has not printed the mark by then is hung 
 RUNS_KEPT = 5
 # The guest's own temporary files, in its RAM; the host's /tmp stays shared (a checkout may live there).
 GUEST_TMP = "/run/guest-tmp"
+# No AVX under emulation: with TCG's AVX (`-cpu max`, qemu 7.2) `stewart calibrate` segfaults in numpy.
+TCG_CPU = "Nehalem"
 
 
 class GuestError(RuntimeError):
@@ -71,6 +77,36 @@ def timing_factor() -> float:
         return max(1.0, float(os.environ.get(ENV_FACTOR, "1")))
     except ValueError:
         return 1.0
+
+
+GUEST_LATE_S_PER_FACTOR = 0.05  # the simulator's late answers in the guest: this many s per unit of timing factor
+
+
+def scaled_s(seconds: float) -> float:
+    """A wall-clock bound of a test, for this machine: `seconds` times the timing factor."""
+    return seconds * timing_factor()
+
+
+def scaled_config(config: ControllerConfig) -> ControllerConfig:
+    """`config` for this machine: unchanged off the guest; in it, the rate divided by twice the timing factor
+    (not below 10 Hz: the controller and the simulator share the guest's two CPUs), every bound in seconds that many times longer, and moves at 1/sqrt(factor) of the speed
+    (`guest_speed()`): the simulator answers late by the same factor, and the distance a leg covers meanwhile
+    is what the tracking bound sees. That bound grows by the distance a leg at that speed covers in two of
+    the longer periods (the readings it compares with are a period old, the drives answer a period later)
+    and in the simulator's occasional late answers under emulation (up to ~0.6 s at factor 18 were seen)."""
+    factor = timing_factor()
+    if factor <= 1.0:
+        return config
+    rate_hz = max(10.0, config.rate_hz / (2 * factor))
+    slowed = config.slowed(factor).at_speed(guest_speed())
+    late_s = 2 * (1.0 / rate_hz - config.period_s) + GUEST_LATE_S_PER_FACTOR * factor
+    lag_mm = slowed.limits.leg_velocity * late_s
+    return dataclasses.replace(slowed, rate_hz=rate_hz, tracking_error_mm=config.tracking_error_mm + lag_mm)
+
+
+def guest_speed() -> float:
+    """The fraction of the motion limits that moves run at here: 1 off the guest, 1/sqrt(timing factor) in it."""
+    return 1.0 / timing_factor() ** 0.5
 
 
 def host_has_vcan(channel: str = "vcan0") -> bool:
@@ -271,7 +307,7 @@ def _boot(tools: GuestTools, initrd: Path, folder: Path, accel: str, timeout_s: 
     (folder / "status").unlink(missing_ok=True)
     cmdline = ("root=hostroot rootfstype=9p rootflags=trans=virtio,version=9p2000.L,msize=512000,cache=loose rw "
                f"init={folder / 'init.sh'} console=ttyS0 quiet loglevel=1 panic=-1")
-    cpu = ["-accel", "kvm", "-cpu", "host"] if accel == "kvm" else ["-accel", "tcg,thread=multi", "-cpu", "max"]
+    cpu = ["-accel", "kvm", "-cpu", "host"] if accel == "kvm" else ["-accel", "tcg,thread=multi", "-cpu", TCG_CPU]
     argv = [tools.qemu, *cpu, "-m", str(memory_mb), "-smp", str(cpus), "-kernel", str(tools.kernel),
             "-initrd", str(initrd), "-append", cmdline,
             "-fsdev", "local,id=root9p,path=/,security_model=passthrough,multidevs=remap",

@@ -51,6 +51,9 @@ def add_subparser(subparsers: Any) -> None:
                                       "checked at start-up; with --sim the simulator impersonates those devices "
                                       "(default: our own legs)")
     parser.add_argument("--rate", type=float, default=500.0, help="loop rate in Hz (default 500, up to 1000)")
+    parser.add_argument("--speed", type=float, default=1.0, metavar="FRACTION",
+                        help="moves at this fraction of the motion limits (velocities; accelerations by its square), "
+                             "e.g. 0.2 for the first run on a new rig (default 1)")
     parser.add_argument("--ball-sigma", type=float, default=CampaignConfig.ball_sigma_mm,
                         help="CMM 1-sigma per coordinate in mm, for the pose covariances (default 0.005)")
     parser.add_argument("--realtime", type=int, default=DEFAULT_PRIORITY, metavar="PRIO",
@@ -64,6 +67,10 @@ def add_subparser(subparsers: Any) -> None:
                              f"what to try (default {ControllerConfig.max_stalls_per_min})")
     limits.add_argument("--tracking-error", type=float, default=ControllerConfig.tracking_error_mm,
                         help=f"stop when a leg lags its set-point by more, mm (default {ControllerConfig.tracking_error_mm:g})")
+    limits.add_argument("--time-scale", type=float, default=1.0, metavar="F",
+                        help="every time bound (heartbeat timeout, host-stall budget, drive watchdog, start-up, "
+                             "settle and CMM timeouts) F times longer, for a slow host or an emulator; bounds in "
+                             "cycles follow --rate (default 1)")
     parser.add_argument("--fault-resets", type=int, default=0,
                         help="device faults the campaign may reset by itself, retrying the pose (default 0: a fault "
                              "stops the campaign; use --resume after fixing the cause). Host stalls need none: "
@@ -86,6 +93,10 @@ def run_command(args: argparse.Namespace) -> int:
         parser_error("give --sim, or all of --can-interface, --can-channel and --cmm")
     if not 1.0 <= args.rate <= 1000.0:
         parser_error("--rate must be within 1..1000 Hz")
+    if not 0.0 < args.speed <= 1.0:
+        parser_error("--speed must be within (0, 1]")
+    if not 1.0 <= args.time_scale <= 100.0:
+        parser_error("--time-scale must be within 1..100")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     plan = OutputPlan().read(args.geometry, args.poses, args.rig).write(args.sim_truth, "simulator's true geometry")
     if args.output and (args.resume is None or Path(args.output).resolve() != Path(args.resume).resolve()):
@@ -113,12 +124,13 @@ def run_command(args: argparse.Namespace) -> int:
             endpoints = Endpoints(args.can_interface, args.can_channel, args.can_bitrate, args.cmm, rig=args.rig)
         start = time.monotonic()
         report = run_session(endpoints, geometry, poses, pose_ids, Path(output), resume,
-                             CampaignConfig(ball_sigma_mm=args.ball_sigma, fault_resets=args.fault_resets),
+                             CampaignConfig(ball_sigma_mm=args.ball_sigma,
+                                            fault_resets=args.fault_resets).slowed(args.time_scale),
                              ControllerConfig(rate_hz=args.rate, stale_cycles=args.stale_cycles,
                                               max_stalls_per_min=args.max_stalls_per_min,
-                                              tracking_error_mm=args.tracking_error),
+                                              tracking_error_mm=args.tracking_error).slowed(args.time_scale).at_speed(args.speed),
                              progress=not args.no_progress, geometry_source=args.geometry, live=live,
-                             scene_hz=args.scene_rate)
+                             scene_hz=args.scene_rate, time_scale=args.time_scale)
     result = report.result
     print(f"scheduling: {scheduling}")
     print(f"{output}: {len(result.taken) + report.carried_over} samples "
