@@ -7,6 +7,7 @@ import io
 import math
 import os
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -30,6 +31,7 @@ LOOP_REPEATS = int(os.environ.get("STEWART_BENCH_LOOP_REPEATS", "3"))
 RATE_HZ = 500.0  # of the loop and of the empty loops that measure the machine
 CAMPAIGNS = int(os.environ.get("STEWART_BENCH_CAMPAIGNS", "10"))
 BUSY_BESIDE = os.environ.get("STEWART_BENCH_BUSY", "") not in ("", "0")  # a busy loop beside the campaigns
+KEEP_FAILED = os.environ.get("STEWART_BENCH_KEEP_FAILED", "")  # a folder for the logs of campaigns that stopped
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -162,7 +164,8 @@ def loop_1khz() -> dict[str, float]:
 def campaign_completion() -> dict[str, float]:
     """`STEWART_BENCH_CAMPAIGNS` (10) default `stewart run --sim` campaigns in a row, each in its own process:
     how many completed, the host stalls ridden through, the longest, and the poses measured again (from each
-    run's log). `STEWART_BENCH_BUSY=1` runs a busy loop beside them."""
+    run's log). `STEWART_BENCH_BUSY=1` runs a busy loop beside them; `STEWART_BENCH_KEEP_FAILED=DIR` keeps
+    the logs of the campaigns that stopped there."""
     busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if BUSY_BESIDE else None
     completed, stalls, repeated, longest_ms, seconds = 0, 0, 0, 0.0, []
     try:
@@ -182,6 +185,9 @@ def campaign_completion() -> dict[str, float]:
                 longest_ms = max([longest_ms, *lengths])
                 repeated += sum(1 for e in events if "a host stall fell into its settle or measurement" in e)
                 tail = (result.stderr.strip().splitlines() or [""])[-1]
+                if result.returncode != 0 and KEEP_FAILED and log.exists():
+                    Path(KEEP_FAILED).mkdir(parents=True, exist_ok=True)
+                    shutil.copy2(log, Path(KEEP_FAILED) / f"campaign-{k + 1}-{time.strftime('%Y%m%d-%H%M%S')}.mcap")
                 print(f"[campaign {k + 1}: exit {result.returncode}, {seconds[-1]:.0f} s, {len(lengths)} stalls "
                       f"ridden, longest {max(lengths, default=0.0):.1f} ms; {tail[:160]}]", file=sys.stderr)
     finally:
