@@ -63,6 +63,7 @@ class StateMachine:
         self._history: deque[Readings] = deque(maxlen=VELOCITY_WINDOW + 1)
         self._cycle = 0
         self._last_sync_ns = 0
+        self._recent_syncs: deque[int] = deque(maxlen=max(1, self.config.stale_cycles))  # SYNC times, newest last
         self._last_deadline_ns = 0
         self._resync_cycle: int | None = None  # after a host stall: hold (or brake), then re-plan (hil.cycle)
         self._host_fault = False  # the latched fault is the host's timing, not a device's

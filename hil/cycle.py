@@ -125,13 +125,17 @@ class CycleController(StateMachine):
         except StaleReadingError as error:
             snapshot = None
             self.stats.stale_cycles += 1
-            reason, host = self.supervisor.stale(error, self._cycle, now_ns)
+            stamps = self.legs.latest_readings().timestamps_ns  # the last fresh reading of each leg
+            oldest = self._recent_syncs[0] if self._recent_syncs else 0
+            silent = tuple(leg for leg in error.legs if stamps[leg - 1] < oldest)  # answered none of the last k
+            reason, host = self.supervisor.stale(error, self._cycle, now_ns, silent)
             self._host_event(reason if host else None, now_ns)
             if reason is not None and not host and self._state not in (State.FAULT, State.STOPPING):
                 self.stop(reason)
         else:
             self.supervisor.fresh()
         self._last_sync_ns = self.legs.send_sync()
+        self._recent_syncs.append(self._last_sync_ns)
         if self._state in UNDER_CONTROL:
             self._command(now_ns)
         heartbeat_s = self.supervisor.heartbeat_limit(self._cycle)

@@ -140,12 +140,15 @@ class Supervisor:
         self.stale_in_a_row = 0
         self.all_stale_in_a_row = 0
 
-    def stale(self, error: StaleReadingError, cycle: int, now_ns: int) -> tuple[str | None, bool]:
+    def stale(self, error: StaleReadingError, cycle: int, now_ns: int,
+              silent: tuple[int, ...] = (1, 2, 3, 4, 5, 6)) -> tuple[str | None, bool]:
         """No fresh readings this cycle: (a stop reason or None, whether it is the host's timing).
 
         All six late right after a late cycle: the host's, ridden through. All six late while the loop is on
         time: a stall of the link (the simulator, the adapter, the receive thread), ridden through for up to
-        `all_stale_timeout_s`, then a device fault. Any other stale set: `stale_cycles` in a row, a fault.
+        `all_stale_timeout_s`, then a device fault. Any other stale set: after `stale_cycles` in a row, a fault
+        if one of `silent` (the legs that answered none of the last `stale_cycles` SYNCs) is among them; legs
+        that answer, only late, leave those cycles without a complete set and no more.
         """
         config = self.config
         if len(error.legs) == LEGS:
@@ -164,7 +167,7 @@ class Supervisor:
                 self.stall.readings_cycles += first - 1  # the cycles before it became a stall
             return reason, reason is not None
         self.stale_in_a_row += 1
-        if self.stale_in_a_row >= config.stale_cycles:
+        if self.stale_in_a_row >= config.stale_cycles and set(silent) & set(error.legs):
             return f"stale encoder data for {self.stale_in_a_row} cycles: {error}", False
         return None, False
 
