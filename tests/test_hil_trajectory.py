@@ -19,6 +19,17 @@ LIMITS = MotionLimits()
 DT = 0.002
 
 
+def assert_within_limits(poses: np.ndarray) -> None:
+    """Set-point poses sampled every DT keep the axis rate and the leg rate and acceleration limits."""
+    axis_velocity = np.abs(np.diff(poses, axis=0)) / DT
+    assert np.all(axis_velocity <= LIMITS.velocity * (1 + 1e-6) + 1e-9)
+    readings = readings_from_poses(GEOMETRY, poses)
+    leg_velocity = np.abs(np.diff(readings, axis=0)) / DT
+    leg_acceleration = np.abs(np.diff(readings, 2, axis=0)) / DT**2
+    assert leg_velocity.max(initial=0.0) <= LIMITS.leg_velocity
+    assert leg_acceleration.max(initial=0.0) <= LIMITS.leg_acceleration * 1.02  # second differences at the profile's kinks
+
+
 def sampled(move: PoseMove, dt: float = DT) -> np.ndarray:
     times = np.arange(0.0, move.duration + 2 * dt, dt)
     return np.array([move.pose_at(t) for t in times])
@@ -31,13 +42,7 @@ def test_moves_respect_axis_and_leg_limits_and_arrive(start: np.ndarray, target:
     poses = sampled(move)
     np.testing.assert_allclose(poses[0], start, atol=1e-12)
     np.testing.assert_allclose(poses[-1], target, atol=1e-12)
-    axis_velocity = np.abs(np.diff(poses, axis=0)) / DT
-    assert np.all(axis_velocity <= LIMITS.velocity * (1 + 1e-6) + 1e-9)
-    readings = readings_from_poses(GEOMETRY, poses)
-    leg_velocity = np.abs(np.diff(readings, axis=0)) / DT
-    leg_acceleration = np.abs(np.diff(readings, 2, axis=0)) / DT**2
-    assert leg_velocity.max(initial=0.0) <= LIMITS.leg_velocity
-    assert leg_acceleration.max(initial=0.0) <= LIMITS.leg_acceleration * 1.02  # second differences at the profile's kinks
+    assert_within_limits(poses)
 
 
 def test_all_axes_start_and_stop_together() -> None:
@@ -142,10 +147,4 @@ def test_braked_set_points_respect_axis_and_leg_limits(start: np.ndarray, target
     after = np.array([brake.pose_at(t) for t in np.arange(0.0, brake.duration + 3 * DT, DT)])
     poses = np.concatenate([before.reshape(-1, 6), after])
     np.testing.assert_allclose(poses[-1], brake.stop, atol=1e-12)
-    axis_velocity = np.abs(np.diff(poses, axis=0)) / DT
-    assert np.all(axis_velocity <= LIMITS.velocity * (1 + 1e-6) + 1e-9)
-    readings = readings_from_poses(GEOMETRY, poses)
-    leg_velocity = np.abs(np.diff(readings, axis=0)) / DT
-    leg_acceleration = np.abs(np.diff(readings, 2, axis=0)) / DT**2
-    assert leg_velocity.max(initial=0.0) <= LIMITS.leg_velocity
-    assert leg_acceleration.max(initial=0.0) <= LIMITS.leg_acceleration * 1.02  # as for a move, at the kinks
+    assert_within_limits(poses)
