@@ -179,9 +179,9 @@ def test_fast_slcan_reads_what_stock_slcan_reads() -> None:
     assert len(out[FastSlcanBus]) == 4
 
 
-def _read_all(master: int, size: int, timeout_s: float = 1.0) -> bytes:
+def _read_all(master: int, size: int, timeout_s: float = 1.0, until: bytes = b"") -> bytes:
     data, deadline = b"", time.monotonic() + timeout_s
-    while len(data) < size and time.monotonic() < deadline:
+    while (len(data) < size or not data.endswith(until)) and time.monotonic() < deadline:
         with contextlib.suppress(BlockingIOError):
             data += os.read(master, 4096)
     return data
@@ -196,7 +196,8 @@ def test_setpoints_over_fast_slcan_are_one_write_of_what_stock_slcan_sends(monke
         tty.setraw(slave)
         os.set_blocking(master, False)
         with cls(channel=os.ttyname(slave), bitrate=1_000_000, sleep_after_open=0) as bus:
-            _read_all(master, 1, timeout_s=0.2)  # the bitrate and open commands
+            opening = _read_all(master, 1, timeout_s=5.0, until=b"O\rO\r")  # close, bitrate, open
+            assert opening.endswith(b"O\rO\r"), opening
             port_fd = bus.serialPortOrig.fd
             assert port_fd is not None
             calls: list[int] = []

@@ -15,8 +15,9 @@ import pytest
 from drivers import CMM, HeartbeatLost, LegNetwork, NodeFault, StaleReadingError
 from drivers import can_protocol as cp
 from tests.transports import Rig
+from tests.vcan_guest import scaled_s
 
-LIVE_S = 5.0  # how long a wait that must succeed may take: a liveness bound, not a timing figure
+LIVE_S = scaled_s(5.0)  # how long a wait that must succeed may take: a liveness bound, not a timing figure
 
 
 @pytest.fixture
@@ -25,9 +26,9 @@ def legs(rig: Rig) -> Iterator[LegNetwork]:
     rig.call("clear_faults")
     with rig.open_bus() as bus, LegNetwork(bus) as net:
         net.reset_nodes()
-        net.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, 2.0)
+        net.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, LIVE_S)
         net.start_nodes()
-        net.wait_nmt_state(cp.NMTState.OPERATIONAL, 2.0)
+        net.wait_nmt_state(cp.NMTState.OPERATIONAL, LIVE_S)
         yield net
         net.disable()
     rig.call("clear_faults")
@@ -160,22 +161,23 @@ def test_dropped_and_frozen_encoders_are_stale(rig: Rig, legs: LegNetwork) -> No
 
 
 def test_heartbeat_loss_is_reported(rig: Rig, legs: LegNetwork) -> None:
-    legs.check_health(max_heartbeat_age_s=0.35)
+    max_age_s = scaled_s(0.35)  # heartbeats every 0.1 s
+    legs.check_health(max_heartbeat_age_s=max_age_s)
     rig.call("stop_heartbeat", 0x14)
-    time.sleep(0.4)
+    time.sleep(max_age_s + scaled_s(0.05))
     with pytest.raises(HeartbeatLost) as err:
-        legs.check_health(max_heartbeat_age_s=0.35)
+        legs.check_health(max_heartbeat_age_s=max_age_s)
     assert err.value.node_id == 0x14
     rig.call("stop_heartbeat", 0x14, False)
-    time.sleep(0.15)
-    legs.check_health(max_heartbeat_age_s=0.35)
+    time.sleep(scaled_s(0.15))
+    legs.check_health(max_heartbeat_age_s=max_age_s)
 
 
 def test_emcy_faults_a_drive_until_reset(rig: Rig, legs: LegNetwork) -> None:
     legs.enable()
-    legs.wait_drive_state(cp.DriveState.ACTIVE, 1.0)
+    legs.wait_drive_state(cp.DriveState.ACTIVE, LIVE_S)
     rig.call("send_emcy", 0x12, 0x5000, 0x01)
-    legs.wait_drive_state(cp.DriveState.FAULT, 1.0, legs=[2])
+    legs.wait_drive_state(cp.DriveState.FAULT, LIVE_S, legs=[2])
     with pytest.raises(NodeFault, match="leg 2"):
         legs.wait_drive_state(cp.DriveState.ACTIVE, 0.1)
     time.sleep(0.01)  # the EMCY follows the status TPDO
@@ -185,7 +187,7 @@ def test_emcy_faults_a_drive_until_reset(rig: Rig, legs: LegNetwork) -> None:
     with pytest.raises(NodeFault):
         legs.check_health()
     legs.reset_faults()
-    legs.wait_drive_state(cp.DriveState.DISABLED, 1.0)
+    legs.wait_drive_state(cp.DriveState.DISABLED, LIVE_S)
     time.sleep(0.02)
     legs.check_health()  # the reset EMCY (code 0) cleared it
 
@@ -226,7 +228,7 @@ def test_cmm_balls_match_the_true_pose_within_noise(rig: Rig) -> None:
     from kinematics import default_geometry_path, load_geometry, rotation_matrix
 
     nominal = load_geometry(default_geometry_path())
-    with CMM(rig.endpoints["cmm_port"], timeout_s=2.0) as cmm:
+    with CMM(rig.endpoints["cmm_port"], timeout_s=scaled_s(2.0)) as cmm:
         assert cmm.identify().startswith("SIMCMM")
         m = cmm.measure()
     truth = rig.call("true_balls")
@@ -246,7 +248,7 @@ def test_cmm_balls_match_the_true_pose_within_noise(rig: Rig) -> None:
 
 
 def test_cmm_rejects_spoiled_lines_and_recovers(rig: Rig) -> None:
-    with CMM(rig.endpoints["cmm_port"], timeout_s=2.0, retries=1) as cmm:
+    with CMM(rig.endpoints["cmm_port"], timeout_s=scaled_s(2.0), retries=1) as cmm:
         rig.call("cmm_fault", corrupt=1, truncate=1, garbage=1, overlong=1)
         m = cmm.measure()  # first answer loses two ball lines, the retry is clean
         assert len(m.balls) == len(rig.endpoints["ball_ids"])
@@ -267,12 +269,12 @@ def test_plain_python_can_client_gets_six_tpdos_after_sync(rig: Rig) -> None:
     """No project code on the host side: NMT start and SYNC by hand, six encoder TPDOs come back."""
     with rig.open_bus() as bus:
         bus.send(can.Message(arbitration_id=0, data=[0x01, 0x00], is_extended_id=False))
-        time.sleep(0.05)
+        time.sleep(scaled_s(0.05))
         while bus.recv(timeout=0.0) is not None:
             pass
         bus.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
         seen: dict[int, bytes] = {}
-        deadline = time.monotonic() + 0.5
+        deadline = time.monotonic() + scaled_s(0.5)
         while len(seen) < 6 and time.monotonic() < deadline:
             msg = bus.recv(timeout=0.05)
             if msg is not None and 0x181 <= msg.arbitration_id <= 0x186:

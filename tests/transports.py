@@ -15,7 +15,7 @@ import os
 import subprocess
 import sys
 import tempfile
-from typing import Any
+from typing import IO, Any
 
 import can
 
@@ -23,6 +23,7 @@ from drivers.slcan import FastSlcanBus
 from sim_backend.plant import PlantConfig
 from sim_backend.simulator import SimConfig, Simulator, control_call
 from tests.helpers import REPO_ROOT
+from tests.vcan_guest import scaled_s
 
 CMM_TIME_S = 0.1
 
@@ -77,36 +78,52 @@ class VirtualRig(InProcessRig):
                                    plant=PlantConfig(cmm_time_s=CMM_TIME_S)))
 
 
+_SIM_STDERR: dict[int, IO[str]] = {}  # pid -> the sim's stderr, a file (the sim never blocks on its log)
+
+
 def start_sim_process(*extra: str) -> tuple[subprocess.Popen[str], dict[str, Any]]:
     """`stewart sim` in its own process with the control channel; returns it and its endpoints."""
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    with tempfile.TemporaryFile("w+") as errors:  # a file, not a pipe: the sim never blocks on its log
-        proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "sim", "--control-stdin", *extra],
-                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=errors, text=True,
-                                cwd=REPO_ROOT, env=env)
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
-        if not line:
-            proc.kill()
-            proc.wait()
-            errors.seek(0)
-            raise RuntimeError(f"stewart sim did not start: {errors.read()}")
+    errors = tempfile.TemporaryFile("w+")  # noqa: SIM115 - open while the sim runs; _sim_stderr closes it
+    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "sim", "--control-stdin", *extra],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=errors, text=True,
+                            cwd=REPO_ROOT, env=env)
+    _SIM_STDERR[proc.pid] = errors
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    if not line:
+        proc.kill()
+        proc.wait()
+        raise RuntimeError(f"stewart sim did not start: {_sim_stderr(proc)}")
     return proc, json.loads(line)
 
 
+def _sim_stderr(proc: subprocess.Popen[str]) -> str:
+    """What the sim process wrote to stderr, and the file closed."""
+    errors = _SIM_STDERR.pop(proc.pid, None)
+    if errors is None:
+        return ""
+    with errors:
+        errors.seek(0)
+        return errors.read()
+
+
 def stop_sim_process(proc: subprocess.Popen[str]) -> int:
-    """Close its stdin (the sim stops) and reap it; returns the exit code."""
+    """Close its stdin (the sim stops) and reap it; returns the exit code. A sim that does not stop within
+    10 s (times the guest's timing factor) is killed, and the error carries what it wrote to stderr."""
     assert proc.stdin is not None
     proc.stdin.close()
     try:
-        return proc.wait(timeout=10)
+        return proc.wait(timeout=scaled_s(10.0))
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
-        raise
+        raise RuntimeError(f"stewart sim did not stop within {scaled_s(10.0):g} s of its stdin closing; "
+                           f"its stderr: {_sim_stderr(proc)!r}") from None
     finally:
         if proc.stdout is not None:
             proc.stdout.close()
+        _sim_stderr(proc)
 
 
 class ProcessRig(Rig):
