@@ -27,7 +27,7 @@ from drivers.cmm import CMM, CMMMeasurement
 from drivers.errors import CMMError, DriverError
 from hil import logformat as fmt
 from hil.controller import Controller, ControllerError, State
-from hil.logwriter import LogWriter
+from hil.logwriter import QueuedLog
 from hil.states import Logger
 from kinematics import Geometry, LimitError
 from kinematics.pose import Pose, Poses, pose_to_display
@@ -263,7 +263,7 @@ def resume_log(path: str | os.PathLike[str]) -> tuple[fmt.LogContents, Path]:
     return contents, aside
 
 
-def carry_over(contents: fmt.LogContents, log: LogWriter) -> set[int]:
+def carry_over(contents: fmt.LogContents, log: QueuedLog) -> set[int]:
     """Copy the samples of an interrupted log into the new one; returns their pose ids."""
     done: set[int] = set()
     for message in contents.topic(fmt.TOPIC_SAMPLES):

@@ -146,18 +146,22 @@ def stamp(time_ns: int) -> dict[str, int]:
 
 def pose_in_frame(pose: Pose, time_ns: int, frame_id: str = BASE_FRAME) -> dict[str, Any]:
     """A foxglove.PoseInFrame (metres, quaternion) for a pose in mm and rad."""
-    q = quaternion_from_euler(pose[3:])
+    x, y, z, qx, qy, qz, qw = _metres_and_quaternion(pose)
     return {"timestamp": stamp(time_ns), "frame_id": frame_id, "pose": {
-        "position": {"x": pose[0] / 1000.0, "y": pose[1] / 1000.0, "z": pose[2] / 1000.0},
-        "orientation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}}}
+        "position": {"x": x, "y": y, "z": z}, "orientation": {"x": qx, "y": qy, "z": qz, "w": qw}}}
 
 
 def frame_transform(pose: Pose, time_ns: int, child_frame: str = PLATFORM_FRAME) -> dict[str, Any]:
     """A foxglove.FrameTransform base -> `child_frame` (metres, quaternion) for a pose in mm and rad."""
-    q = quaternion_from_euler(pose[3:])
+    x, y, z, qx, qy, qz, qw = _metres_and_quaternion(pose)
     return {"timestamp": stamp(time_ns), "parent_frame_id": BASE_FRAME, "child_frame_id": child_frame,
-            "translation": {"x": pose[0] / 1000.0, "y": pose[1] / 1000.0, "z": pose[2] / 1000.0},
-            "rotation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}}
+            "translation": {"x": x, "y": y, "z": z}, "rotation": {"x": qx, "y": qy, "z": qz, "w": qw}}
+
+
+def _metres_and_quaternion(pose: Pose) -> list[float]:
+    """x, y, z in m and the quaternion x, y, z, w of a pose in mm and rad, as Python floats (cheap to hand over)."""
+    pose = np.asarray(pose, dtype=np.float64)
+    return [*(pose[:3] / 1000.0).tolist(), *quaternion_from_euler(pose[3:]).tolist()]
 
 
 def log_event(message: str, time_ns: int, level: int = LOG_INFO, name: str = "stewart") -> dict[str, Any]:

@@ -7,7 +7,8 @@ dropped and counted, and the count is logged as an event once the writer catches
 
 `log()` appends to a deque (atomic, no lock, no wake-up) and the writer drains it every `drain_interval_s`
 (10 ms): a `queue.Queue` woke the writer thread for every message, ~4000 hand-overs of the interpreter lock
-a second between it and the control loop at 500 Hz.
+a second between it and the control loop at 500 Hz. The queue front is `QueuedLog`; `stewart run` writes
+through hil.logprocess.ProcessLogWriter, which runs this writer in a process of its own.
 """
 
 from __future__ import annotations
@@ -27,24 +28,17 @@ from hil.realtime import drop_realtime_for_this_thread
 
 logger = logging.getLogger(__name__)
 _STOP = object()
+METADATA = "__metadata__"  # the topic of a queued metadata record
 
 
-class LogWriter:
-    """Writes JSON messages to an MCAP file or stream off the caller's thread."""
+class QueuedLog:
+    """The front of a log writer, on the caller's thread: `log()` appends to a bounded deque and never blocks;
+    a subclass drains it (LogWriter: into an MCAP file on a thread; hil.logprocess: to a writer process)."""
 
-    def __init__(self, output: str | os.PathLike[str] | IO[bytes], *, queue_size: int = 200_000,
-                 flush_interval_s: float = 0.5, chunk_size: int = 256 * 1024,
-                 metadata: Mapping[str, Mapping[str, str]] | None = None, drain_interval_s: float = 0.01) -> None:
-        self._owns_stream = isinstance(output, str | os.PathLike)
-        self._stream: IO[bytes] = open(output, "wb") if isinstance(output, str | os.PathLike) else output  # noqa: SIM115
-        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._writer.start(profile=fmt.PROFILE, library=f"stewart-hil/{software_version()}")
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
+    def __init__(self, queue_size: int, drain_interval_s: float) -> None:
         self._queue: deque[Any] = deque()
         self._queue_size = queue_size
         self._wake = threading.Event()  # set by finish() and by a waiting log(): drain now
-        self._flush_interval_s = flush_interval_s
         self._drain_interval_s = drain_interval_s
         self._lock = threading.Lock()
         self._finished = False
@@ -52,17 +46,6 @@ class LogWriter:
         self._dropped_reported = 0
         self.written = 0
         self.error: BaseException | None = None
-        for name, record in (metadata or {}).items():
-            self._writer.add_metadata(name, dict(record))
-        self._stream.flush()  # a valid (header-only) MCAP file from the start
-        self._thread = threading.Thread(target=self._run, name="stewart-log-writer", daemon=True)
-        self._thread.start()
-
-    def __enter__(self) -> LogWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.finish()
 
     def log(self, topic: str, payload: Mapping[str, Any] | bytes, log_time_ns: int | None = None,
             wait_s: float = 0.0) -> bool:
@@ -94,19 +77,63 @@ class LogWriter:
 
     def metadata(self, name: str, record: Mapping[str, object]) -> None:
         """Queue a metadata record; values are written as strings."""
-        self._queue.append(("__metadata__", 0, (name, {str(k): str(v) for k, v in record.items()})))
+        self._queue.append((METADATA, 0, (name, {str(k): str(v) for k, v in record.items()})))
 
     @property
     def pending(self) -> int:
         """Messages queued but not yet written."""
         return len(self._queue)
 
-    def finish(self) -> None:
-        """Write everything queued, the summary and the footer, and close the file; safe to call twice."""
+    def _mark_finished(self) -> bool:
+        """True for the first caller of finish(); the drain is told to stop after what is queued."""
         with self._lock:
             if self._finished:
-                return
+                return False
             self._finished = True
+        return True
+
+    def _drops_event(self, force: bool = False) -> tuple[str, int, dict[str, Any]] | None:
+        """The event that reports messages dropped since the last report (once the queue has room again)."""
+        dropped = self.dropped
+        if dropped > self._dropped_reported and (force or len(self._queue) < self._queue_size // 2):
+            now = time.time_ns()
+            text = f"log writer dropped {dropped - self._dropped_reported} messages under back-pressure ({dropped} in all)"
+            logger.warning(text)
+            self._dropped_reported = dropped
+            return fmt.TOPIC_EVENTS, now, fmt.log_event(text, now, fmt.LOG_WARNING)
+        return None
+
+
+class LogWriter(QueuedLog):
+    """Writes JSON messages to an MCAP file or stream off the caller's thread."""
+
+    def __init__(self, output: str | os.PathLike[str] | IO[bytes], *, queue_size: int = 200_000,
+                 flush_interval_s: float = 0.5, chunk_size: int = 256 * 1024,
+                 metadata: Mapping[str, Mapping[str, str]] | None = None, drain_interval_s: float = 0.01) -> None:
+        super().__init__(queue_size, drain_interval_s)
+        self._owns_stream = isinstance(output, str | os.PathLike)
+        self._stream: IO[bytes] = open(output, "wb") if isinstance(output, str | os.PathLike) else output  # noqa: SIM115
+        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile=fmt.PROFILE, library=f"stewart-hil/{software_version()}")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._flush_interval_s = flush_interval_s
+        for name, record in (metadata or {}).items():
+            self._writer.add_metadata(name, dict(record))
+        self._stream.flush()  # a valid (header-only) MCAP file from the start
+        self._thread = threading.Thread(target=self._run, name="stewart-log-writer", daemon=True)
+        self._thread.start()
+
+    def __enter__(self) -> LogWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.finish()
+
+    def finish(self) -> None:
+        """Write everything queued, the summary and the footer, and close the file; safe to call twice."""
+        if not self._mark_finished():
+            return
         if self._thread.is_alive():
             self._queue.append(_STOP)
             self._wake.set()
@@ -136,7 +163,7 @@ class LogWriter:
 
     def _write(self, item: Any) -> None:
         topic, log_time, payload = item
-        if topic == "__metadata__":
+        if topic == METADATA:
             self._writer.add_metadata(*payload)
             return
         try:
@@ -149,13 +176,9 @@ class LogWriter:
         self.written += 1
 
     def _report_drops(self, force: bool = False) -> None:
-        dropped = self.dropped
-        if dropped > self._dropped_reported and (force or len(self._queue) < self._queue_size // 2):
-            now = time.time_ns()
-            text = f"log writer dropped {dropped - self._dropped_reported} messages under back-pressure ({dropped} in all)"
-            self._write((fmt.TOPIC_EVENTS, now, fmt.log_event(text, now, fmt.LOG_WARNING)))
-            logger.warning(text)
-            self._dropped_reported = dropped
+        item = self._drops_event(force)
+        if item is not None:
+            self._write(item)
 
     def _run(self) -> None:
         drop_realtime_for_this_thread()  # bulk JSON and compression must never hold a core at RT priority

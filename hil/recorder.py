@@ -1,6 +1,6 @@
 """The recorder: turns what a cycle saw and did into log messages, and collects the CAN frames.
 
-It only queues (hil.logwriter.LogWriter: encoding, compression and the file are the writer's, off the loop);
+It only queues (hil.logprocess.ProcessLogWriter: encoding, compression and the file are another process's);
 with no log every call is a no-op. Frames come from the leg network's frame tap on its receive thread and on
 the sender's thread; list appends and swaps are atomic, so no lock is taken for them.
 """

@@ -29,7 +29,8 @@ from hil.campaign import (
     run_campaign,
 )
 from hil.controller import Controller, ControllerConfig
-from hil.logwriter import LogWriter, software_version
+from hil.logprocess import ProcessLogWriter
+from hil.logwriter import software_version
 from hil.session import Endpoints, open_hardware
 from hil.trajectory import check_target
 from hil.viewer import SCENE_RATE_HZ, LiveView, LogFanout, ScenePublisher
@@ -149,7 +150,7 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
         fmt.META_CAMPAIGN: {"poses_csv": poses_csv_text(poses, pose_ids), "count": str(len(poses))},
     }
     stop = threading.Event()
-    with LogWriter(output, metadata=metadata) as writer:
+    with ProcessLogWriter(output, metadata=metadata) as writer:  # the writing off this process's lock
         log = LogFanout(writer, live)
         if previous is not None:
             carried = carry_over(previous, writer)

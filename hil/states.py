@@ -106,7 +106,7 @@ class LoopStats:
 
 
 class Logger(Protocol):
-    """What the controller and the campaign need of a log (hil.logwriter.LogWriter, hil.viewer.LogFanout)."""
+    """What the controller and the campaign need of a log (hil.logwriter.QueuedLog and its writers, hil.viewer.LogFanout)."""
 
     @property
     def error(self) -> BaseException | None: ...  # why the writer stopped, if it did

@@ -1,18 +1,26 @@
-"""The MCAP writer: round trip through BytesIO and a file, idempotent finish, time flushes, back-pressure."""
+"""The MCAP writer: round trip through BytesIO and a file, idempotent finish, time flushes, back-pressure; the
+writer process: round trip, bad payloads, a file it cannot open, and the log after a SIGKILL of its parent."""
 
 from __future__ import annotations
 
 import io
 import json
+import os
+import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
+import pytest
 from mcap.reader import make_reader
 
 from hil import logformat as fmt
+from hil.logprocess import ProcessLogWriter
 from hil.logwriter import LogWriter
+from tests.helpers import REPO_ROOT
 
 
 def test_round_trip_through_bytesio_with_schemas_and_metadata() -> None:
@@ -94,3 +102,71 @@ def test_a_payload_that_cannot_be_encoded_costs_that_message_only() -> None:
     assert writer.error is None and writer.dropped == 1 and writer.written >= 1
     buffer.seek(0)
     assert [json.loads(m[2].data)["t_ns"] for m in make_reader(buffer).iter_messages(topics=[fmt.TOPIC_SETPOINTS])] == [1]
+
+
+def test_writer_process_round_trip_and_bad_payloads_cost_only_themselves(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    with ProcessLogWriter(path, metadata={fmt.META_SOFTWARE: {"name": "stewart-hil"}}) as writer:
+        for i in range(5000):
+            writer.log(fmt.TOPIC_READINGS, {"t_ns": i, "readings_mm": [float(i)] * 6, "age_ns": [0] * 6})
+        writer.log(fmt.TOPIC_EVENTS, {"message": lambda: None})  # cannot be handed over (pickled)
+        writer.log(fmt.TOPIC_EVENTS, {"message": {1, 2}})  # handed over, cannot be written as JSON
+        writer.event("hello")
+        writer.metadata(fmt.META_CONFIG, {"rate_hz": 500})
+    writer.finish()  # idempotent
+    assert writer.error is None and writer.dropped == 2
+    contents = fmt.read_log(path)
+    assert contents.complete
+    assert [m.payload["t_ns"] for m in contents.topic(fmt.TOPIC_READINGS)] == list(range(5000))
+    assert "hello" in [m.payload["message"] for m in contents.topic(fmt.TOPIC_EVENTS)]
+    with path.open("rb") as stream:
+        metadata = {m.name: m.metadata for m in make_reader(stream).iter_metadata()}
+    assert metadata[fmt.META_SOFTWARE] == {"name": "stewart-hil"} and metadata[fmt.META_CONFIG] == {"rate_hz": "500"}
+
+
+def test_writer_process_that_cannot_open_the_file_is_an_error_naming_it(tmp_path: Path) -> None:
+    missing = tmp_path / "no-such-folder" / "run.mcap"
+    with pytest.raises(OSError, match=r"no-such-folder/run\.mcap"):
+        ProcessLogWriter(missing)
+
+
+CONTROL_PROCESS = """
+import sys, time
+from hil import logformat as fmt
+from hil.logprocess import ProcessLogWriter
+writer = ProcessLogWriter(sys.argv[1], flush_interval_s=0.5)
+for i in range(2000):
+    writer.log(fmt.TOPIC_READINGS, {"t_ns": i, "readings_mm": [float(i)] * 6, "age_ns": [0] * 6})
+while writer.pending:
+    time.sleep(0.01)
+time.sleep(0.05)  # the last batch is in the pipe
+print(writer.writer_pid, flush=True)
+time.sleep(60)
+"""
+
+
+def test_the_log_survives_a_sigkill_of_the_control_process_with_its_footer(tmp_path: Path) -> None:
+    """The writer process reads the end of its pipe when its parent dies and finishes the file; SIGINT (the
+    operator's Ctrl-C, sent to the whole process group) is not its to act on."""
+    path = tmp_path / "killed.mcap"
+    parent = subprocess.Popen([sys.executable, "-c", CONTROL_PROCESS, str(path)], stdout=subprocess.PIPE, text=True,
+                              cwd=REPO_ROOT)
+    try:
+        assert parent.stdout is not None
+        writer_pid = int(parent.stdout.readline())
+        os.kill(writer_pid, signal.SIGINT)
+        time.sleep(0.2)
+        assert Path(f"/proc/{writer_pid}").exists(), "the writer process ended on SIGINT"
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(10)
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline and Path(f"/proc/{writer_pid}").exists():
+            time.sleep(0.05)
+        assert not Path(f"/proc/{writer_pid}").exists(), "the writer process outlived the end of its pipe"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait()
+    contents = fmt.read_log(path)
+    assert contents.complete  # footer and summary: the writer finished the file
+    assert [m.payload["t_ns"] for m in contents.topic(fmt.TOPIC_READINGS)] == list(range(2000))

@@ -1,10 +1,11 @@
 """Reliability, SIGKILL mid-campaign then `stewart run --resume`: every pose exactly once, loss measured.
 
 `stewart run --sim` runs in its own process (with its simulator as a child process); the test waits until
-the log on disk shows a few samples, kills the run with SIGKILL (no handler runs, no footer is written),
-then resumes. Samples lost = samples the run had taken (its progress bar, on stderr) minus samples recovered
-from the killed log; seconds lost = kill time minus the last message recovered. The embedded simulator must
-not outlive its killed parent.
+the log on disk shows a few samples, kills the run with SIGKILL (no handler of its own runs; its log writer
+process reads the end of its pipe and closes the file with its footer), then resumes. Samples lost = samples
+the run had taken (its progress bar, on stderr) minus samples recovered from the killed log; seconds lost =
+kill time minus the last message recovered. Neither the embedded simulator nor the writer process may outlive
+their killed parent.
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ def kill_mid_campaign(poses: Path, log: Path, stderr_path: Path, after_samples: 
         deadline = time.monotonic() + 120
         sim: list[int] = []
         while time.monotonic() < deadline and process.poll() is None:
-            sim = sim or children_of(process.pid)
+            sim = sim if len(sim) == 2 else children_of(process.pid)
             if log.exists() and len(fmt.read_log(log, [fmt.TOPIC_SAMPLES]).topic(fmt.TOPIC_SAMPLES)) >= after_samples:
                 break
             time.sleep(0.05)
@@ -77,14 +78,14 @@ def kill_mid_campaign(poses: Path, log: Path, stderr_path: Path, after_samples: 
         killed_ns = time.time_ns()
         os.kill(process.pid, signal.SIGKILL)
         process.wait(10)
-        assert sim, "the run had no simulator child"
+        assert len(sim) == 2, f"the run has not its simulator and log writer children: {sim}"
         orphan_gone = all(wait_gone(pid, 10.0) for pid in sim)
     finally:
         if process.poll() is None:
             process.kill()
             process.wait(10)
     contents = fmt.read_log(log)
-    assert not contents.complete  # no footer: the writer never finished
+    assert contents.complete  # the writer process finished the file after its parent died
     recovered = len(contents.topic(fmt.TOPIC_SAMPLES))
     progress = [int(n) for n in re.findall(r"(\d+)/8 ", stderr_path.read_text())]
     taken = max(progress, default=recovered)
@@ -100,7 +101,7 @@ def test_sigkill_mid_campaign_then_resume_gives_every_pose_exactly_once(tmp_path
     log = tmp_path / "run.mcap"
     figures = kill_mid_campaign(poses, log, tmp_path / "run.err", after_samples=3)
     assert figures["recovered"] >= 3 and figures["samples_lost"] <= 1, figures
-    assert figures["orphan_gone"], "the embedded simulator outlived its SIGKILLed parent"
+    assert figures["orphan_gone"], "the embedded simulator or the log writer outlived its SIGKILLed parent"
     result = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--sim", "--resume", str(log), "--poses",
                              str(poses), "--no-progress", *OPTIONS], capture_output=True, text=True, timeout=240,
                             cwd=REPO_ROOT)

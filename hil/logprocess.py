@@ -1,0 +1,223 @@
+"""The MCAP writer in a process of its own, so that logging costs the control process almost nothing.
+
+In one process, the writer thread's JSON encoding and MCAP records (about 190 µs of interpreter time per
+500 Hz cycle) compete with the control loop for the interpreter lock. Here the control process keeps only
+the queue (`QueuedLog`: `log()` appends, never blocks) and a sender thread that pickles everything queued
+every 10 ms into one pipe message (about 15 µs per cycle); `python -m hil.logprocess` unpickles it into a
+`LogWriter` (JSON, zstd, fsync every `flush_interval_s`).
+
+The log survives its writer's parent: when the control process dies, even by SIGKILL, the writer process
+reads the end of its pipe and closes the file with its footer. It ignores SIGINT (the operator's Ctrl-C is
+the controller's to handle) and finishes the file on SIGTERM. Drops are counted on both sides and logged.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import pickle
+import select
+import signal
+import struct
+import subprocess
+import sys
+import threading
+from collections.abc import Mapping
+from types import FrameType
+from typing import IO, Any
+
+from hil.logwriter import _STOP, METADATA, LogWriter, QueuedLog
+from hil.realtime import drop_realtime_for_this_thread
+
+logger = logging.getLogger(__name__)
+
+START_TIMEOUT_S = 30.0  # a spawned interpreter imports mcap and numpy first
+
+
+class LogProcessError(RuntimeError):
+    """The writer process did not start, or ended before the log was finished."""
+
+
+class ProcessLogWriter(QueuedLog):
+    """LogWriter's interface, with the writing in a process of its own; for logs that go to a file.
+
+    `written` counts the messages handed to the writer process, and after `finish()` those it wrote;
+    `dropped` adds the ones it could not write (e.g. not JSON-encodable) to the ones this side dropped.
+    """
+
+    def __init__(self, output: str | os.PathLike[str], *, queue_size: int = 200_000, flush_interval_s: float = 0.5,
+                 chunk_size: int = 256 * 1024, metadata: Mapping[str, Mapping[str, str]] | None = None,
+                 drain_interval_s: float = 0.01) -> None:
+        super().__init__(queue_size, drain_interval_s)
+        # its own interpreter, not a fork of a process with threads and an open bus, nor a re-run of __main__
+        self._process = subprocess.Popen([sys.executable, "-m", "hil.logprocess"], stdin=subprocess.PIPE,
+                                         stdout=subprocess.PIPE, cwd=os.path.dirname(os.path.dirname(__file__)))
+        assert self._process.stdin is not None and self._process.stdout is not None
+        self._pipe, self._replies = self._process.stdin, self._process.stdout
+        options = {"path": os.path.abspath(output), "flush_interval_s": flush_interval_s, "chunk_size": chunk_size,
+                   "metadata": {name: dict(record) for name, record in (metadata or {}).items()}}
+        with contextlib.suppress(OSError):  # if it did not start, the reply says so
+            self._write_frame(pickle.dumps(options, protocol=pickle.HIGHEST_PROTOCOL))
+        reply = self._reply(START_TIMEOUT_S, "start")
+        if reply["kind"] == "error":
+            self._process.wait(5.0)
+            raise OSError(reply["message"])
+        self._thread = threading.Thread(target=self._run, name="stewart-log-sender", daemon=True)
+        self._thread.start()
+
+    def __enter__(self) -> ProcessLogWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.finish()
+
+    @property
+    def writer_pid(self) -> int:
+        """The process id of the writer process."""
+        return self._process.pid
+
+    def _write_frame(self, data: bytes) -> None:
+        self._pipe.write(struct.pack("<I", len(data)) + data)
+        self._pipe.flush()
+
+    def _reply(self, timeout_s: float | None, what: str) -> dict[str, Any]:
+        if timeout_s is None or select.select([self._replies], [], [], timeout_s)[0]:
+            line = self._replies.readline()
+            if line:
+                reply: dict[str, Any] = json.loads(line)
+                return reply
+        if self._process.poll() is None:
+            self._process.kill()
+        self._process.wait()
+        raise LogProcessError(f"the log writer process did not {what} (exit code {self._process.returncode}); "
+                              "its error, if it printed one, is above")
+
+    def finish(self) -> None:
+        """Hand over everything queued; the writer process writes it, the summary and the footer, and ends."""
+        if not self._mark_finished():
+            return
+        if self._thread.is_alive():
+            self._queue.append(_STOP)
+            self._wake.set()
+        self._thread.join()
+        with contextlib.suppress(OSError):
+            self._pipe.close()  # the writer process reads to the end, finishes the file and reports
+        try:
+            report = self._reply(None, "finish the log")
+        except LogProcessError as exc:
+            self.error = self.error or exc
+            logger.error("%s", exc)
+        else:
+            self.written = int(report["written"])
+            self.dropped += int(report["dropped"])
+            if report["error"]:
+                self.error = LogProcessError(report["error"])
+        finally:
+            self._process.wait()
+            self._replies.close()
+
+    def _send(self, batch: list[Any]) -> None:
+        try:
+            data = pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception:  # one bad payload costs that message, never the batch
+            kept = []
+            for item in batch:
+                try:
+                    pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
+                except Exception:
+                    self.dropped += 1
+                    logger.exception("message on %s could not be handed to the log writer; dropped", item[0])
+                else:
+                    kept.append(item)
+            data = pickle.dumps(kept, protocol=pickle.HIGHEST_PROTOCOL)
+        self._write_frame(data)
+        self.written += len(batch)
+
+    def _run(self) -> None:
+        drop_realtime_for_this_thread()
+        queue = self._queue
+        try:
+            while True:
+                self._wake.wait(self._drain_interval_s)
+                self._wake.clear()
+                batch, stop = [], False
+                while queue:
+                    item = queue.popleft()
+                    if item is _STOP:
+                        stop = True
+                        break
+                    batch.append(item)
+                drops = self._drops_event(force=stop)
+                if drops is not None:
+                    batch.append(drops)
+                if batch:
+                    self._send(batch)
+                if stop:
+                    return
+        except BaseException as error:  # the writer process is gone: keep why, log() then returns False
+            self.error = error
+            logger.exception("the log writer process cannot be reached; further messages are dropped")
+
+
+class _Terminated(Exception):
+    """SIGTERM in the writer process: finish the file, then end."""
+
+
+def _on_sigterm(signum: int, frame: FrameType | None) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: the footer is being written
+    raise _Terminated
+
+
+def _read_frame(stream: IO[bytes]) -> bytes | None:
+    """One length-prefixed frame, or None at the end of the pipe."""
+    header = stream.read(4)
+    if len(header) < 4:
+        return None
+    (size,) = struct.unpack("<I", header)
+    data = stream.read(size)
+    return data if len(data) == size else None
+
+
+def _reply_line(stream: IO[bytes], **reply: Any) -> None:
+    with contextlib.suppress(OSError):  # nobody listens any more: the parent died
+        stream.write(json.dumps(reply).encode() + b"\n")
+        stream.flush()
+
+
+def main() -> int:
+    """The writer process: frames from stdin into a LogWriter until stdin ends, then a report on stdout."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    drop_realtime_for_this_thread()
+    messages, replies = sys.stdin.buffer, sys.stdout.buffer
+    first = _read_frame(messages)
+    if first is None:
+        return 2
+    options = pickle.loads(first)
+    try:
+        writer = LogWriter(options["path"], flush_interval_s=options["flush_interval_s"],
+                           chunk_size=options["chunk_size"], metadata=options["metadata"])
+    except OSError as exc:
+        _reply_line(replies, kind="error", message=f"cannot write the log {options['path']}: {exc}")
+        return 1
+    _reply_line(replies, kind="ready")
+    try:
+        with writer:
+            while (frame := _read_frame(messages)) is not None:  # None: finish(), or the parent died
+                for topic, log_time_ns, payload in pickle.loads(frame):
+                    if topic == METADATA:
+                        writer.metadata(*payload)
+                    else:
+                        writer.log(topic, payload, log_time_ns, wait_s=60.0)
+    except _Terminated:
+        pass
+    error = writer.error
+    _reply_line(replies, kind="done", written=writer.written, dropped=writer.dropped,
+                error=f"{type(error).__name__}: {error}" if error is not None else "")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
