@@ -19,6 +19,7 @@ from mcap.writer import Writer
 
 from hil import logformat as fmt
 from hil.controller import Controller, ControllerConfig
+from hil.logprocess import ProcessLogWriter
 from hil.logwriter import LogWriter
 from hil.realtime import DEFAULT_PRIORITY, enable_realtime
 from hil.session import SimProcess, open_hardware
@@ -29,6 +30,8 @@ LOOP_SECONDS = float(os.environ.get("STEWART_BENCH_LOOP_S", "60"))
 BARE_SECONDS = float(os.environ.get("STEWART_BENCH_BARE_S", "30"))
 LOOP_REPEATS = int(os.environ.get("STEWART_BENCH_LOOP_REPEATS", "3"))
 RATE_HZ = 500.0  # of the loop and of the empty loops that measure the machine
+# "process" (what `stewart run` uses: hil.logprocess) or "thread" (hil.logwriter in the control process)
+LOG_WRITER = os.environ.get("STEWART_BENCH_LOG_WRITER", "process")
 CAMPAIGNS = int(os.environ.get("STEWART_BENCH_CAMPAIGNS", "10"))
 BUSY_BESIDE = os.environ.get("STEWART_BENCH_BUSY", "") not in ("", "0")  # a busy loop beside the campaigns
 KEEP_FAILED = os.environ.get("STEWART_BENCH_KEEP_FAILED", "")  # a folder for the logs of campaigns that stopped
@@ -90,14 +93,15 @@ def machine_floor() -> dict[str, float]:
 
 def loop_once(rate_hz: float = RATE_HZ) -> dict[str, float]:
     """One run: 30 s of the empty loop (the machine's own floor), then 60 s of the loop at `rate_hz`, moving,
-    logging everything, sim over slcan-pty in its own process. Keys for 500 Hz; `loop_1khz` renames them."""
+    logging everything (through `STEWART_BENCH_LOG_WRITER`: the writer process, or a thread), sim over
+    slcan-pty in its own process. Keys for 500 Hz; `loop_1khz` renames them."""
     geometry = load_geometry(default_geometry_path())
     scheduling = enable_realtime(DEFAULT_PRIORITY)
     bare_p99, bare_overrun = bare_loop(BARE_SECONDS, rate_hz)
     with tempfile.TemporaryDirectory() as folder, \
             SimProcess(seed=0, extra_args=("--realtime", str(DEFAULT_PRIORITY))) as endpoints, \
             open_hardware(endpoints) as (_bus, legs, _cmm), \
-            LogWriter(Path(folder) / "loop.mcap") as log:
+            open_log_writer(Path(folder) / "loop.mcap") as log:
         config = ControllerConfig(rate_hz=rate_hz, stale_cycles=10**9, tracking_error_mm=1e9,  # measure only
                                   heartbeat_timeout_s=math.inf, max_stalls_per_min=10**9, max_stall_s=math.inf)
         with Controller(legs, geometry, log, config, keep_timing=True) as controller:
@@ -131,10 +135,17 @@ def loop_once(rate_hz: float = RATE_HZ) -> dict[str, float]:
         "loop_cycles_per_s": cycles / wall,
         "loop_log_dropped": float(dropped),
     }
-    print(f"[loop: {scheduling}; {cycles} cycles in {wall:.1f} s; {written} messages logged, {dropped} dropped; "
+    print(f"[loop: {scheduling}; log writer: {LOG_WRITER}; {cycles} cycles in {wall:.1f} s; {written} messages logged, {dropped} dropped; "
           f"overruns {figures['loop_overrun_pct']:.3f} % ({work_overruns} work, {missed} missed), "
           f"empty loop {bare_overrun:.3f} %]", file=sys.stderr)
     return figures
+
+
+def open_log_writer(path: Path) -> LogWriter | ProcessLogWriter:
+    """The log writer that `STEWART_BENCH_LOG_WRITER` names."""
+    if LOG_WRITER not in ("process", "thread"):
+        raise SystemExit(f"STEWART_BENCH_LOG_WRITER={LOG_WRITER!r}: choose process or thread")
+    return ProcessLogWriter(path) if LOG_WRITER == "process" else LogWriter(path)
 
 
 def loop(rate_hz: float = RATE_HZ) -> dict[str, float]:

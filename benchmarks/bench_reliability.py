@@ -306,7 +306,7 @@ def _atheris_main(argv: list[str]) -> None:
 def soak() -> dict[str, float]:
     """SOAK_S (600) s at 500 Hz, logging on, sim in its own process, moving: lateness, overruns, RSS growth."""
     from hil.controller import Controller, ControllerConfig, State
-    from hil.logwriter import LogWriter
+    from hil.logprocess import ProcessLogWriter
     from hil.realtime import DEFAULT_PRIORITY, enable_realtime
     from hil.session import SimProcess, open_hardware
     from kinematics import load_geometry
@@ -318,13 +318,13 @@ def soak() -> dict[str, float]:
     capacity = int(SOAK_S * 500 * 1.1) + 10_000
     lateness = np.zeros(capacity, dtype=np.int64)  # allocated before the first RSS sample
     filled = 0
-    rss: list[tuple[float, float, float]] = []
+    rss: list[tuple[float, float, float, float]] = []  # (s, controller, simulator, log writer) MB
     sim = SimProcess(seed=0, extra_args=("--realtime", str(DEFAULT_PRIORITY)))
     with tempfile.TemporaryDirectory() as folder:
         endpoints = sim.start()
         try:
             with open_hardware(endpoints) as (_bus, legs, _cmm), \
-                    LogWriter(Path(folder) / "soak.mcap") as log:
+                    ProcessLogWriter(Path(folder) / "soak.mcap") as log:  # as `stewart run` writes
                 config = ControllerConfig(stale_cycles=10**9, tracking_error_mm=1e9, max_stalls_per_min=10**9)
                 with Controller(legs, geometry, log, config, keep_timing=True) as controller:
                     controller.enable()
@@ -348,7 +348,7 @@ def soak() -> dict[str, float]:
                                 lateness[filled:filled + n] = batch[:n]
                                 filled += n
                             assert sim.process is not None
-                            rss.append((elapsed, _rss_mb(), _rss_mb(sim.process.pid)))
+                            rss.append((elapsed, _rss_mb(), _rss_mb(sim.process.pid), _rss_mb(log.writer_pid)))
                             next_sample += 10.0
                     stats = controller.stats
                     cycles = stats.cycles - cycles0
@@ -370,7 +370,8 @@ def soak() -> dict[str, float]:
         "soak_late_us_p999": float(np.percentile(late, 99.9)), "soak_late_us_max": float(late.max()),
         "soak_overruns": float(overruns), "soak_missed_deadlines": float(missed),
         "soak_rss_growth_mb": after[-1][1] - after[0][1], "soak_rss_max_growth_mb": max(r[1] for r in after) - after[0][1],
-        "soak_sim_rss_growth_mb": after[-1][2] - after[0][2], "soak_log_dropped": float(dropped),
+        "soak_sim_rss_growth_mb": after[-1][2] - after[0][2],
+        "soak_log_writer_rss_growth_mb": after[-1][3] - after[0][3], "soak_log_dropped": float(dropped),
         "soak_log_mb": log_mb,
     }
 

@@ -52,8 +52,7 @@ class ProcessLogWriter(QueuedLog):
                  drain_interval_s: float = 0.01) -> None:
         super().__init__(queue_size, drain_interval_s)
         # its own interpreter, not a fork of a process with threads and an open bus, nor a re-run of __main__
-        self._process = subprocess.Popen([sys.executable, "-m", "hil.logprocess"], stdin=subprocess.PIPE,
-                                         stdout=subprocess.PIPE, cwd=os.path.dirname(os.path.dirname(__file__)))
+        self._process = _start_at_normal_priority([sys.executable, "-m", "hil.logprocess"])
         assert self._process.stdin is not None and self._process.stdout is not None
         self._pipe, self._replies = self._process.stdin, self._process.stdout
         options = {"path": os.path.abspath(output), "flush_interval_s": flush_interval_s, "chunk_size": chunk_size,
@@ -159,6 +158,27 @@ class ProcessLogWriter(QueuedLog):
         except BaseException as error:  # the writer process is gone: keep why, log() then returns False
             self.error = error
             logger.exception("the log writer process cannot be reached; further messages are dropped")
+
+
+def _start_at_normal_priority(args: list[str]) -> subprocess.Popen[bytes]:
+    """Popen from a thread on normal scheduling: a child inherits the policy of the thread that forks it, so
+    neither its start-up nor the threads its imports make (OpenBLAS workers) run at real-time priority."""
+    started: list[subprocess.Popen[bytes] | BaseException] = []
+
+    def start() -> None:
+        drop_realtime_for_this_thread()
+        try:
+            started.append(subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+        except BaseException as exc:  # raised again on the caller's thread
+            started.append(exc)
+
+    thread = threading.Thread(target=start, name="stewart-log-spawn")
+    thread.start()
+    thread.join()
+    if isinstance(started[0], BaseException):
+        raise started[0]
+    return started[0]
 
 
 class _Terminated(Exception):
