@@ -202,6 +202,10 @@ class LegNetwork(BusNetwork):
         """Read an object over SDO (canopen client); NodeFault if the node does not answer."""
         return self.management.sdo_read(node_id, index, subindex)
 
+    def set_sdo_timeout(self, timeout_s: float) -> None:
+        """How long an SDO request waits for each answer (canopen's default 0.3 s); longer on a slow machine."""
+        self.management.set_sdo_timeout(timeout_s)
+
     def sdo_write(self, node_id: int, index: int, subindex: int, data: bytes) -> None:
         """Write an object over SDO (canopen client); NodeFault if the node refuses or does not answer."""
         self.management.sdo_write(node_id, index, subindex, data)

@@ -96,6 +96,11 @@ class NodeManager:
 
     # --- SDO --------------------------------------------------------------------------------------------
 
+    def set_sdo_timeout(self, timeout_s: float) -> None:
+        """The SDO response timeout of every node's canopen client, s."""
+        for node in self.nodes.values():
+            node.sdo.RESPONSE_TIMEOUT = timeout_s
+
     def sdo_read(self, node_id: int, index: int, subindex: int = 0) -> bytes:
         """Read an object over SDO (canopen client); NodeFault if the node does not answer."""
         try:

@@ -39,6 +39,7 @@ FAST_INTERFACES = {"slcan": "stewart_slcan"}  # drivers.slcan.FastSlcanBus
 CONTROLLER_HEARTBEAT_S = 0.1
 DRIVE_WATCHDOG_MS = 500  # 5 heartbeats: longer than the stalls this machine rides through, far below a person
 NMT_WAIT_S = 3.0  # start-up: every node in the NMT state asked for
+SDO_TIMEOUT_S = 0.3  # each SDO answer at start-up (canopen's default)
 
 
 class SessionError(Exception):
@@ -69,7 +70,8 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0,
                   time_scale: float = 1.0) -> Iterator[tuple[can.BusABC, LegNetwork, CMM]]:
     """Open the bus, start the leg network (nodes OPERATIONAL) and open the CMM; closes all on exit.
 
-    `time_scale`: the start-up waits and the drives' watchdog that many times longer (a slow machine).
+    `time_scale`: the start-up waits (NMT states, SDO answers) and the drives' watchdog that many times
+    longer (a slow machine).
     """
     rig = load_rig(endpoints.rig) if endpoints.rig else None  # a bad rig or device file: before the bus opens
     # Same wire protocol and arguments; python-can's own slcan reader costs ~0.3 ms of CPU per SYNC.
@@ -89,6 +91,7 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0,
         with LegNetwork(bus, rig=rig) as legs, CMM(endpoints.cmm_port, timeout_s=cmm_timeout_s, retries=0) as cmm:
             # PDO layouts are configured and checked by SDO before any PDO flows (docs/can-protocol.md,
             # "Bringing your own devices"): a mismatch stops here with one line per object.
+            legs.set_sdo_timeout(SDO_TIMEOUT_S * time_scale)
             legs.preoperational_nodes()
             legs.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, NMT_WAIT_S * time_scale)
             legs.check_devices()

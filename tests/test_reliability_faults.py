@@ -185,7 +185,10 @@ def run_fault(rig: Rig, fault: str, config: ControllerConfig = CONFIG) -> FaultF
                 time.sleep(0.005)
             reason = controller.fault_reason
             state = controller.state
-            time.sleep(scaled_s(0.1))  # the drives' HOLD status frames reach the log
+            deadline = time.monotonic() + scaled_s(3.0)  # the drives report HOLD on the SYNCs that follow
+            while time.monotonic() < deadline and legs.drive_states() != [cp.DriveState.HOLD] * cp.LEGS:
+                time.sleep(0.005)
+            time.sleep(3.0 / config.rate_hz)  # ... and the cycle after that puts their frames in the log
         log.finish()
         legs.reset_faults()
     rig.call("clear_faults")

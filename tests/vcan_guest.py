@@ -79,7 +79,7 @@ def timing_factor() -> float:
         return 1.0
 
 
-GUEST_LATE_S_PER_FACTOR = 0.05  # the simulator's late answers in the guest: this many s per unit of timing factor
+GUEST_LATE_S_PER_FACTOR = 0.08  # the simulator's late answers in the guest: this many s per unit of timing factor
 
 
 def scaled_s(seconds: float) -> float:
@@ -93,7 +93,8 @@ def scaled_config(config: ControllerConfig) -> ControllerConfig:
     (`guest_speed()`): the simulator answers late by the same factor, and the distance a leg covers meanwhile
     is what the tracking bound sees. That bound grows by the distance a leg at that speed covers in two of
     the longer periods (the readings it compares with are a period old, the drives answer a period later)
-    and in the simulator's occasional late answers under emulation (up to ~0.6 s at factor 18 were seen)."""
+    and in the simulator's occasional late answers under emulation (~0.6 s at factor 18 and ~1.0 s at factor
+    19 were seen)."""
     factor = timing_factor()
     if factor <= 1.0:
         return config
