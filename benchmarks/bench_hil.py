@@ -174,11 +174,11 @@ def loop_1khz() -> dict[str, float]:
 
 def campaign_completion() -> dict[str, float]:
     """`STEWART_BENCH_CAMPAIGNS` (10) default `stewart run --sim` campaigns in a row, each in its own process:
-    how many completed, the host stalls ridden through, the longest, and the poses measured again (from each
-    run's log). `STEWART_BENCH_BUSY=1` runs a busy loop beside them; `STEWART_BENCH_KEEP_FAILED=DIR` keeps
-    the logs of the campaigns that stopped there."""
+    how many completed, the host stalls ridden through, the longest, the poses measured again and the median
+    time a cycle's work took (from each run's log). `STEWART_BENCH_BUSY=1` runs a busy loop beside them;
+    `STEWART_BENCH_KEEP_FAILED=DIR` keeps the logs of the campaigns that stopped there."""
     busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if BUSY_BESIDE else None
-    completed, stalls, repeated, longest_ms, seconds = 0, 0, 0, 0.0, []
+    completed, stalls, repeated, longest_ms, seconds, work_p50 = 0, 0, 0, 0.0, [], []
     try:
         with tempfile.TemporaryDirectory() as folder:
             for k in range(CAMPAIGNS):
@@ -188,8 +188,10 @@ def campaign_completion() -> dict[str, float]:
                                          "--no-progress"], capture_output=True, text=True, cwd=REPO_ROOT)
                 seconds.append(time.monotonic() - start)
                 completed += result.returncode == 0
-                events = [m.payload.get("message", "") for m in fmt.read_log(log).topic(fmt.TOPIC_EVENTS)] \
-                    if log.exists() else []
+                contents = fmt.read_log(log, [fmt.TOPIC_EVENTS, fmt.TOPIC_TIMING]) if log.exists() else None
+                events = [m.payload.get("message", "") for m in contents.topic(fmt.TOPIC_EVENTS)] if contents else []
+                work_us = [m.payload["work_ns"] / 1e3 for m in contents.topic(fmt.TOPIC_TIMING)] if contents else []
+                work_p50.append(float(np.median(work_us)) if work_us else math.nan)
                 lengths = [float(m.group(1)) for e in events
                            if (m := re.match(r"host stall ridden through: ([0-9.]+) ms", e))]
                 stalls += len(lengths)
@@ -200,7 +202,8 @@ def campaign_completion() -> dict[str, float]:
                     Path(KEEP_FAILED).mkdir(parents=True, exist_ok=True)
                     shutil.copy2(log, Path(KEEP_FAILED) / f"campaign-{k + 1}-{time.strftime('%Y%m%d-%H%M%S')}.mcap")
                 print(f"[campaign {k + 1}: exit {result.returncode}, {seconds[-1]:.0f} s, {len(lengths)} stalls "
-                      f"ridden, longest {max(lengths, default=0.0):.1f} ms; {tail[:160]}]", file=sys.stderr)
+                      f"ridden, longest {max(lengths, default=0.0):.1f} ms, cycle work p50 {work_p50[-1]:.0f} µs; "
+                      f"{tail[:160]}]", file=sys.stderr)
     finally:
         if busy is not None:
             busy.kill()
@@ -208,6 +211,7 @@ def campaign_completion() -> dict[str, float]:
     return {"campaigns_run": float(CAMPAIGNS), "campaigns_completed": float(completed),
             "campaign_stalls_ridden": float(stalls), "campaign_longest_stall_ms": longest_ms,
             "campaign_poses_repeated": float(repeated), "campaign_seconds_p50": float(np.median(seconds)),
+            "campaign_cycle_work_p50_us": float(np.nanmedian(work_p50)),
             "campaign_busy_loop_beside": float(BUSY_BESIDE)}
 
 

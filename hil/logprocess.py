@@ -8,7 +8,9 @@ every 10 ms into one pipe message (about 15 µs per cycle); `python -m hil.logpr
 
 The log survives its writer's parent: when the control process dies, even by SIGKILL, the writer process
 reads the end of its pipe and closes the file with its footer. It ignores SIGINT (the operator's Ctrl-C is
-the controller's to handle) and finishes the file on SIGTERM. Drops are counted on both sides and logged.
+the controller's to handle) and finishes the file on SIGTERM. It runs at nice 19: on a busy machine the
+scheduler must not keep a thread of the control process (one holding the interpreter lock that the loop
+waits for) behind it. Drops are counted on both sides and logged.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from hil.realtime import drop_realtime_for_this_thread
 logger = logging.getLogger(__name__)
 
 START_TIMEOUT_S = 30.0  # a spawned interpreter imports mcap and numpy first
+BACKGROUND_NICE = 19  # the writer process's nice value (its threads inherit it)
 
 
 class LogProcessError(RuntimeError):
@@ -211,6 +214,8 @@ def main() -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _on_sigterm)
     drop_realtime_for_this_thread()
+    with contextlib.suppress(OSError):  # background work: never ahead of the control process's normal threads,
+        os.nice(BACKGROUND_NICE - os.nice(0))  # e.g. the sender, which may hold the interpreter lock the loop wants
     messages, replies = sys.stdin.buffer, sys.stdout.buffer
     first = _read_frame(messages)
     if first is None:
