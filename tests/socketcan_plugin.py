@@ -25,8 +25,8 @@ from _pytest.reports import TestReport
 from tests import vcan_guest
 
 # The controller's loop against a simulator process: with every bound scaled by the guest's timing factor
-# these pass in the guest most of the time, but not always: under TCG (factor 16-22) the simulator's answers
-# to one SYNC sometimes come more than a period late (the last legs of the six), a device fault by the rules.
+# these pass in the guest most of the time, but not always (30 of 31 socketcan tests at factor 18.5, 27 of 31
+# at 39): under TCG single legs sometimes answer none of several SYNCs, a device fault by the rules.
 # So in the guest they are skipped, unless STEWART_GUEST_LOOP_TESTS=1; they run for real on a host with vcan0.
 LOOP_TESTS = ("tests/test_hil_controller.py::", "tests/test_reliability_faults.py::",
               "tests/test_socketcan_campaign.py::")
