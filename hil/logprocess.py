@@ -66,14 +66,7 @@ class ProcessLogWriter(QueuedLog):
         if reply["kind"] == "error":
             self._process.wait(5.0)
             raise OSError(reply["message"])
-        self._thread = threading.Thread(target=self._run, name="stewart-log-sender", daemon=True)
-        self._thread.start()
-
-    def __enter__(self) -> ProcessLogWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.finish()
+        self._start_drain("stewart-log-sender")
 
     @property
     def writer_pid(self) -> int:
@@ -98,12 +91,8 @@ class ProcessLogWriter(QueuedLog):
 
     def finish(self) -> None:
         """Hand over everything queued; the writer process writes it, the summary and the footer, and ends."""
-        if not self._mark_finished():
+        if not self._stop_drain():
             return
-        if self._thread.is_alive():
-            self._queue.append(_STOP)
-            self._wake.set()
-        self._thread.join()
         with contextlib.suppress(OSError):
             self._pipe.close()  # the writer process reads to the end, finishes the file and reports
         try:

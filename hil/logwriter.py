@@ -19,7 +19,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Mapping
-from typing import IO, Any
+from typing import IO, Any, Self
 
 from mcap.writer import CompressionType, Writer
 
@@ -84,12 +84,34 @@ class QueuedLog:
         """Messages queued but not yet written."""
         return len(self._queue)
 
-    def _mark_finished(self) -> bool:
-        """True for the first caller of finish(); the drain is told to stop after what is queued."""
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.finish()
+
+    def finish(self) -> None:
+        """Write or hand over everything queued and end the log; safe to call twice."""
+        raise NotImplementedError
+
+    def _start_drain(self, name: str) -> None:
+        """Start the thread that drains the queue (`_run`)."""
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+    def _stop_drain(self) -> bool:
+        """For the first caller of finish(): the drain empties the queue and ends; False for any later one."""
         with self._lock:
             if self._finished:
                 return False
             self._finished = True
+        if self._thread.is_alive():
+            self._queue.append(_STOP)
+            self._wake.set()
+        self._thread.join()
         return True
 
     def _drops_event(self, force: bool = False) -> tuple[str, int, dict[str, Any]] | None:
@@ -121,23 +143,12 @@ class LogWriter(QueuedLog):
         for name, record in (metadata or {}).items():
             self._writer.add_metadata(name, dict(record))
         self._stream.flush()  # a valid (header-only) MCAP file from the start
-        self._thread = threading.Thread(target=self._run, name="stewart-log-writer", daemon=True)
-        self._thread.start()
-
-    def __enter__(self) -> LogWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.finish()
+        self._start_drain("stewart-log-writer")
 
     def finish(self) -> None:
         """Write everything queued, the summary and the footer, and close the file; safe to call twice."""
-        if not self._mark_finished():
+        if not self._stop_drain():
             return
-        if self._thread.is_alive():
-            self._queue.append(_STOP)
-            self._wake.set()
-        self._thread.join()
         try:
             self._report_drops(force=True)
             self._writer.finish()
