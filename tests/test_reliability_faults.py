@@ -19,7 +19,7 @@ import os
 import signal
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import can
@@ -57,6 +57,7 @@ class FaultFigures:
     hold_ns: int  # first HOLD control word on the wire
     stopped_ns: int  # all six drives report HOLD (0 if they could not answer)
     setpoints_after_reference: int  # set-points sent after the reference and before the HOLD
+    host_cycles: int = 0  # cycles meanwhile with all six readings late (the host's or the link's, not a leg's)
 
     @property
     def detect_ms(self) -> float:
@@ -179,12 +180,15 @@ def run_fault(rig: Rig, fault: str, config: ControllerConfig = CONFIG) -> FaultF
             controller.wait_settled(scaled_s(5.0))
             time.sleep(scaled_s(0.05))
             before, early = controller.state, controller.fault_reason
+            forgiven = controller.core.supervisor.host_stale_cycles
             inject_ns = inject(rig, legs)
             deadline = time.monotonic() + scaled_s(3.0)
             while controller.state != State.FAULT and time.monotonic() < deadline:
                 time.sleep(0.005)
             reason = controller.fault_reason
             state = controller.state
+            supervisor = controller.core.supervisor  # cycles with all six late count toward no leg's k
+            forgiven = supervisor.host_stale_cycles - forgiven + supervisor.all_stale_in_a_row
             deadline = time.monotonic() + scaled_s(3.0)  # the drives report HOLD on the SYNCs that follow
             while time.monotonic() < deadline and legs.drive_states() != [cp.DriveState.HOLD] * cp.LEGS:
                 time.sleep(0.005)
@@ -195,7 +199,7 @@ def run_fault(rig: Rig, fault: str, config: ControllerConfig = CONFIG) -> FaultF
     assert before == State.HOLDING, f"{fault}: {before.value} before the injection: {early}"
     assert state == State.FAULT, f"{fault}: no controlled stop within {scaled_s(3.0):g} s (state {state.value})"
     assert expected in reason, f"{fault}: stopped for another reason: {reason}"
-    return _analyse(fault, buffer, inject_ns, reference, reason)
+    return replace(_analyse(fault, buffer, inject_ns, reference, reason), host_cycles=forgiven)
 
 
 def check_and_show(rig_name: str, figures: FaultFigures, capsys: pytest.CaptureFixture[str]) -> None:
@@ -203,12 +207,13 @@ def check_and_show(rig_name: str, figures: FaultFigures, capsys: pytest.CaptureF
     assert figures.hold_ns > figures.reference_ns
     assert figures.stopped_ns > figures.hold_ns, "the six drives did not all report HOLD after the command"
     if figures.fault in ("encoder dropped", "encoder frozen"):
-        # k = stale_cycles: at most k set-points leave after the last good reading (one more for the pipeline)
-        assert figures.setpoints_after_reference <= STALE_CYCLES + 1, figures
+        # k = stale_cycles: at most k set-points leave after the last good reading (one more for the pipeline),
+        # and one for each cycle with all six late (the host's or the link's: such cycles count toward no leg)
+        assert figures.setpoints_after_reference <= STALE_CYCLES + 1 + figures.host_cycles, figures
     with capsys.disabled():
         print(f"\n  [{rig_name}] {figures.fault}: detected in {figures.detect_ms:.1f} ms, drives in HOLD "
               f"{figures.stop_ms:.1f} ms later, {figures.setpoints_after_reference} set-points after the "
-              f"reference; reason: {figures.reason[:80]}")
+              f"reference ({figures.host_cycles} cycles with all six late); reason: {figures.reason[:80]}")
 
 
 @pytest.mark.parametrize("fault", list(FAULTS))

@@ -31,7 +31,7 @@ from hil import logformat as fmt
 from hil.states import ControllerConfig
 from hil.viewer import SCENE_RATE_HZ
 from tests.helpers import REPO_ROOT, stewart
-from tests.transports import start_sim_process, stop_sim_process
+from tests.transports import sim_stderr_so_far, start_sim_process, stop_sim_process
 from tests.vcan_guest import guest_speed, inside_guest, scaled_config, timing_factor
 
 pytestmark = pytest.mark.socketcan
@@ -83,7 +83,13 @@ def can_utils() -> None:
 
 
 class Candump:
-    """`candump -L vcan0` into a file while in the with-block; `frames()` parses its record."""
+    """`candump -L vcan0` into a file while in the with-block; `frames()` parses its record.
+
+    Its socket gets a receive buffer of `RECEIVE_BUFFER` bytes (as root; a minute of this bus): a witness
+    that the scheduler starves for a while must not lose frames, and `-d` reports any it lost all the same.
+    """
+
+    RECEIVE_BUFFER = 16 * 1024 * 1024
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -91,7 +97,8 @@ class Candump:
 
     def __enter__(self) -> Candump:
         self.handle = self.path.open("wb")
-        self.proc = subprocess.Popen(["candump", "-L", CHANNEL], stdout=self.handle, stderr=subprocess.PIPE)
+        self.proc = subprocess.Popen(["candump", "-L", "-d", "-r", str(self.RECEIVE_BUFFER), CHANNEL],
+                                     stdout=self.handle, stderr=subprocess.PIPE)
         time.sleep(0.2 * timing_factor())  # its socket is bound before anything is sent
         return self
 
@@ -106,9 +113,12 @@ class Candump:
         self.handle.close()
 
     def frames(self) -> list[tuple[int, str]]:
-        """(id, data hex) of every frame, in bus order."""
+        """(id, data hex) of every frame, in bus order; an error if candump lost any."""
         out = []
-        for line in self.path.read_text().splitlines():
+        lines = self.path.read_text().splitlines()
+        drops = [line for line in lines if line.startswith("DROPCOUNT")]
+        assert not drops, f"candump lost frames (its socket's receive buffer overflowed): {drops[-1]}"
+        for line in lines:
             parts = line.split()  # "(1700000000.123456) vcan0 181#0102030405"
             if len(parts) == 3 and "#" in parts[2]:
                 can_id, data = parts[2].split("#", 1)
@@ -118,11 +128,11 @@ class Candump:
 
 @pytest.fixture
 def sim() -> Iterator[dict[str, Any]]:
-    """`stewart sim --transport socketcan` in its own process; its endpoints."""
+    """`stewart sim --transport socketcan` in its own process; its endpoints (and its process, `proc`)."""
     proc, endpoints = start_sim_process("--transport", "socketcan", "--channel", CHANNEL, "--seed", "11",
                                         "--cmm-time", f"{CMM_TIME_S:.2f}", "--realtime", str(SIM_PRIORITY))
     try:
-        yield endpoints
+        yield dict(endpoints, proc=proc)
     finally:
         stop_sim_process(proc)
 
@@ -172,7 +182,7 @@ def test_campaign_over_socketcan_calibrates_and_candump_saw_every_logged_frame(
         run = start_run(sim, plan, log, rate)
         out, err = run.communicate(timeout=1200)
     campaign_s = time.monotonic() - start
-    assert run.returncode == 0, err[-3000:]
+    assert run.returncode == 0, f"{err[-3000:]}\nthe sim's stderr: {sim_stderr_so_far(sim['proc'])[-2000:]}"
     assert f"{POSES} samples (0 carried over), 0 skipped" in out, out
 
     report = tmp_path / "cal.json"
@@ -247,19 +257,24 @@ def send_emcy_and_check_the_stop(run: subprocess.Popen[str], log: Path, rate: in
     """cansend an EMCY from outside into a running campaign: a controlled stop, in the log; its figure."""
     emcy_ns = time.monotonic_ns()
     subprocess.run(["cansend", CHANNEL, f"{0x80 + EMCY_NODE:03X}#{EMCY_DATA}"], check=True)
-    _, err = finish(run)
-    assert run.returncode != 0, f"the campaign went on after an EMCY: {err[-2000:]}"
+    out, err = finish(run)
     contents = fmt.read_log(log)
-    assert contents.complete, contents.damage  # closed cleanly
     states = states_of(contents)
+    rx = logged_frames(contents, fmt.TOPIC_CAN_RX)
+    seen = [t for t, i, d in rx if i == 0x80 + EMCY_NODE and d == EMCY_DATA]
+    events = [m.payload["message"] for m in contents.topic(fmt.TOPIC_EVENTS)][-12:]
+    heard = f"in /can/rx {(seen[0] - emcy_ns) / 1e6:.0f} ms after cansend" if seen else "not in /can/rx"
+    assert run.returncode != 0, (f"the campaign went on after an EMCY ({heard}); states after it: "
+                                 f"{[x for x in states if x[0] >= emcy_ns]}; the last events: {events}; "
+                                 f"stdout: {out[-1500:]}; stderr: {err[-1500:]}")
+    assert contents.complete, contents.damage  # closed cleanly
     # the campaign goes on (a move may end or begin) until the next health check finds the EMCY: then the
     # stop, and nothing after it
     after = [(t, s, r) for t, s, r in states if t >= emcy_ns]
     stop = next((k for k, (_, s, _) in enumerate(after) if s == "STOPPING"), len(after))
     after = after[stop:]
     assert [s for _, s, _ in after] == ["STOPPING", "FAULT"] and "EMCY" in after[1][2], states[-4:]
-    rx = logged_frames(contents, fmt.TOPIC_CAN_RX)
-    assert any(i == 0x80 + EMCY_NODE and d == EMCY_DATA for _, i, d in rx), "the outside EMCY is not in /can/rx"
+    assert seen, "the outside EMCY is not in /can/rx"
     return (f"cansend EMCY 0x{0x80 + EMCY_NODE:03X}#{EMCY_DATA} from outside: STOPPING -> FAULT "
             f"{(after[1][0] - emcy_ns) / 1e6:.0f} ms later at {rate} Hz, exit {run.returncode}; "
             f"reason: {after[1][2][:80]}")
@@ -283,10 +298,11 @@ def test_a_foreign_flood_then_an_outside_emcy(can_utils: None, sim: dict[str, An
             flood.send_signal(signal.SIGINT)
             flood.wait(timeout=10)
         flood_end_ns = time.monotonic_ns()
+        ended = ""
         if running:
             emcy = send_emcy_and_check_the_stop(run, log, rate)
         else:
-            finish(run)
+            ended = finish(run)[1]
     finally:
         if run.poll() is None:
             run.kill()
@@ -300,7 +316,9 @@ def test_a_foreign_flood_then_an_outside_emcy(can_utils: None, sim: dict[str, An
     missed = sum(t["lateness_ns"] > period_ns for t in during)
     missed_before = sum(t["lateness_ns"] > period_ns for t in before)
     foreign = sum(1 for _, i, _ in logged_frames(contents, fmt.TOPIC_CAN_RX) if i == FLOOD_ID)
-    assert during and foreign > 0
+    assert during, (f"the campaign ended before the flood (exit {run.returncode}): {ended[-2000:]}\n"
+                    f"the sim's stderr: {sim_stderr_so_far(sim['proc'])[-2000:]}")
+    assert foreign > 0
     if running:
         assert not [s for t, s, _ in states if s == "FAULT" and t <= flood_end_ns], states[-4:]
         verdict = (f"kept its deadlines: {missed} of {len(during)} cycles late by over a period "

@@ -98,6 +98,18 @@ def start_sim_process(*extra: str) -> tuple[subprocess.Popen[str], dict[str, Any
     return proc, json.loads(line)
 
 
+def sim_stderr_so_far(proc: subprocess.Popen[str]) -> str:
+    """What the sim process has written to stderr up to now (it may go on running)."""
+    errors = _SIM_STDERR.get(proc.pid)
+    if errors is None:
+        return ""
+    errors.flush()
+    errors.seek(0)
+    text = errors.read()
+    errors.seek(0, os.SEEK_END)
+    return text
+
+
 def _sim_stderr(proc: subprocess.Popen[str]) -> str:
     """What the sim process wrote to stderr, and the file closed."""
     errors = _SIM_STDERR.pop(proc.pid, None)
