@@ -103,7 +103,8 @@ def loop_once(rate_hz: float = RATE_HZ) -> dict[str, float]:
             open_hardware(endpoints) as (_bus, legs, _cmm), \
             open_log_writer(Path(folder) / "loop.mcap") as log:
         config = ControllerConfig(rate_hz=rate_hz, stale_cycles=10**9, tracking_error_mm=1e9,  # measure only
-                                  heartbeat_timeout_s=math.inf, max_stalls_per_min=10**9, max_stall_s=math.inf)
+                                  heartbeat_timeout_s=math.inf, max_stalls_per_min=10**9, max_stalled_fraction=1.0,
+                                  max_stall_s=math.inf)
         with Controller(legs, geometry, log, config, keep_timing=True) as controller:
             controller.enable()
             time.sleep(1.0)

@@ -57,7 +57,8 @@ class ControllerConfig:
     stall_periods: float = 5.0  # a cycle this many periods late is a host stall: hold, re-plan, measure again
     stall_recovery_cycles: int = 10  # after a late cycle: six late readings are the host's, health checks wait
     all_stale_timeout_s: float = 1.0  # all six readings (or all heartbeats) late: a stall this long, then a fault
-    max_stalls_per_min: int = 120  # more stalls than this in a minute stop the platform (host timing)
+    max_stalled_fraction: float = 0.1  # a larger share of the last minute lost to host stalls stops the platform
+    max_stalls_per_min: int = 300  # ... and so do more stalls than this in it (five a second)
     max_stall_s: float = 2.0  # a loop behind its deadlines this long without a break stops it (host timing)
     limits: MotionLimits = field(default_factory=MotionLimits)
 

@@ -7,8 +7,9 @@ or more behind, or as many cycles with no reading from any of the six encoders w
 for up to `all_stale_timeout_s`), and all six readings late together within `stall_recovery_cycles` after a late
 cycle. So are every node's heartbeat late together (a single node's loss stays a device fault), and six silent
 encoders or twelve silent heartbeats become a device fault after `all_stale_timeout_s` (the bus, the adapter
-or the supply). They are counted, a stall's length is logged, and the controller rides them through; more than
-`max_stalls_per_min` stalls in a minute, or one that lasts `max_stall_s`, stop it.
+or the supply). They are counted, a stall's length is logged, and the controller rides them through. The
+budget stops it: stalls that held it up for more than `max_stalled_fraction` of the last minute, more than
+`max_stalls_per_min` stalls in it, or one stall that lasts `max_stall_s`.
 
 It holds no thread, sends nothing and never stops the platform itself: each check returns the reason for a
 controlled stop, or None. The controller (hil.cycle) acts on it.
@@ -67,7 +68,8 @@ class Supervisor:
         self._grace_until: float = 0  # cycle up to which heartbeats get that much longer
         self._cycle = 0
         self._all_silent_since: int | None = None  # since when every node's heartbeat has been late (ns)
-        self._recent: deque[int] = deque()  # start times of the stalls of the last minute (ns)
+        self._recent: deque[Stall] = deque()  # the stalls that began in the last minute, the one going on too
+        self._recent_ended_ns = 0  # how long the ended ones of them held the platform up (ns, summed)
 
     # --- host timing -----------------------------------------------------------------------------------
 
@@ -81,21 +83,22 @@ class Supervisor:
         return None
 
     def _stalled(self, now_ns: int, behind_ns: int = 0, readings: bool = False) -> str | None:
-        """A stall begins or goes on in this cycle; the budget is checked when one begins."""
+        """A stall begins or goes on in this cycle; a stop reason if it breaks the budget."""
         config, period = self.config, self.config.period_ns
         self.stalled_now = True
         self.loop_stalled_now = self.loop_stalled_now or behind_ns > 0
-        stall, reason = self.stall, None
+        stall, began = self.stall, False
         if stall is None or stall.ended:
-            stall = self.stall = Stall(now_ns)
+            stall, began = Stall(now_ns), True
+            self.stall = stall
             self.stalls += 1
-            self._recent.append(now_ns)
-            while self._recent and self._recent[0] <= now_ns - MINUTE_NS:
-                self._recent.popleft()
-            reason = self._over_budget()
+            self._recent.append(stall)
+            while self._recent[0].start_ns <= now_ns - MINUTE_NS:
+                self._recent_ended_ns -= self._recent.popleft().length_ns(period)
         stall.behind_ns += behind_ns
         stall.missed += behind_ns // period
         stall.readings_cycles += readings
+        reason = self._over_budget(stall, began)
         if reason is None and now_ns - stall.start_ns > config.max_stall_s * 1e9:
             reason = self._host_message(f"the control loop has been held up for "
                                         f"{(now_ns - stall.start_ns) / 1e9:.1f} s without a break")
@@ -111,6 +114,7 @@ class Supervisor:
             return None
         stall.ended = True
         length_ns = stall.length_ns(config.period_ns)
+        self._recent_ended_ns += length_ns
         self.longest_stall_ns = max(self.longest_stall_ns, length_ns)
         self._grace_s = length_ns / 1e9
         grace_cycles = config.heartbeat_timeout_s * config.rate_hz  # infinite with heartbeat checks off
@@ -121,12 +125,21 @@ class Supervisor:
         """Whether `cycle` is within `stall_recovery_cycles` of a late cycle (or in one)."""
         return cycle <= self._recover_until
 
-    def _over_budget(self) -> str | None:
-        budget, count = self.config.max_stalls_per_min, len(self._recent)
-        if count <= budget:
-            return None
-        return self._host_message(f"{count} stalls of the control loop in the last minute (budget {budget}; "
-                                  f"the longest so far {self.longest_stall_ns / 1e6:.1f} ms)")
+    def _over_budget(self, stall: Stall, began: bool) -> str | None:
+        """Whether the stalls of the last minute, `stall` (going on) included, break the budget: their share
+        of the minute on every stalled cycle, their number when one begins."""
+        config, count = self.config, len(self._recent)
+        held_s = (self._recent_ended_ns + stall.length_ns(config.period_ns)) / 1e9
+        longest_ms = max(self.longest_stall_ns, stall.length_ns(config.period_ns)) / 1e6
+        if held_s > config.max_stalled_fraction * MINUTE_NS / 1e9:
+            return self._host_message(f"stalls held the control loop up for {held_s:.1f} s of the last minute "
+                                      f"(budget {config.max_stalled_fraction * 100:g} % of it; {count} stalls, the "
+                                      f"longest {longest_ms:.1f} ms)")
+        if began and count > config.max_stalls_per_min:
+            return self._host_message(f"{count} stalls of the control loop in the last minute (budget "
+                                      f"{config.max_stalls_per_min}; {held_s:.1f} s held up, the longest "
+                                      f"{longest_ms:.1f} ms)")
+        return None
 
     def _host_message(self, what: str) -> str:
         return (f"host timing: {what}: this machine could not hold {self.config.rate_hz:g} Hz. Try a lower "

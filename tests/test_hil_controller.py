@@ -19,6 +19,7 @@ from hil.controller import Controller, ControllerConfig, ControllerError, State
 from hil.cycle import CycleController
 from hil.logwriter import LogWriter
 from hil.session import Endpoints, open_hardware
+from hil.supervisor import Supervisor
 from kinematics import LimitError, load_geometry
 from tests.helpers import DEFAULT_GEOMETRY
 from tests.transports import Rig, VirtualRig
@@ -361,6 +362,33 @@ def test_cycle_by_cycle_more_stalls_than_the_budget_stop_and_say_what_to_try(
     assert core.state == State.FAULT and core.host_fault
     assert "3 stalls of the control loop in the last minute (budget 2" in core.fault_reason
     assert "--rate" in core.fault_reason and "--realtime" in core.fault_reason
+
+
+def test_cycle_by_cycle_stalls_that_take_more_than_their_share_of_a_minute_stop_and_say_what_to_try(
+        cycle_rig: tuple[VirtualRig, LegNetwork]) -> None:
+    stepper = enabled(cycle_rig[1], ControllerConfig(max_stalled_fraction=0.005))  # 0.3 s of the last minute
+    core = stepper.core
+    for _ in range(3):
+        stepper.step(gap_ns=90_000_000)
+        stepper.step(20)
+    assert core.state == State.ENABLED and core.stalls == 3  # 0.27 s held up: within the budget
+    stepper.step(gap_ns=90_000_000)
+    assert core.state == State.FAULT and core.host_fault
+    assert "held the control loop up for 0.4 s of the last minute (budget 0.5 % of it; 4 stalls" in \
+        core.fault_reason, core.fault_reason
+    assert "--rate" in core.fault_reason and "--realtime" in core.fault_reason
+
+
+def test_stalls_older_than_a_minute_leave_the_budget() -> None:
+    supervisor = Supervisor(ControllerConfig(max_stalled_fraction=0.005, max_stalls_per_min=2))  # 0.3 s, 2
+    period = supervisor.config.period_ns
+    for cycle, start_s in enumerate((0, 30, 61, 92, 123, 154)):  # 0.12 s each; never more than two in a minute
+        assert supervisor.timing(cycle, 60 * period, start_s * 1_000_000_000) is None, start_s
+        supervisor.end_cycle()
+        supervisor.end_cycle()
+    reason = supervisor.timing(9, 60 * period, 155 * 1_000_000_000)  # a third within the minute: 0.36 s
+    assert reason is not None and "held the control loop up for 0.4 s of the last minute" in reason, reason
+    assert "3 stalls" in reason
 
 
 def leg_rates(stepper: Stepper) -> tuple[np.ndarray, np.ndarray]:

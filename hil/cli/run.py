@@ -62,9 +62,13 @@ def add_subparser(subparsers: Any) -> None:
     limits = parser.add_argument_group("fault thresholds")
     limits.add_argument("--stale-cycles", type=int, default=ControllerConfig.stale_cycles,
                         help=f"stop after this many cycles without fresh readings (default {ControllerConfig.stale_cycles})")
+    limits.add_argument("--max-stalled-fraction", type=float, default=ControllerConfig.max_stalled_fraction,
+                        metavar="F", help="stop the platform, and say what to try, when host stalls held the loop "
+                                          "up for more than this share of the last minute (default "
+                                          f"{ControllerConfig.max_stalled_fraction:g})")
     limits.add_argument("--max-stalls-per-min", type=int, default=ControllerConfig.max_stalls_per_min,
-                        help="host stalls the loop rides through in a minute before it stops the platform and says "
-                             f"what to try (default {ControllerConfig.max_stalls_per_min})")
+                        help="... or when there were more host stalls than this in it "
+                             f"(default {ControllerConfig.max_stalls_per_min})")
     limits.add_argument("--tracking-error", type=float, default=ControllerConfig.tracking_error_mm,
                         help=f"stop when a leg lags its set-point by more, mm (default {ControllerConfig.tracking_error_mm:g})")
     limits.add_argument("--time-scale", type=float, default=1.0, metavar="F",
@@ -97,6 +101,8 @@ def run_command(args: argparse.Namespace) -> int:
         parser_error("--speed must be within (0, 1]")
     if not 1.0 <= args.time_scale <= 100.0:
         parser_error("--time-scale must be within 1..100")
+    if not 0.0 < args.max_stalled_fraction <= 1.0:
+        parser_error("--max-stalled-fraction must be within (0, 1]")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     plan = OutputPlan().read(args.geometry, args.poses, args.rig).write(args.sim_truth, "simulator's true geometry")
     if args.output and (args.resume is None or Path(args.output).resolve() != Path(args.resume).resolve()):
@@ -127,6 +133,7 @@ def run_command(args: argparse.Namespace) -> int:
                              CampaignConfig(ball_sigma_mm=args.ball_sigma,
                                             fault_resets=args.fault_resets).slowed(args.time_scale),
                              ControllerConfig(rate_hz=args.rate, stale_cycles=args.stale_cycles,
+                                              max_stalled_fraction=args.max_stalled_fraction,
                                               max_stalls_per_min=args.max_stalls_per_min,
                                               tracking_error_mm=args.tracking_error).slowed(args.time_scale).at_speed(args.speed),
                              progress=not args.no_progress, geometry_source=args.geometry, live=live,
