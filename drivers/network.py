@@ -13,6 +13,7 @@ Errors in callbacks are counted and logged, never raised into the caller: a `Pro
 from __future__ import annotations
 
 import logging
+import socket
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -21,6 +22,10 @@ from drivers.can_protocol import FrameError
 from drivers.errors import ProtocolError
 
 logger = logging.getLogger(__name__)
+
+# About a second of a saturated 1 Mbit/s bus (the kernel charges ~1 kB per CAN frame); the default, ~200 frames,
+# is 17 ms of this protocol at 500 Hz (12 frames per cycle to the controller).
+RECEIVE_BUFFER_BYTES = 8 * 1024 * 1024
 
 Callback = Callable[[int, bytearray, float], None]  # (CAN id, data, timestamp s)
 FrameTap = Callable[[str, int, bytes, int], None]  # (direction "rx"/"tx", CAN id, data, time.monotonic_ns())
@@ -94,3 +99,26 @@ class Network:
 
     def check(self) -> None:
         """canopen compatibility: errors are counted, not stored for raising, so there is nothing to raise."""
+
+
+def enlarge_receive_buffer(bus: Any, size: int = RECEIVE_BUFFER_BYTES) -> int | None:
+    """Give a SocketCAN bus's socket a receive buffer of `size` bytes, so that frames wait in the kernel while
+    this process is paused rather than being dropped (an EMCY among them). Beyond `net.core.rmem_max` as root
+    (SO_RCVBUFFORCE), else up to it, with a warning that says how to raise it. Returns the size the kernel
+    granted (bytes, as it counts them: twice what it was asked), or None for a bus without a socket (slcan,
+    virtual)."""
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket):
+        return None
+    for option in (getattr(socket, "SO_RCVBUFFORCE", 33), socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, size)
+            break
+        except OSError:  # SO_RCVBUFFORCE needs CAP_NET_ADMIN
+            continue
+    granted = int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    if granted < size:
+        logger.warning("the CAN socket's receive buffer is %d kB, not %d kB: frames that arrive while this "
+                       "process is paused may be dropped. Fix: run as root, or sysctl -w net.core.rmem_max=%d",
+                       granted // 1024, size // 1024, size)
+    return granted

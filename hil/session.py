@@ -28,6 +28,7 @@ import can
 from drivers import can_protocol as cp
 from drivers.cmm import CMM
 from drivers.legs import LegNetwork
+from drivers.network import enlarge_receive_buffer
 from drivers.rig import load_rig
 
 logger = logging.getLogger(__name__)
@@ -86,6 +87,7 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0,
         raise SessionError(f"cannot open CAN interface {endpoints.can_interface!r} channel "
                            f"{endpoints.can_channel!r}: {error}. Fix: check --can-interface/--can-channel, the "
                            "adapter and its driver") from error
+    enlarge_receive_buffer(bus)  # SocketCAN: frames wait through a host pause instead of being dropped
     try:
         # retries=0: the campaign retries a failed measurement itself (CampaignConfig.cmm_tries)
         with LegNetwork(bus, rig=rig) as legs, CMM(endpoints.cmm_port, timeout_s=cmm_timeout_s, retries=0) as cmm:

@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 import kinematics
 from drivers import can_protocol as cp
+from drivers.network import enlarge_receive_buffer
 from drivers.pdo_layout import DeviceFileError
 from drivers.rig import RigFileError, default_rig, load_rig
 from sim_backend.cmm_server import CMMServer
@@ -109,6 +110,7 @@ class Simulator:
                 raise SimError(f"cannot open {self.config.transport} channel {self.config.channel!r}: {exc}; "
                                "for socketcan create it first: ip link add dev vcan0 type vcan && "
                                "ip link set up vcan0") from exc
+            enlarge_receive_buffer(self.bus)  # real nodes do not lose a SYNC to a pause of this process
             self.links.append(BusLink(self.hub, self.bus))
         for link in self.links:
             self.hub.attach(link)

@@ -6,6 +6,7 @@ import contextlib
 import logging
 import math
 import os
+import socket
 import time
 import tty
 from collections.abc import Iterator
@@ -16,7 +17,7 @@ import pytest
 
 from drivers import LegNetwork, NodeFault, StaleReadingError
 from drivers import can_protocol as cp
-from drivers.network import Network
+from drivers.network import Network, enlarge_receive_buffer
 from drivers.slcan import FastSlcanBus
 from sim_backend.network import SimNetwork
 
@@ -248,3 +249,17 @@ def test_send_messages_keeps_order_on_a_bus_without_batches() -> None:
         received = [rx.recv(1.0) for _ in frames]
     assert [(m.arbitration_id, bytes(m.data)) for m in received if m is not None] == frames
     assert taps == [("tx", i, d) for i, d in frames]
+
+
+def test_the_receive_buffer_is_enlarged_on_a_socket_and_left_alone_without_one() -> None:
+    with can.Bus(interface="virtual", channel="no-socket") as bus:
+        assert enlarge_receive_buffer(bus) is None  # virtual, slcan: no kernel socket to enlarge
+
+    class SocketBus:  # the attribute python-can's SocketcanBus has; a UDP socket takes the same options
+        socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    with SocketBus.socket:
+        granted = enlarge_receive_buffer(SocketBus(), 1 << 20)
+        assert granted == SocketBus.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        if os.geteuid() == 0:  # SO_RCVBUFFORCE: beyond net.core.rmem_max; the kernel counts twice the size
+            assert granted == 2 << 20

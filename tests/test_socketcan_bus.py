@@ -4,12 +4,15 @@ python-can's `send_periodic` on socketcan hands the period to CAN_BCM, so the ke
 Python in the loop. Its jitter is measured here against a Python thread that sends SYNC on its own clock
 (sleep to 100 us before the deadline, then spin, as the controller's loop does); the figures are printed,
 and only the behaviour is asserted (the rate is kept; under emulation, that SYNC keeps coming), not how good
-the jitter is.
+the jitter is. And the receive buffer that `drivers.network.enlarge_receive_buffer` gives the controller's and
+the simulator's sockets keeps every frame through a pause of the reader.
 """
 
 from __future__ import annotations
 
+import os
 import shutil
+import socket
 import subprocess
 import threading
 import time
@@ -20,6 +23,7 @@ import numpy as np
 import pytest
 
 from drivers import can_protocol as cp
+from drivers.network import RECEIVE_BUFFER_BYTES, enlarge_receive_buffer
 from tests.vcan_guest import inside_guest, timing_factor
 
 pytestmark = pytest.mark.socketcan
@@ -113,3 +117,38 @@ def test_bcm_sync_keeps_its_rate_and_its_jitter_against_the_loops_own(capsys: py
         print(f"\n  [socketcan] SYNC at 500 Hz for {SECONDS:.0f} s (timing factor {timing_factor():.1f}): "
               f"CAN_BCM {len(bcm)} frames at {rate_hz(bcm):.1f} Hz, jitter p99 {bcm_p99:.0f} us, std {bcm_std:.0f} us; "
               f"the loop's own (Python) {len(own)} frames at {rate_hz(own):.1f} Hz, p99 {own_p99:.0f} us, std {own_std:.0f} us")
+
+
+def drain(bus: can.BusABC, can_id: int) -> list[int]:
+    """The counters (2 bytes) of the frames with `can_id` waiting in the socket, in order."""
+    out = []
+    while (msg := bus.recv(timeout=0.2 * timing_factor())) is not None:
+        if msg.arbitration_id == can_id:
+            out.append(int.from_bytes(msg.data[:2], "little"))
+    return out
+
+
+def test_a_paused_reader_with_the_enlarged_buffer_loses_no_frame(capsys: pytest.CaptureFixture[str]) -> None:
+    """A reader that reads nothing while 4000 frames pass (a host pause of ~0.3 s of this protocol at 500 Hz)
+    finds every one of them, in order, with `enlarge_receive_buffer`; the figure of a default socket beside."""
+    count, can_id = 4000, 0x7E1
+    with can.Bus(interface="socketcan", channel=CHANNEL) as plain, \
+            can.Bus(interface="socketcan", channel=CHANNEL) as enlarged, \
+            can.Bus(interface="socketcan", channel=CHANNEL) as sender:
+        granted = enlarge_receive_buffer(enlarged)
+        assert granted is not None
+        if granted < RECEIVE_BUFFER_BYTES:
+            assert os.geteuid() != 0, f"root, and still only {granted} bytes"
+            pytest.skip(f"not root and net.core.rmem_max is {granted // 2} bytes: "
+                        f"sysctl -w net.core.rmem_max={RECEIVE_BUFFER_BYTES}")
+        default = plain.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)  # type: ignore[attr-defined]
+        for k in range(count):
+            sender.send(can.Message(arbitration_id=can_id, data=k.to_bytes(2, "little"), is_extended_id=False),
+                        timeout=1.0)
+        kept = drain(enlarged, can_id)
+        kept_by_default = drain(plain, can_id)
+    assert kept == list(range(count)), f"{count - len(kept)} frames lost with a {granted // 1024} kB buffer"
+    with capsys.disabled():
+        print(f"\n  [socketcan] {count} frames to a reader that read none meanwhile: all {len(kept)} kept with the "
+              f"enlarged buffer ({granted // 1024} kB); {len(kept_by_default)} with the default one "
+              f"({default // 1024} kB)")
