@@ -3,9 +3,11 @@ rate, and campaign_completion: default `stewart run --sim` campaigns in a row, h
 
 from __future__ import annotations
 
+import cProfile
 import io
 import math
 import os
+import pstats
 import re
 import shutil
 import subprocess
@@ -32,6 +34,7 @@ LOOP_REPEATS = int(os.environ.get("STEWART_BENCH_LOOP_REPEATS", "3"))
 RATE_HZ = 500.0  # of the loop and of the empty loops that measure the machine
 # "process" (what `stewart run` uses: hil.logprocess) or "thread" (hil.logwriter in the control process)
 LOG_WRITER = os.environ.get("STEWART_BENCH_LOG_WRITER", "process")
+PROFILE_ROWS = 25  # functions shown by loop_profile
 CAMPAIGNS = int(os.environ.get("STEWART_BENCH_CAMPAIGNS", "10"))
 BUSY_BESIDE = os.environ.get("STEWART_BENCH_BUSY", "") not in ("", "0")  # a busy loop beside the campaigns
 KEEP_FAILED = os.environ.get("STEWART_BENCH_KEEP_FAILED", "")  # a folder for the logs of campaigns that stopped
@@ -91,13 +94,14 @@ def machine_floor() -> dict[str, float]:
     return figures
 
 
-def loop_once(rate_hz: float = RATE_HZ) -> dict[str, float]:
+def loop_once(rate_hz: float = RATE_HZ, profile: cProfile.Profile | None = None) -> dict[str, float]:
     """One run: 30 s of the empty loop (the machine's own floor), then 60 s of the loop at `rate_hz`, moving,
     logging everything (through `STEWART_BENCH_LOG_WRITER`: the writer process, or a thread), sim over
-    slcan-pty in its own process. Keys for 500 Hz; `loop_1khz` renames them."""
+    slcan-pty in its own process. Keys for 500 Hz; `loop_1khz` renames them. With `profile`, no empty loop,
+    and every cycle's work runs under that profiler (its figures then include the profiler's cost)."""
     geometry = load_geometry(default_geometry_path())
     scheduling = enable_realtime(DEFAULT_PRIORITY)
-    bare_p99, bare_overrun = bare_loop(BARE_SECONDS, rate_hz)
+    bare_p99, bare_overrun = bare_loop(BARE_SECONDS, rate_hz) if profile is None else (math.nan, math.nan)
     with tempfile.TemporaryDirectory() as folder, \
             SimProcess(seed=0, extra_args=("--realtime", str(DEFAULT_PRIORITY))) as endpoints, \
             open_hardware(endpoints) as (_bus, legs, _cmm), \
@@ -108,6 +112,8 @@ def loop_once(rate_hz: float = RATE_HZ) -> dict[str, float]:
         with Controller(legs, geometry, log, config, keep_timing=True) as controller:
             controller.enable()
             time.sleep(1.0)
+            if profile is not None:
+                _profile_cycles(controller, profile)
             stats = controller.stats
             first = len(stats.lateness_ns)
             cpu0, wall0 = time.process_time(), time.monotonic()
@@ -140,6 +146,38 @@ def loop_once(rate_hz: float = RATE_HZ) -> dict[str, float]:
           f"overruns {figures['loop_overrun_pct']:.3f} % ({work_overruns} work, {missed} missed), "
           f"empty loop {bare_overrun:.3f} %]", file=sys.stderr)
     return figures
+
+
+def _profile_cycles(controller: Controller, profile: cProfile.Profile) -> None:
+    """Every cycle's work from now on runs under `profile` (in the loop's thread, where it is called)."""
+    update = controller.core.update
+
+    def profiled(now_ns: int, late_ns: int = 0) -> None:
+        profile.enable()
+        try:
+            update(now_ns, late_ns)
+        finally:
+            profile.disable()
+
+    controller.core.update = profiled  # type: ignore[method-assign]
+
+
+def loop_profile() -> dict[str, float]:
+    """A cProfile of the loop's cycle work at 500 Hz (`STEWART_BENCH_LOOP_S` s, moving, logging through the
+    writer process): the functions that take the most of it, on stderr; the work per cycle under the profiler,
+    and without it in a run of the same length just before (the profiler's cost is the difference)."""
+    plain = loop_once(RATE_HZ, profile=None)
+    profile = cProfile.Profile()
+    profiled = loop_once(RATE_HZ, profile=profile)
+    stats = pstats.Stats(profile)
+    cycles = profiled["loop_cycles_per_s"] * LOOP_SECONDS
+    total_s = sum(row[2] for row in stats.stats.values())  # type: ignore[attr-defined]  # own times, summed
+    out = io.StringIO()
+    pstats.Stats(profile, stream=out).sort_stats("tottime").print_stats(PROFILE_ROWS)
+    print(out.getvalue(), file=sys.stderr)
+    return {"loop_profile_cycle_us": 1e6 * total_s / max(cycles, 1.0),
+            "loop_profile_cpu_pct": profiled["loop_cpu_pct"], "loop_unprofiled_cpu_pct": plain["loop_cpu_pct"],
+            "loop_unprofiled_overrun_pct": plain["loop_overrun_pct"]}
 
 
 def open_log_writer(path: Path) -> LogWriter | ProcessLogWriter:
@@ -242,8 +280,8 @@ def mcap_write() -> dict[str, float]:
             "mcap_write_ratio_vs_bare": float(np.median(rates) / np.median(bare))}
 
 
-BENCHMARKS = {"loop": loop, "loop_1khz": loop_1khz, "machine_floor": machine_floor, "mcap_write": mcap_write,
-              "campaign_completion": campaign_completion}
+BENCHMARKS = {"loop": loop, "loop_1khz": loop_1khz, "loop_profile": loop_profile, "machine_floor": machine_floor,
+              "mcap_write": mcap_write, "campaign_completion": campaign_completion}
 
 if __name__ == "__main__" and sys.argv[1:2] == ["--stall-probe"]:  # one process of `machine_floor`
     for stall_start, stall_end in stall_probe(int(sys.argv[2]), float(sys.argv[3])):
