@@ -252,10 +252,14 @@ class Simulator:
         """Spoil the next CMM answers: corrupt=N, truncate=N, garbage=N, overlong=N, notfound=N, delay_s=S."""
         self.cmm.inject(**faults)
 
+    def cmm_measurements(self) -> int:
+        """How many measurements the CMM has answered so far (a campaign's progress, seen from the rig)."""
+        return self.cmm.measurements
+
 
 CONTROL_CALLS = frozenset({
     "drop_encoder", "freeze_encoder", "encoder_alarm", "stop_heartbeat", "send_emcy", "stick_leg", "cmm_fault",
-    "clear_faults", "true_pose", "true_readings", "true_balls", "endpoints",
+    "clear_faults", "true_pose", "true_readings", "true_balls", "endpoints", "cmm_measurements",
 })
 
 

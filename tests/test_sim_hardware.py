@@ -228,9 +228,11 @@ def test_cmm_balls_match_the_true_pose_within_noise(rig: Rig) -> None:
     from kinematics import default_geometry_path, load_geometry, rotation_matrix
 
     nominal = load_geometry(default_geometry_path())
+    before = rig.call("cmm_measurements")
     with CMM(rig.endpoints["cmm_port"], timeout_s=scaled_s(2.0)) as cmm:
         assert cmm.identify().startswith("SIMCMM")
         m = cmm.measure()
+    assert rig.call("cmm_measurements") == before + 1  # the rig counts what it answered
     truth = rig.call("true_balls")
     pose = np.array(rig.call("true_pose"))
     assert sorted(m.balls) == sorted(truth) == sorted(rig.endpoints["ball_ids"])

@@ -31,7 +31,7 @@ from hil import logformat as fmt
 from hil.states import ControllerConfig
 from hil.viewer import SCENE_RATE_HZ
 from tests.helpers import REPO_ROOT, stewart
-from tests.transports import sim_stderr_so_far, start_sim_process, stop_sim_process
+from tests.transports import call_sim_process, sim_stderr_so_far, start_sim_process, stop_sim_process
 from tests.vcan_guest import guest_speed, inside_guest, scaled_config, timing_factor
 
 pytestmark = pytest.mark.socketcan
@@ -222,19 +222,19 @@ def test_campaign_over_socketcan_calibrates_and_candump_saw_every_logged_frame(
                  f"candump's record, each id in order (100 %), none on the bus missing from the log")
 
 
-def wait_for_samples(log: Path, count: int, proc: subprocess.Popen[str], timeout_s: float) -> bool:
-    """Until the log holds `count` samples (True), or the campaign ended (False)."""
+def wait_for_measurements(sim: dict[str, Any], count: int, proc: subprocess.Popen[str], timeout_s: float,
+                          since: int = 0) -> bool:
+    """Until the sim's CMM has answered `count` measurements after the first `since` (True), or the campaign
+    ended (False). Asked of the rig, not read from the log: under emulation the writer process (nice 19) may
+    be minutes behind the controller, and the log would show a campaign's progress only after its end."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             return False
-        try:
-            if len(fmt.read_log(log, [fmt.TOPIC_SAMPLES]).topic(fmt.TOPIC_SAMPLES)) >= count:
-                return True
-        except fmt.LogFormatError:
-            pass
-        time.sleep(0.5)
-    raise AssertionError(f"fewer than {count} samples within {timeout_s:.0f} s")
+        if call_sim_process(sim["proc"], "cmm_measurements") - since >= count:
+            return True
+        time.sleep(0.2)
+    raise AssertionError(f"fewer than {count} CMM measurements within {timeout_s:.0f} s")
 
 
 def states_of(contents: fmt.LogContents) -> list[tuple[int, str, str]]:
@@ -255,6 +255,7 @@ def finish(run: subprocess.Popen[str], timeout_s: float = 300) -> tuple[str, str
 
 def send_emcy_and_check_the_stop(run: subprocess.Popen[str], log: Path, rate: int) -> str:
     """cansend an EMCY from outside into a running campaign: a controlled stop, in the log; its figure."""
+    assert run.poll() is None, "the campaign ended before the EMCY could be sent"
     emcy_ns = time.monotonic_ns()
     subprocess.run(["cansend", CHANNEL, f"{0x80 + EMCY_NODE:03X}#{EMCY_DATA}"], check=True)
     out, err = finish(run)
@@ -288,12 +289,12 @@ def test_a_foreign_flood_then_an_outside_emcy(can_utils: None, sim: dict[str, An
     load = 1000 / FLOOD_GAP_MS * FLOOD_BITS / 1e6
     run = start_run(sim, plan, log, rate)
     try:
-        assert wait_for_samples(log, 1, run, 900), finish(run)[1][-3000:]
+        assert wait_for_measurements(sim, 1, run, 900), finish(run)[1][-3000:]
         flood_ns = time.monotonic_ns()
         flood = subprocess.Popen(["cangen", CHANNEL, "-I", f"{FLOOD_ID:X}", "-L", "8", "-D", "r",
                                   "-g", str(FLOOD_GAP_MS)], stderr=subprocess.PIPE)
         try:
-            running = wait_for_samples(log, 3, run, 900)
+            running = wait_for_measurements(sim, 3, run, 900)
         finally:
             flood.send_signal(signal.SIGINT)
             flood.wait(timeout=10)
@@ -327,9 +328,10 @@ def test_a_foreign_flood_then_an_outside_emcy(can_utils: None, sim: dict[str, An
         faults = [(t, r) for t, s, r in states if s == "FAULT" and t >= flood_ns]
         assert faults and "STOPPING" in [s for _, s, _ in states], states[-4:]
         verdict = f"stopped cleanly (STOPPING -> FAULT): {faults[0][1][:100]}"
+        since = call_sim_process(sim["proc"], "cmm_measurements")
         run = start_run(sim, plan, tmp_path / "emcy.mcap", rate)
         try:
-            assert wait_for_samples(tmp_path / "emcy.mcap", 1, run, 900), finish(run)[1][-3000:]
+            assert wait_for_measurements(sim, 1, run, 900, since), finish(run)[1][-3000:]
             emcy = send_emcy_and_check_the_stop(run, tmp_path / "emcy.mcap", rate)
         finally:
             if run.poll() is None:

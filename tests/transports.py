@@ -98,6 +98,16 @@ def start_sim_process(*extra: str) -> tuple[subprocess.Popen[str], dict[str, Any
     return proc, json.loads(line)
 
 
+def call_sim_process(proc: subprocess.Popen[str], name: str, *args: Any, **kwargs: Any) -> Any:
+    """One JSON request over the stdin of a sim started by `start_sim_process` (its --control-stdin channel)."""
+    assert proc.stdin is not None and proc.stdout is not None
+    proc.stdin.write(json.dumps({"call": name, "args": list(args), "kwargs": kwargs}) + "\n")
+    proc.stdin.flush()
+    reply = json.loads(proc.stdout.readline())
+    assert reply["ok"], reply
+    return reply["result"]
+
+
 def sim_stderr_so_far(proc: subprocess.Popen[str]) -> str:
     """What the sim process has written to stderr up to now (it may go on running)."""
     errors = _SIM_STDERR.get(proc.pid)
@@ -146,12 +156,7 @@ class ProcessRig(Rig):
 
     def call(self, name: str, *args: Any, **kwargs: Any) -> Any:
         """One JSON request over the sim's stdin."""
-        assert self.proc.stdin is not None and self.proc.stdout is not None
-        self.proc.stdin.write(json.dumps({"call": name, "args": list(args), "kwargs": kwargs}) + "\n")
-        self.proc.stdin.flush()
-        reply = json.loads(self.proc.stdout.readline())
-        assert reply["ok"], reply
-        return reply["result"]
+        return call_sim_process(self.proc, name, *args, **kwargs)
 
     def close(self) -> None:
         """Stop the sim process."""
