@@ -23,8 +23,8 @@ from drivers.errors import ProtocolError
 
 logger = logging.getLogger(__name__)
 
-# About a second of a saturated 1 Mbit/s bus (the kernel charges ~1 kB per CAN frame); the default, ~200 frames,
-# is 17 ms of this protocol at 500 Hz (12 frames per cycle to the controller).
+# About a second of a saturated 1 Mbit/s bus (the kernel charges ~770 bytes per CAN frame); the default, 278
+# frames, is 46 ms of this protocol at 500 Hz (12 frames per cycle to the controller).
 RECEIVE_BUFFER_BYTES = 8 * 1024 * 1024
 
 Callback = Callable[[int, bytearray, float], None]  # (CAN id, data, timestamp s)

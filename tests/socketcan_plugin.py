@@ -7,8 +7,7 @@ here (a guest that did not boot is an error that says why). Without either they 
 Inside the guest (`STEWART_VCAN_GUEST=1`) they run directly on vcan0 and their reports go to a JSON file.
 `STEWART_SOCKETCAN_GUEST=0` turns the guest off. Python in the emulated guest runs 11-29x slower than on
 the host: the tests take their loop rate, motion speed and bounds in seconds from its measured timing
-factor (tests.vcan_guest.scaled_config, scaled_s). The tests of the controller's loop against a simulator
-(`LOOP_TESTS`) still fail there at times and are skipped in the guest unless `STEWART_GUEST_LOOP_TESTS=1`.
+factor (tests.vcan_guest.scaled_config, scaled_s).
 """
 
 from __future__ import annotations
@@ -24,13 +23,6 @@ from _pytest.reports import TestReport
 
 from tests import vcan_guest
 
-# The controller's loop against a simulator process: with every bound scaled by the guest's timing factor
-# these pass in the guest most of the time, but not always (30 of 31 socketcan tests at factor 18.5, 27 of 31
-# at 39): under TCG single legs sometimes answer none of several SYNCs, a device fault by the rules.
-# So in the guest they are skipped, unless STEWART_GUEST_LOOP_TESTS=1; they run for real on a host with vcan0.
-LOOP_TESTS = ("tests/test_hil_controller.py::", "tests/test_reliability_faults.py::",
-              "tests/test_socketcan_campaign.py::")
-ENV_LOOP_TESTS = "STEWART_GUEST_LOOP_TESTS"
 MODE_KEY = pytest.StashKey[str]()
 STATE_KEY = pytest.StashKey[dict[str, Any]]()
 
@@ -87,11 +79,6 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         item.add_marker(pytest.mark.socketcan)
         if mode == "skip":
             item.add_marker(pytest.mark.skip(reason=f"socketcan: {state['why']}"))
-        elif mode == "guest" and item.nodeid.startswith(LOOP_TESTS) and os.environ.get(ENV_LOOP_TESTS) != "1":
-            item.add_marker(pytest.mark.skip(reason=(
-                "socketcan: the controller's loop against the simulator under emulation: the emulated guest "
-                f"answers SYNCs late at times ({ENV_LOOP_TESTS}=1 runs it there anyway); it runs for real on a host "
-                "with vcan0: modprobe vcan && ip link add dev vcan0 type vcan && ip link set up vcan0")))
         elif mode == "guest":
             state["items"].append(item)
 

@@ -47,8 +47,10 @@ EMCY_DATA = "0010010000000000"  # code 0x1000 (generic error, little-endian), re
 CONFIG = scaled_config(ControllerConfig())  # 500 Hz, or in the guest the rate and bounds of its timing factor
 
 
-# A measurement lasts long enough for the campaign's 10 averaged readings (and more) at the loop's rate.
-CMM_TIME_S = max(0.1, 15 / CONFIG.rate_hz)
+# A measurement lasts long enough for the campaign's 10 averaged readings at the loop's rate, three times over:
+# under emulation a few cycles in a row now and then get no readings in time (9 of 15 once), too few to be a
+# stall that would have the pose measured again.
+CMM_TIME_S = max(0.1, 30 / CONFIG.rate_hz)
 
 
 def rate_hz() -> int:
