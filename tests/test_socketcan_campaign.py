@@ -339,7 +339,9 @@ def test_a_foreign_flood_then_an_outside_emcy(can_utils: None, sim: dict[str, An
             if run.poll() is None:
                 run.kill()
                 run.wait()
-    show(capsys, f"cangen flood 0x{FLOOD_ID:X}, 8 bytes every {FLOOD_GAP_MS} ms = {load:.1%} of 1 Mbit/s for "
-                 f"{(flood_end_ns - flood_ns) / 1e9:.0f} s at {rate} Hz (timing factor {timing_factor():.1f}), "
-                 f"{foreign} foreign frames logged: the loop {verdict}")
+    flood_s = (flood_end_ns - flood_ns) / 1e9
+    reached = foreign / max(flood_s, 1e-9) * FLOOD_BITS / 1e6  # what cangen got onto the bus, not what it asked
+    show(capsys, f"cangen flood 0x{FLOOD_ID:X}, asked 8 bytes every {FLOOD_GAP_MS} ms = {load:.1%} of 1 Mbit/s, "
+                 f"reached {foreign} frames in {flood_s:.0f} s = {reached:.1%}, at {rate} Hz (timing factor "
+                 f"{timing_factor():.1f}): the loop {verdict}")
     show(capsys, emcy)
