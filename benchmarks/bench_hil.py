@@ -169,12 +169,10 @@ def loop_profile() -> dict[str, float]:
     plain = loop_once(RATE_HZ, profile=None)
     profile = cProfile.Profile()
     profiled = loop_once(RATE_HZ, profile=profile)
-    stats = pstats.Stats(profile)
+    stats = pstats.Stats(profile, stream=sys.stderr)
     cycles = profiled["loop_cycles_per_s"] * LOOP_SECONDS
     total_s = sum(row[2] for row in stats.stats.values())  # type: ignore[attr-defined]  # own times, summed
-    out = io.StringIO()
-    pstats.Stats(profile, stream=out).sort_stats("tottime").print_stats(PROFILE_ROWS)
-    print(out.getvalue(), file=sys.stderr)
+    stats.sort_stats("tottime").print_stats(PROFILE_ROWS)
     return {"loop_profile_cycle_us": 1e6 * total_s / max(cycles, 1.0),
             "loop_profile_cpu_pct": profiled["loop_cpu_pct"], "loop_unprofiled_cpu_pct": plain["loop_cpu_pct"],
             "loop_unprofiled_overrun_pct": plain["loop_overrun_pct"]}

@@ -128,9 +128,9 @@ class Supervisor:
     def _over_budget(self, stall: Stall, began: bool) -> str | None:
         """Whether the stalls of the last minute, `stall` (going on) included, break the budget: their share
         of the minute on every stalled cycle, their number when one begins."""
-        config, count = self.config, len(self._recent)
-        held_s = (self._recent_ended_ns + stall.length_ns(config.period_ns)) / 1e9
-        longest_ms = max(self.longest_stall_ns, stall.length_ns(config.period_ns)) / 1e6
+        config, count, length_ns = self.config, len(self._recent), stall.length_ns(self.config.period_ns)
+        held_s = (self._recent_ended_ns + length_ns) / 1e9
+        longest_ms = max(self.longest_stall_ns, length_ns) / 1e6
         if held_s > config.max_stalled_fraction * MINUTE_NS / 1e9:
             return self._host_message(f"stalls held the control loop up for {held_s:.1f} s of the last minute "
                                       f"(budget {config.max_stalled_fraction * 100:g} % of it; {count} stalls, the "

@@ -180,15 +180,15 @@ def run_fault(rig: Rig, fault: str, config: ControllerConfig = CONFIG) -> FaultF
             controller.wait_settled(scaled_s(5.0))
             time.sleep(scaled_s(0.05))
             before, early = controller.state, controller.fault_reason
-            forgiven = controller.core.supervisor.host_stale_cycles
+            supervisor = controller.core.supervisor  # cycles with all six late count toward no leg's k
+            forgiven_before = supervisor.host_stale_cycles
             inject_ns = inject(rig, legs)
             deadline = time.monotonic() + scaled_s(3.0)
             while controller.state != State.FAULT and time.monotonic() < deadline:
                 time.sleep(0.005)
             reason = controller.fault_reason
             state = controller.state
-            supervisor = controller.core.supervisor  # cycles with all six late count toward no leg's k
-            forgiven = supervisor.host_stale_cycles - forgiven + supervisor.all_stale_in_a_row
+            forgiven = supervisor.host_stale_cycles - forgiven_before + supervisor.all_stale_in_a_row
             deadline = time.monotonic() + scaled_s(3.0)  # the drives report HOLD on the SYNCs that follow
             while time.monotonic() < deadline and legs.drive_states() != [cp.DriveState.HOLD] * cp.LEGS:
                 time.sleep(0.005)

@@ -122,12 +122,11 @@ def sim_stderr_so_far(proc: subprocess.Popen[str]) -> str:
 
 def _sim_stderr(proc: subprocess.Popen[str]) -> str:
     """What the sim process wrote to stderr, and the file closed."""
+    text = sim_stderr_so_far(proc)
     errors = _SIM_STDERR.pop(proc.pid, None)
-    if errors is None:
-        return ""
-    with errors:
-        errors.seek(0)
-        return errors.read()
+    if errors is not None:
+        errors.close()
+    return text
 
 
 def stop_sim_process(proc: subprocess.Popen[str]) -> int:
