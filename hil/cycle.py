@@ -165,13 +165,15 @@ class CycleController(StateMachine):
         self.recorder.readings(previous_sync_ns, readings, snapshot.age_s, pose)
 
     def _check_health(self, heartbeat_s: float, now_ns: int) -> None:
-        """Node health; every heartbeat late together is the link's or the host's, not one node's loss."""
+        """Node health; heartbeats late while no node is heard are the link's or the host's, not a node's loss."""
         reason: str | None = None
         try:
             try:
                 self.legs.check_health(heartbeat_s)
-            except HeartbeatLost as error:
-                reason = self.supervisor.heartbeats_late(error, self.legs.health().nodes, heartbeat_s, now_ns)
+            except HeartbeatLost:
+                health = self.legs.health()
+                late = [f for f in health.node_faults(heartbeat_s) if isinstance(f, HeartbeatLost)]
+                reason = self.supervisor.heartbeats_late(late, health.nodes, heartbeat_s, now_ns)
                 self.legs.check_health(math.inf)  # EMCY and drive faults behind the first late heartbeat
             else:
                 self.supervisor.heartbeats_fresh()

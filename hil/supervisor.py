@@ -5,9 +5,9 @@ the others are fresh, tracking error, FK failure, a limit. Host-timing events do
 (`late_fraction` of a period or more behind, skipped deadlines included), a stall (`stall_periods` periods
 or more behind, or as many cycles with no reading from any of the six encoders while the loop is on time,
 for up to `all_stale_timeout_s`), and all six readings late together within `stall_recovery_cycles` after a late
-cycle. So are every node's heartbeat late together (a single node's loss stays a device fault), and six silent
-encoders or twelve silent heartbeats become a device fault after `all_stale_timeout_s` (the bus, the adapter
-or the supply). They are counted, a stall's length is logged, and the controller rides them through. The
+cycle. So are heartbeats late while no node is heard (one node's loss while others beat stays a device
+fault), and six silent encoders or twelve silent heartbeats become a device fault after `all_stale_timeout_s`
+(the bus, the adapter or the supply). They are counted, a stall's length is logged, and the controller rides them through. The
 budget stops it: stalls that held it up for more than `max_stalled_fraction` of the last minute, more than
 `max_stalls_per_min` stalls in it, or one stall that lasts `max_stall_s`.
 
@@ -214,18 +214,24 @@ class Supervisor:
         grace = self._grace_s if self._cycle <= self._grace_until else 0.0
         return config.heartbeat_timeout_s + grace
 
-    def heartbeats_late(self, error: HeartbeatLost, nodes: Sequence[Any], limit_s: float, now_ns: int) -> str | None:
-        """A heartbeat is older than `limit_s`: a device fault if some node's is fresh (that node is lost), else
-        (all late together: the link or the host held up) None, for up to `all_stale_timeout_s`."""
-        if any(node.heartbeat_age_s <= limit_s for node in nodes):
-            self._all_silent_since = None
-            return str(error)
+    def heartbeats_late(self, late: Sequence[HeartbeatLost], nodes: Sequence[Any], limit_s: float,
+                        now_ns: int) -> str | None:
+        """Heartbeats older than `limit_s` (`late`, one error per node): a device fault if another node was heard
+        after one of them was due (that node is lost while the link works), else None for up to
+        `all_stale_timeout_s` (a silence of the link or the host; nodes beat out of phase, so in a silence
+        some fall late before others)."""
+        ages = {node.node_id: node.heartbeat_age_s for node in nodes}
+        newest = min(ages.values())
+        for error in late:
+            if newest < ages[error.node_id] - limit_s:
+                self._all_silent_since = None
+                return str(error)
         if self._all_silent_since is None:
             self._all_silent_since = now_ns
         silent_s = (now_ns - self._all_silent_since) / 1e9
         if silent_s >= self.config.all_stale_timeout_s:
-            return (f"no heartbeat from any of the {len(nodes)} nodes for {silent_s:.2f} s more than "
-                    f"{limit_s} s: the bus, the adapter or the nodes' supply ({error})")
+            return (f"no heartbeat from any of the {len(nodes)} nodes for {silent_s:.2f} s, since the first was "
+                    f"more than {limit_s} s old: the bus, the adapter or the nodes' supply ({late[0]})")
         return None
 
     def heartbeats_fresh(self) -> None:

@@ -391,6 +391,57 @@ def test_stalls_older_than_a_minute_leave_the_budget() -> None:
     assert "3 stalls" in reason
 
 
+def _heartbeat_health(last_heard_s: dict[int, float], now_s: float) -> Any:
+    """The network's health at `now_s` with each node last heard at `last_heard_s[node]` (s)."""
+    from drivers.health import NetworkHealth, NodeHealth
+
+    nodes = tuple(NodeHealth(nid, "drive" if nid in cp.DRIVE_NODE_IDS else "encoder", nid & 0x0F, None,
+                             now_s - heard, False, None, 0, None, None) for nid, heard in last_heard_s.items())
+    return NetworkHealth(nodes, 0, 0, 0, 0, "")
+
+
+def test_heartbeats_falling_late_one_by_one_in_a_silence_are_ridden_a_node_lost_while_others_beat_is_not() -> None:
+    """Nodes beat 0.1 s apart out of phase. When the whole link goes quiet (the simulator's process stopped, the
+    adapter held up), the node that beat first is late first while the others are not yet: that is the link's
+    silence, not that node's loss. A node is lost once another is heard after its heartbeat was due."""
+    config = ControllerConfig()
+    limit = config.heartbeat_timeout_s
+    node_ids = [*cp.ENCODER_NODE_IDS, *cp.DRIVE_NODE_IDS]
+    phases = {nid: 0.008 * i for i, nid in enumerate(node_ids)}  # beats at k * 0.1 + phase
+    silence_from = 1.0  # nothing heard from then on
+
+    def last_heard(nid: int, now: float, dead_from: float = np.inf) -> float:
+        beats = np.arange(phases[nid], min(now, silence_from, dead_from), 0.1)
+        return float(beats[-1])
+
+    supervisor, some_late_others_not = Supervisor(config), 0
+    for now in np.arange(1.2, 1.0 + limit + 0.5, 0.01):  # first late ~0.35 s after its last beat; others later
+        health = _heartbeat_health({nid: last_heard(nid, now) for nid in node_ids}, now)
+        late = health.node_faults(limit)
+        if late:
+            some_late_others_not += len(late) < len(node_ids)
+            assert supervisor.heartbeats_late(late, health.nodes, limit, int(now * 1e9)) is None, now
+    assert some_late_others_not >= 5  # the case that must not stop: late ones while the others are not yet
+    health = _heartbeat_health({nid: last_heard(nid, 2.5) for nid in node_ids}, 2.5)
+    reason = supervisor.heartbeats_late(health.node_faults(limit), health.nodes, limit, int(2.5e9))
+    assert reason is not None and "no heartbeat from any of the 12 nodes" in reason, reason  # silent for good
+
+    supervisor = Supervisor(config)
+    lost = cp.DRIVE_NODE_IDS[4]
+    dead_from, silence_from = 0.5, np.inf  # the drive of leg 5 stops beating; the others go on
+    faults: list[tuple[float, str]] = []
+    for now in np.arange(0.6, 1.2, 0.01):
+        health = _heartbeat_health({nid: last_heard(nid, now, dead_from if nid == lost else np.inf)
+                                    for nid in node_ids}, now)
+        late = health.node_faults(limit)
+        reason = supervisor.heartbeats_late(late, health.nodes, limit, int(now * 1e9)) if late else None
+        if reason is not None:
+            faults.append((now, reason))
+    assert faults and "drive of leg 5 (node 0x15): no heartbeat" in faults[0][1], faults
+    last_beat = last_heard(lost, 1.0, dead_from)
+    assert faults[0][0] - last_beat < limit + 0.1, (faults[0][0], last_beat)  # found within a beat of the timeout
+
+
 def leg_rates(stepper: Stepper) -> tuple[np.ndarray, np.ndarray]:
     """The worst leg rate (mm/s) between set-points sent, and the worst leg acceleration (mm/s²) of each three
     in a row (second differences over the cycle times)."""
