@@ -40,8 +40,7 @@ from tests.transports import Rig, VirtualRig
 from tests.vcan_guest import scaled_config, scaled_s, timing_factor
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
-STALE_CYCLES = 5  # k: the default ControllerConfig.stale_cycles
-CONFIG = scaled_config(ControllerConfig(stale_cycles=STALE_CYCLES))  # the guest's rate and bounds: its timing factor
+CONFIG = scaled_config(ControllerConfig())  # the guest's rate and bounds: its timing factor
 HOLD = cp.encode_control(cp.CONTROL_HOLD).hex()
 DRIVE_STATUS_IDS = {cp.drive_status_id(leg) for leg in range(cp.LEGS)}
 CONTROL_IDS = {cp.drive_control_id(leg) for leg in range(cp.LEGS)}
@@ -58,6 +57,7 @@ class FaultFigures:
     stopped_ns: int  # all six drives report HOLD (0 if they could not answer)
     setpoints_after_reference: int  # set-points sent after the reference and before the HOLD
     host_cycles: int = 0  # cycles meanwhile with all six readings late (the host's or the link's, not a leg's)
+    stale_cycles: int = 5  # k of the controller that stopped
 
     @property
     def detect_ms(self) -> float:
@@ -172,9 +172,7 @@ def run_fault(rig: Rig, fault: str, config: ControllerConfig = CONFIG) -> FaultF
     buffer = io.BytesIO()
     with open_hardware(Endpoints.from_json(rig.endpoints), time_scale=timing_factor()) as (_bus, legs, _cmm):
         legs.reset_faults()
-        log = LogWriter(buffer)
-        controller = Controller(legs, GEOMETRY, log, config)
-        with controller:
+        with LogWriter(buffer) as log, Controller(legs, GEOMETRY, log, config) as controller:
             controller.enable(scaled_s(2.0))
             controller.move_to(GEOMETRY.home + np.array([0.0, 0.0, 20.0, 0.0, 0.0, 0.0]))
             controller.wait_settled(scaled_s(5.0))
@@ -193,13 +191,13 @@ def run_fault(rig: Rig, fault: str, config: ControllerConfig = CONFIG) -> FaultF
             while time.monotonic() < deadline and legs.drive_states() != [cp.DriveState.HOLD] * cp.LEGS:
                 time.sleep(0.005)
             time.sleep(3.0 / config.rate_hz)  # ... and the cycle after that puts their frames in the log
-        log.finish()
         legs.reset_faults()
     rig.call("clear_faults")
     assert before == State.HOLDING, f"{fault}: {before.value} before the injection: {early}"
     assert state == State.FAULT, f"{fault}: no controlled stop within {scaled_s(3.0):g} s (state {state.value})"
     assert expected in reason, f"{fault}: stopped for another reason: {reason}"
-    return replace(_analyse(fault, buffer, inject_ns, reference, reason), host_cycles=forgiven)
+    return replace(_analyse(fault, buffer, inject_ns, reference, reason), host_cycles=forgiven,
+                   stale_cycles=config.stale_cycles)
 
 
 def check_and_show(rig_name: str, figures: FaultFigures, capsys: pytest.CaptureFixture[str]) -> None:
@@ -209,7 +207,7 @@ def check_and_show(rig_name: str, figures: FaultFigures, capsys: pytest.CaptureF
     if figures.fault in ("encoder dropped", "encoder frozen"):
         # k = stale_cycles: at most k set-points leave after the last good reading (one more for the pipeline),
         # and one for each cycle with all six late (the host's or the link's: such cycles count toward no leg)
-        assert figures.setpoints_after_reference <= STALE_CYCLES + 1 + figures.host_cycles, figures
+        assert figures.setpoints_after_reference <= figures.stale_cycles + 1 + figures.host_cycles, figures
     with capsys.disabled():
         print(f"\n  [{rig_name}] {figures.fault}: detected in {figures.detect_ms:.1f} ms, drives in HOLD "
               f"{figures.stop_ms:.1f} ms later, {figures.setpoints_after_reference} set-points after the "

@@ -69,7 +69,8 @@ def run_args(rate: int) -> list[str]:
     """Thresholds in cycles that keep their meaning in seconds at the scaled rate; bounds in seconds, the
     speed and the scene's rate that follow the timing factor (tests.vcan_guest.scaled_config)."""
     return ["--rate", str(rate), "--realtime", str(CONTROLLER_PRIORITY), "--no-progress",
-            "--stale-cycles", str(max(5, rate // 10)), "--time-scale", f"{timing_factor():.2f}",
+            "--stale-cycles", str(max(CONFIG.stale_cycles, rate // 10)), "--time-scale", f"{timing_factor():.2f}",
+            "--max-stalled-fraction", f"{CONFIG.max_stalled_fraction:g}",
             "--tracking-error", f"{CONFIG.tracking_error_mm:.1f}", "--speed", f"{guest_speed():.3f}",
             "--scene-rate", f"{SCENE_RATE_HZ / timing_factor():.1f}"]
 

@@ -21,6 +21,7 @@ import argparse
 import contextlib
 import dataclasses
 import json
+import math
 import os
 import shlex
 import shutil
@@ -80,6 +81,8 @@ def timing_factor() -> float:
 
 
 GUEST_LATE_S_PER_FACTOR = 0.08  # the simulator's late answers in the guest: this many s per unit of timing factor
+# The emulation's own pauses: stalls held a guest loop up for 6.1 s of a minute (23 stalls) at factor 11.
+GUEST_MAX_STALLED_FRACTION = 0.5
 
 
 def scaled_s(seconds: float) -> float:
@@ -94,7 +97,8 @@ def scaled_config(config: ControllerConfig) -> ControllerConfig:
     is what the tracking bound sees. That bound grows by the distance a leg at that speed covers in two of
     the longer periods (the readings it compares with are a period old, the drives answer a period later)
     and in the simulator's occasional late answers under emulation (~0.6 s at factor 18 and ~1.0 s at factor
-    19 were seen)."""
+    19 were seen; two of six legs 0.5 s late at factor 11). So k (`stale_cycles`) covers those late answers
+    too, and the stall budget allows `GUEST_MAX_STALLED_FRACTION` of a minute."""
     factor = timing_factor()
     if factor <= 1.0:
         return config
@@ -102,7 +106,10 @@ def scaled_config(config: ControllerConfig) -> ControllerConfig:
     slowed = config.slowed(factor).at_speed(guest_speed())
     late_s = 2 * (1.0 / rate_hz - config.period_s) + GUEST_LATE_S_PER_FACTOR * factor
     lag_mm = slowed.limits.leg_velocity * late_s
-    return dataclasses.replace(slowed, rate_hz=rate_hz, tracking_error_mm=config.tracking_error_mm + lag_mm)
+    stale_cycles = max(config.stale_cycles, math.ceil(GUEST_LATE_S_PER_FACTOR * factor * rate_hz))
+    return dataclasses.replace(slowed, rate_hz=rate_hz, tracking_error_mm=config.tracking_error_mm + lag_mm,
+                               stale_cycles=stale_cycles,
+                               max_stalled_fraction=max(config.max_stalled_fraction, GUEST_MAX_STALLED_FRACTION))
 
 
 def guest_speed() -> float:
