@@ -3,7 +3,7 @@
 In one process, the writer thread's JSON encoding and MCAP records (about 190 µs of interpreter time per
 500 Hz cycle) compete with the control loop for the interpreter lock. Here the control process keeps only
 the queue (`QueuedLog`: `log()` appends, never blocks) and a sender thread that pickles everything queued
-every 10 ms into one pipe message (about 15 µs per cycle); `python -m hil.logprocess` unpickles it into a
+every 10 ms into one pipe write (about 15 µs per cycle, in pieces of a cycle's messages); `python -m hil.logprocess` unpickles it into a
 `LogWriter` (JSON, zstd, fsync every `flush_interval_s`).
 
 The log survives its writer's parent: when the control process dies, even by SIGKILL, the writer process
@@ -37,6 +37,7 @@ logger = logging.getLogger(__name__)
 
 START_TIMEOUT_S = 30.0  # a spawned interpreter imports mcap and numpy first
 BACKGROUND_NICE = 19  # the writer process's nice value (its threads inherit it)
+PICKLE_ITEMS = 8  # messages per pickle: about one 500 Hz cycle's
 
 
 class LogProcessError(RuntimeError):
@@ -74,7 +75,7 @@ class ProcessLogWriter(QueuedLog):
         return self._process.pid
 
     def _write_frame(self, data: bytes) -> None:
-        self._pipe.write(struct.pack("<I", len(data)) + data)
+        self._pipe.write(_framed(data))
         self._pipe.flush()
 
     def _reply(self, timeout_s: float | None, what: str) -> dict[str, Any]:
@@ -110,11 +111,23 @@ class ProcessLogWriter(QueuedLog):
             self._replies.close()
 
     def _send(self, batch: list[Any]) -> None:
+        """Hand `batch` over in one write, pickled in pieces of `PICKLE_ITEMS` messages: one `pickle.dumps`
+        holds the interpreter lock throughout (~85 µs for a 10 ms batch at 500 Hz), a piece ~20 µs, so the
+        loop thread never waits longer than that for the lock when it wakes."""
+        frames, dropped = [], self.dropped
+        for start in range(0, len(batch), PICKLE_ITEMS):
+            frames.append(self._frame(batch[start:start + PICKLE_ITEMS]))
+        self._pipe.write(b"".join(frames))
+        self._pipe.flush()
+        self.written += len(batch) - (self.dropped - dropped)
+
+    def _frame(self, items: list[Any]) -> bytes:
+        """One length-prefixed pickle of `items`; a payload that cannot be pickled costs that message only."""
         try:
-            data = pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL)
-        except Exception:  # one bad payload costs that message, never the batch
+            data = pickle.dumps(items, protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception:
             kept = []
-            for item in batch:
+            for item in items:
                 try:
                     pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
                 except Exception:
@@ -123,8 +136,7 @@ class ProcessLogWriter(QueuedLog):
                 else:
                     kept.append(item)
             data = pickle.dumps(kept, protocol=pickle.HIGHEST_PROTOCOL)
-        self._write_frame(data)
-        self.written += len(batch)
+        return _framed(data)
 
     def _run(self) -> None:
         drop_realtime_for_this_thread()
@@ -180,6 +192,11 @@ class _Terminated(Exception):
 def _on_sigterm(signum: int, frame: FrameType | None) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: the footer is being written
     raise _Terminated
+
+
+def _framed(data: bytes) -> bytes:
+    """`data` as one pipe message: its length (4 bytes, little-endian), then the bytes."""
+    return struct.pack("<I", len(data)) + data
 
 
 def _read_frame(stream: IO[bytes]) -> bytes | None:
