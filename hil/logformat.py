@@ -20,7 +20,7 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from kinematics.pose import Pose, pose_to_display, quaternion_from_euler
+from kinematics.pose import Pose, pose_to_display, quaternion_xyzw
 
 PROFILE = "stewart-hil"
 FORMAT_VERSION = "1"
@@ -146,22 +146,36 @@ def stamp(time_ns: int) -> dict[str, int]:
 
 def pose_in_frame(pose: Pose, time_ns: int, frame_id: str = BASE_FRAME) -> dict[str, Any]:
     """A foxglove.PoseInFrame (metres, quaternion) for a pose in mm and rad."""
-    x, y, z, qx, qy, qz, qw = _metres_and_quaternion(pose)
-    return {"timestamp": stamp(time_ns), "frame_id": frame_id, "pose": {
-        "position": {"x": x, "y": y, "z": z}, "orientation": {"x": qx, "y": qy, "z": qz, "w": qw}}}
+    return _pose_in_frame(_metres_and_quaternion(pose), time_ns, frame_id)
 
 
 def frame_transform(pose: Pose, time_ns: int, child_frame: str = PLATFORM_FRAME) -> dict[str, Any]:
     """A foxglove.FrameTransform base -> `child_frame` (metres, quaternion) for a pose in mm and rad."""
-    x, y, z, qx, qy, qz, qw = _metres_and_quaternion(pose)
+    return _frame_transform(_metres_and_quaternion(pose), time_ns, child_frame)
+
+
+def pose_and_transform(pose: Pose, time_ns: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    """`pose_in_frame` and `frame_transform` of one pose, converted once (the loop logs both every cycle)."""
+    converted = _metres_and_quaternion(pose)
+    return _pose_in_frame(converted, time_ns, BASE_FRAME), _frame_transform(converted, time_ns, PLATFORM_FRAME)
+
+
+def _pose_in_frame(converted: list[float], time_ns: int, frame_id: str) -> dict[str, Any]:
+    x, y, z, qx, qy, qz, qw = converted
+    return {"timestamp": stamp(time_ns), "frame_id": frame_id, "pose": {
+        "position": {"x": x, "y": y, "z": z}, "orientation": {"x": qx, "y": qy, "z": qz, "w": qw}}}
+
+
+def _frame_transform(converted: list[float], time_ns: int, child_frame: str) -> dict[str, Any]:
+    x, y, z, qx, qy, qz, qw = converted
     return {"timestamp": stamp(time_ns), "parent_frame_id": BASE_FRAME, "child_frame_id": child_frame,
             "translation": {"x": x, "y": y, "z": z}, "rotation": {"x": qx, "y": qy, "z": qz, "w": qw}}
 
 
 def _metres_and_quaternion(pose: Pose) -> list[float]:
     """x, y, z in m and the quaternion x, y, z, w of a pose in mm and rad, as Python floats (cheap to hand over)."""
-    pose = np.asarray(pose, dtype=np.float64)
-    return [*(pose[:3] / 1000.0).tolist(), *quaternion_from_euler(pose[3:]).tolist()]
+    x, y, z, roll, pitch, yaw = np.asarray(pose, dtype=np.float64).tolist()
+    return [x / 1000.0, y / 1000.0, z / 1000.0, *quaternion_xyzw(roll, pitch, yaw)]
 
 
 def log_event(message: str, time_ns: int, level: int = LOG_INFO, name: str = "stewart") -> dict[str, Any]:

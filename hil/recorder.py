@@ -57,8 +57,9 @@ class Recorder:
         now = time.time_ns()
         log.log(fmt.TOPIC_READINGS, {"t_ns": sync_ns, "readings_mm": readings.tolist(),
                                      "age_ns": (np.asarray(age_s) * 1e9).astype(np.int64).tolist()}, now)
-        log.log(fmt.TOPIC_POSE, fmt.pose_in_frame(pose, now), now)
-        log.log(fmt.TOPIC_TF, fmt.frame_transform(pose, now), now)
+        pose_message, transform = fmt.pose_and_transform(pose, now)
+        log.log(fmt.TOPIC_POSE, pose_message, now)
+        log.log(fmt.TOPIC_TF, transform, now)
 
     def setpoints(self, deadline_ns: int, setpoints: Readings, commanded: Pose) -> None:
         """The leg set-points sent on a cycle's deadline and the pose they stand for."""

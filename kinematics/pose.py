@@ -6,6 +6,8 @@ Quaternions ([x, y, z, w], Hamilton) appear only at the edges: logs and Foxglove
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -58,16 +60,17 @@ def euler_from_matrix(rotation: ArrayLike) -> Vector3:
 
 def quaternion_from_euler(rpy: ArrayLike) -> Quaternion:
     """Unit quaternion [x, y, z, w] of roll, pitch, yaw in rad (same rotation as `rotation_matrix`)."""
-    roll, pitch, yaw = (0.5 * np.asarray(rpy, dtype=np.float64)).tolist()
-    cr, sr = np.cos(roll), np.sin(roll)
-    cp, sp = np.cos(pitch), np.sin(pitch)
-    cy, sy = np.cos(yaw), np.sin(yaw)
-    return np.array([
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-        cr * cp * cy + sr * sp * sy,
-    ])
+    roll, pitch, yaw = np.asarray(rpy, dtype=np.float64).tolist()
+    return np.array(quaternion_xyzw(roll, pitch, yaw))
+
+
+def quaternion_xyzw(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """`quaternion_from_euler` on Python floats, for one pose a cycle (no array: ~1 µs, not ~8)."""
+    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    return (sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy)
 
 
 def euler_from_quaternion(quaternion: ArrayLike) -> Vector3:

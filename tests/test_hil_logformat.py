@@ -10,6 +10,7 @@ import pytest
 
 from hil import logformat as fmt
 from hil.logwriter import LogWriter
+from kinematics.pose import quaternion_from_euler
 
 
 def test_pose_messages_validate_against_the_foxglove_schemas() -> None:
@@ -22,6 +23,10 @@ def test_pose_messages_validate_against_the_foxglove_schemas() -> None:
     assert message["pose"]["position"]["z"] == pytest.approx(1.8)  # Foxglove works in metres
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate({"frame_id": "base"}, fmt.SCHEMAS["foxglove.PoseInFrame"])
+    # the loop's one conversion for both gives the same two messages, the quaternion of kinematics.pose
+    assert fmt.pose_and_transform(pose, 5) == (fmt.pose_in_frame(pose, 5), fmt.frame_transform(pose, 5))
+    rotation = fmt.frame_transform(pose, 5)["rotation"]
+    np.testing.assert_allclose([rotation[k] for k in "xyzw"], quaternion_from_euler(pose[3:]), rtol=0, atol=1e-15)
 
 
 def write_samples(path: Path, count: int, flush_interval_s: float = 0.5) -> np.ndarray:
