@@ -58,6 +58,7 @@ class FaultFigures:
     setpoints_after_reference: int  # set-points sent after the reference and before the HOLD
     host_cycles: int = 0  # cycles meanwhile with all six readings late (the host's or the link's, not a leg's)
     stale_cycles: int = 5  # k of the controller that stopped
+    drive_states: tuple[str, ...] = ()  # what the drives reported last, when the test stopped waiting for HOLD
 
     @property
     def detect_ms(self) -> float:
@@ -187,23 +188,28 @@ def run_fault(rig: Rig, fault: str, config: ControllerConfig = CONFIG) -> FaultF
             reason = controller.fault_reason
             state = controller.state
             forgiven = supervisor.host_stale_cycles - forgiven_before + supervisor.all_stale_in_a_row
-            deadline = time.monotonic() + scaled_s(3.0)  # the drives report HOLD on the SYNCs that follow
+            # the drives report HOLD on the SYNCs that follow (in the guest up to ~18 s later at factor 11)
+            deadline = time.monotonic() + scaled_s(6.0)
             while time.monotonic() < deadline and legs.drive_states() != [cp.DriveState.HOLD] * cp.LEGS:
                 time.sleep(0.005)
-            time.sleep(3.0 / config.rate_hz)  # ... and the cycle after that puts their frames in the log
+            drive_states = legs.drive_states()
+            cycles, deadline = controller.stats.cycles, time.monotonic() + scaled_s(1.0)
+            while controller.stats.cycles < cycles + 2 and time.monotonic() < deadline:
+                time.sleep(0.005)  # ... and the cycles after that put their frames in the log
         legs.reset_faults()
     rig.call("clear_faults")
     assert before == State.HOLDING, f"{fault}: {before.value} before the injection: {early}"
     assert state == State.FAULT, f"{fault}: no controlled stop within {scaled_s(3.0):g} s (state {state.value})"
     assert expected in reason, f"{fault}: stopped for another reason: {reason}"
     return replace(_analyse(fault, buffer, inject_ns, reference, reason), host_cycles=forgiven,
-                   stale_cycles=config.stale_cycles)
+                   stale_cycles=config.stale_cycles, drive_states=tuple(str(d) for d in drive_states))
 
 
 def check_and_show(rig_name: str, figures: FaultFigures, capsys: pytest.CaptureFixture[str]) -> None:
     """The common assertions on a measured stop, and its figures on the terminal."""
     assert figures.hold_ns > figures.reference_ns
-    assert figures.stopped_ns > figures.hold_ns, "the six drives did not all report HOLD after the command"
+    assert figures.stopped_ns > figures.hold_ns, ("the six drives did not all report HOLD after the command in "
+                                                  f"the log; they reported {figures.drive_states} last")
     if figures.fault in ("encoder dropped", "encoder frozen"):
         # k = stale_cycles: at most k set-points leave after the last good reading (one more for the pipeline),
         # and one for each cycle with all six late (the host's or the link's: such cycles count toward no leg)

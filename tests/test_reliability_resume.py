@@ -10,6 +10,7 @@ their killed parent.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
@@ -79,7 +80,7 @@ def kill_mid_campaign(poses: Path, log: Path, stderr_path: Path, after_samples: 
         os.kill(process.pid, signal.SIGKILL)
         process.wait(10)
         assert len(sim) == 2, f"the run has not its simulator and log writer children: {sim}"
-        orphan_gone = all(wait_gone(pid, 10.0) for pid in sim)
+        orphan_gone = all(wait_gone(pid, 30.0) for pid in sim)  # the writer finishes the file first
     finally:
         if process.poll() is None:
             process.kill()
@@ -91,7 +92,8 @@ def kill_mid_campaign(poses: Path, log: Path, stderr_path: Path, after_samples: 
     taken = max(progress, default=recovered)
     last_ns = max(m.log_time_ns for messages in contents.messages.values() for m in messages)
     for pid in sim if not orphan_gone else []:  # never leave the orphaned simulator behind
-        os.kill(pid, signal.SIGTERM)
+        with contextlib.suppress(ProcessLookupError):  # it may end meanwhile
+            os.kill(pid, signal.SIGTERM)
     return {"taken": taken, "recovered": recovered, "samples_lost": taken - recovered,
             "seconds_lost": (killed_ns - last_ns) / 1e9, "orphan_gone": float(orphan_gone)}
 

@@ -27,9 +27,10 @@ def test_help_and_bad_arguments() -> None:
 
 def test_sim_process_serves_python_can_logger_and_plain_clients(tmp_path: Path) -> None:
     endpoints, truth = tmp_path / "endpoints.json", tmp_path / "truth.toml"
-    sim = subprocess.Popen([sys.executable, "-m", "hil.cli", "sim", "--transport", "slcan", "--slcan-ports", "2",
-                            "--seed", "4", "--truth", str(truth), "--endpoints", str(endpoints)],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO_ROOT)
+    with (tmp_path / "sim.err").open("w") as sim_err:  # a file, not a pipe nobody reads: the sim logs to it
+        sim = subprocess.Popen([sys.executable, "-m", "hil.cli", "sim", "--transport", "slcan", "--slcan-ports",
+                                "2", "--seed", "4", "--truth", str(truth), "--endpoints", str(endpoints)],
+                               stdout=subprocess.PIPE, stderr=sim_err, text=True, cwd=REPO_ROOT)
     try:
         assert sim.stdout is not None
         printed = json.loads(sim.stdout.readline())
@@ -38,10 +39,17 @@ def test_sim_process_serves_python_can_logger_and_plain_clients(tmp_path: Path) 
         assert {"can_interface", "can_channel", "can_bitrate", "cmm_port"} <= set(ep)
         assert ep["can_interface"] == "slcan" and ep["can_bitrate"] == 1_000_000 and len(ep["can_channels"]) == 2
         assert kinematics.load_geometry(truth).name.endswith("-true")
-        logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "slcan", "-c", ep["can_channels"][1],
-                                   "-b", "1000000", "--bus-kwargs", "sleep_after_open=0"],
-                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        time.sleep(1.5)  # the logger is up and sees heartbeats
+        # its output to files: a pipe nobody reads while it logs every frame fills up and blocks it
+        log_out_path, log_err_path = tmp_path / "logger.out", tmp_path / "logger.err"
+        with log_out_path.open("w") as out, log_err_path.open("w") as err:
+            logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "slcan", "-c",
+                                       ep["can_channels"][1], "-b", "1000000", "--bus-kwargs", "sleep_after_open=0"],
+                                      stdout=out, stderr=err, text=True)
+        deadline = time.monotonic() + 60
+        while "Can Logger (Started" not in log_out_path.read_text() and time.monotonic() < deadline:
+            assert logger.poll() is None, f"can.logger ended: {log_err_path.read_text()[-500:]}"
+            time.sleep(0.1)
+        time.sleep(0.5)  # the logger is up and sees heartbeats
         seen: set[int] = set()
         # a plain python-can client with python-can's stock slcan: NMT start, then SYNCs
         with can.Bus(interface="slcan", channel=ep["can_channel"], bitrate=1_000_000, sleep_after_open=0) as bus:
@@ -57,7 +65,14 @@ def test_sim_process_serves_python_can_logger_and_plain_clients(tmp_path: Path) 
             bus.send(can.Message(arbitration_id=0, data=[0x80, 0], is_extended_id=False))
         time.sleep(0.3)
         logger.send_signal(signal.SIGINT)
-        log_out, log_err = logger.communicate(timeout=10)
+        try:
+            logger.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            logger.kill()
+            logger.wait()
+            raise AssertionError(f"can.logger did not end within 30 s of SIGINT; its stderr: "
+                                 f"{log_err_path.read_text()[-1000:]}") from None
+        log_out, log_err = log_out_path.read_text(), log_err_path.read_text()
     finally:
         sim.send_signal(signal.SIGTERM)
         assert sim.wait(timeout=10) == 0
