@@ -25,6 +25,12 @@ def test_help_and_bad_arguments() -> None:
     assert nocan.returncode == 2 and "ip link add" in nocan.stderr
 
 
+def _sigint_by_default() -> None:
+    """In the child: SIGINT at its default, so Python turns it into KeyboardInterrupt. A job started in the
+    background of a shell (`.ci/run &`) inherits SIGINT ignored, and an interpreter that starts so keeps it."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_sim_process_serves_python_can_logger_and_plain_clients(tmp_path: Path) -> None:
     endpoints, truth = tmp_path / "endpoints.json", tmp_path / "truth.toml"
     with (tmp_path / "sim.err").open("w") as sim_err:  # a file, not a pipe nobody reads: the sim logs to it
@@ -44,7 +50,7 @@ def test_sim_process_serves_python_can_logger_and_plain_clients(tmp_path: Path) 
         with log_out_path.open("w") as out, log_err_path.open("w") as err:
             logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "slcan", "-c",
                                        ep["can_channels"][1], "-b", "1000000", "--bus-kwargs", "sleep_after_open=0"],
-                                      stdout=out, stderr=err, text=True)
+                                      stdout=out, stderr=err, text=True, preexec_fn=_sigint_by_default)
         deadline = time.monotonic() + 60
         while "Can Logger (Started" not in log_out_path.read_text() and time.monotonic() < deadline:
             assert logger.poll() is None, f"can.logger ended: {log_err_path.read_text()[-500:]}"
