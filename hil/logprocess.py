@@ -3,8 +3,8 @@
 In one process, the writer thread's JSON encoding and MCAP records (about 190 µs of interpreter time per
 500 Hz cycle) compete with the control loop for the interpreter lock. Here the control process keeps only
 the queue (`QueuedLog`: `log()` appends, never blocks) and a sender thread that pickles everything queued
-every 10 ms into one pipe write (about 15 µs per cycle, in pieces of a cycle's messages); `python -m hil.logprocess` unpickles it into a
-`LogWriter` (JSON, zstd, fsync every `flush_interval_s`).
+every 10 ms, in pieces of a cycle's messages, into one pipe write (about 15 µs per cycle);
+`python -m hil.logprocess` unpickles it into a `LogWriter` (JSON, zstd, fsync every `flush_interval_s`).
 
 The log survives its writer's parent: when the control process dies, even by SIGKILL, the writer process
 reads the end of its pipe and closes the file with its footer. It ignores SIGINT (the operator's Ctrl-C is
