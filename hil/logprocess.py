@@ -8,7 +8,8 @@ every 10 ms, in pieces of a cycle's messages, into one pipe write (about 15 µs 
 
 The log survives its writer's parent: when the control process dies, even by SIGKILL, the writer process
 reads the end of its pipe and closes the file with its footer. It ignores SIGINT (the operator's Ctrl-C is
-the controller's to handle) and finishes the file on SIGTERM. It runs at nice 19: on a busy machine the
+the controller's to handle), and SIGTERM while its parent lives (a SIGTERM to the group stops the controller,
+which still logs why, then ends the log); with the parent gone, SIGTERM finishes the file. It runs at nice 19: on a busy machine the
 scheduler must not keep a thread of the control process (one holding the interpreter lock that the loop
 waits for) behind it. Drops are counted on both sides and logged.
 """
@@ -16,6 +17,7 @@ waits for) behind it. Drops are counted on both sides and logged.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
 import os
@@ -186,10 +188,14 @@ def _start_at_normal_priority(args: list[str]) -> subprocess.Popen[bytes]:
 
 
 class _Terminated(Exception):
-    """SIGTERM in the writer process: finish the file, then end."""
+    """SIGTERM in the writer process once its parent is gone: finish the file, then end."""
 
 
-def _on_sigterm(signum: int, frame: FrameType | None) -> None:
+def _on_sigterm(parent_pid: int, signum: int, frame: FrameType | None) -> None:
+    if os.getppid() == parent_pid:
+        # A SIGTERM to the whole group (`timeout`, a process manager): the control process stops and still
+        # logs why; it closes the pipe when done (or dies, which closes it too), and the file ends then.
+        return
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: the footer is being written
     raise _Terminated
 
@@ -218,7 +224,7 @@ def _reply_line(stream: IO[bytes], **reply: Any) -> None:
 def main() -> int:
     """The writer process: frames from stdin into a LogWriter until stdin ends, then a report on stdout."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, _on_sigterm)
+    signal.signal(signal.SIGTERM, functools.partial(_on_sigterm, os.getppid()))
     drop_realtime_for_this_thread()
     with contextlib.suppress(OSError):  # background work: never ahead of the control process's normal threads,
         os.nice(BACKGROUND_NICE - os.nice(0))  # e.g. the sender, which may hold the interpreter lock the loop wants

@@ -147,16 +147,18 @@ time.sleep(60)
 
 def test_the_log_survives_a_sigkill_of_the_control_process_with_its_footer(tmp_path: Path) -> None:
     """The writer process reads the end of its pipe when its parent dies and finishes the file; SIGINT (the
-    operator's Ctrl-C, sent to the whole process group) is not its to act on."""
+    operator's Ctrl-C) and SIGTERM (`timeout`'s, to the whole group) are not its to act on while its parent
+    lives: the controller stops, logs why, and ends the log."""
     path = tmp_path / "killed.mcap"
     parent = subprocess.Popen([sys.executable, "-c", CONTROL_PROCESS, str(path)], stdout=subprocess.PIPE, text=True,
                               cwd=REPO_ROOT)
     try:
         assert parent.stdout is not None
         writer_pid = int(parent.stdout.readline())
-        os.kill(writer_pid, signal.SIGINT)
-        time.sleep(0.2)
-        assert Path(f"/proc/{writer_pid}").exists(), "the writer process ended on SIGINT"
+        for sent in (signal.SIGINT, signal.SIGTERM):
+            os.kill(writer_pid, sent)
+            time.sleep(0.2)
+            assert Path(f"/proc/{writer_pid}").exists(), f"the writer process ended on {sent.name}"
         parent.send_signal(signal.SIGKILL)
         parent.wait(10)
         deadline = time.monotonic() + 20.0
