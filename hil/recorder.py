@@ -2,12 +2,14 @@
 
 It only queues (hil.logprocess.ProcessLogWriter: encoding, compression and the file are another process's);
 with no log every call is a no-op. Frames come from the leg network's frame tap on its receive thread and on
-the sender's thread; list appends and swaps are atomic, so no lock is taken for them.
+the sender's thread into deques; a cycle takes as many as were there when it looked (append and popleft are
+atomic), so a frame appended meanwhile waits for the next cycle instead of being lost with a swapped list.
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -24,8 +26,8 @@ class Recorder:
 
     def __init__(self, log: Logger | None) -> None:
         self.log = log
-        self._rx: list[Frame] = []
-        self._tx: list[Frame] = []
+        self._rx: deque[Frame] = deque()
+        self._tx: deque[Frame] = deque()
 
     def attach(self, legs: Any) -> None:
         """Record the leg network's frames (when it offers a frame tap and there is a log)."""
@@ -83,8 +85,5 @@ class Recorder:
                                    "work_ns": work_ns, "overruns_in_a_row": overruns_in_a_row})
 
     def _take(self, direction: str) -> list[Frame]:
-        if direction == "rx":
-            frames, self._rx = self._rx, []
-        else:
-            frames, self._tx = self._tx, []
-        return frames
+        frames = self._rx if direction == "rx" else self._tx
+        return [frames.popleft() for _ in range(len(frames))]
