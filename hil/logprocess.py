@@ -6,12 +6,12 @@ the queue (`QueuedLog`: `log()` appends, never blocks) and a sender thread that 
 every 10 ms, in pieces of a cycle's messages, into one pipe write (about 15 µs per cycle);
 `python -m hil.logprocess` unpickles it into a `LogWriter` (JSON, zstd, fsync every `flush_interval_s`).
 
-The log survives its writer's parent: when the control process dies, even by SIGKILL, the writer process
-reads the end of its pipe and closes the file with its footer. It ignores SIGINT (the operator's Ctrl-C is
-the controller's to handle), and SIGTERM while its parent lives (a SIGTERM to the group stops the controller,
-which still logs why, then ends the log); with the parent gone, SIGTERM finishes the file. It runs at nice 19: on a busy machine the
-scheduler must not keep a thread of the control process (one holding the interpreter lock that the loop
-waits for) behind it. Drops are counted on both sides and logged.
+The log survives its writer's parent: when the control process dies, even by SIGKILL, the writer process reads the
+end of its pipe and closes the file with its footer. It ignores SIGINT (the operator's Ctrl-C is the controller's to
+handle), and SIGTERM while its parent lives (a SIGTERM to the group stops the controller, which still logs why, then
+ends the log); with the parent gone, SIGTERM finishes the file. It runs at nice 19: on a busy machine the scheduler
+must not keep a thread of the control process (one holding the interpreter lock that the loop waits for) behind it.
+Drops are counted on both sides and logged.
 """
 
 from __future__ import annotations

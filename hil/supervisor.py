@@ -1,15 +1,15 @@
 """The supervisor: decides, cycle by cycle, what is a device fault and what is a host-timing event.
 
-Device faults end in a latched controlled stop: EMCY, a lost heartbeat, one encoder stale or in alarm while
-the others are fresh, tracking error, FK failure, a limit. Host-timing events do not: a late cycle
-(`late_fraction` of a period or more behind, skipped deadlines included), a stall (`stall_periods` periods
-or more behind, or as many cycles with no reading from any of the six encoders while the loop is on time,
-for up to `all_stale_timeout_s`), and all six readings late together within `stall_recovery_cycles` after a late
-cycle. So are heartbeats late while no node is heard (one node's loss while others beat stays a device
-fault), and six silent encoders or twelve silent heartbeats become a device fault after `all_stale_timeout_s`
-(the bus, the adapter or the supply). They are counted, a stall's length is logged, and the controller rides them through. The
-budget stops it: stalls that held it up for more than `max_stalled_fraction` of the last minute, more than
-`max_stalls_per_min` stalls in it, or one stall that lasts `max_stall_s`.
+Device faults end in a latched controlled stop: EMCY, a lost heartbeat, one encoder stale or in alarm while the
+others are fresh, tracking error, FK failure, a limit. Host-timing events do not: a late cycle (`late_fraction` of a
+period or more behind, skipped deadlines included), a stall (`stall_periods` periods or more behind, or as many
+cycles with no reading from any of the six encoders while the loop is on time, for up to `all_stale_timeout_s`), and
+all six readings late together within `stall_recovery_cycles` after a late cycle. So are heartbeats late while no
+node is heard (one node's loss while others beat stays a device fault), and six silent encoders or twelve silent
+heartbeats become a device fault after `all_stale_timeout_s` (the bus, the adapter or the supply). They are counted,
+a stall's length is logged, and the controller rides them through. The budget stops it: stalls that held it up for
+more than `max_stalled_fraction` of the last minute, more than `max_stalls_per_min` stalls in it, or one stall that
+lasts `max_stall_s`.
 
 It holds no thread, sends nothing and never stops the platform itself: each check returns the reason for a
 controlled stop, or None. The controller (hil.cycle) acts on it.

@@ -202,7 +202,7 @@ def run_fault(rig: Rig, fault: str, config: ControllerConfig = CONFIG) -> FaultF
     assert state == State.FAULT, f"{fault}: no controlled stop within {scaled_s(3.0):g} s (state {state.value})"
     assert expected in reason, f"{fault}: stopped for another reason: {reason}"
     return replace(_analyse(fault, buffer, inject_ns, reference, reason), host_cycles=forgiven,
-                   stale_cycles=config.stale_cycles, drive_states=tuple(str(d) for d in drive_states))
+                   stale_cycles=config.stale_cycles, drive_states=tuple(d.name if d is not None else "none" for d in drive_states))
 
 
 def check_and_show(rig_name: str, figures: FaultFigures, capsys: pytest.CaptureFixture[str]) -> None:

@@ -91,14 +91,14 @@ def scaled_s(seconds: float) -> float:
 
 
 def scaled_config(config: ControllerConfig) -> ControllerConfig:
-    """`config` for this machine: unchanged off the guest; in it, the rate divided by twice the timing factor
-    (not below 10 Hz: the controller and the simulator share the guest's two CPUs), every bound in seconds that many times longer, and moves at 1/sqrt(factor) of the speed
-    (`guest_speed()`): the simulator answers late by the same factor, and the distance a leg covers meanwhile
-    is what the tracking bound sees. That bound grows by the distance a leg at that speed covers in two of
-    the longer periods (the readings it compares with are a period old, the drives answer a period later)
-    and in the simulator's occasional late answers under emulation (~0.6 s at factor 18 and ~1.0 s at factor
-    19 were seen; two of six legs 0.5 s late at factor 11). So k (`stale_cycles`) covers those late answers
-    too, and the stall budget allows `GUEST_MAX_STALLED_FRACTION` of a minute."""
+    """`config` for this machine: unchanged off the guest; in it, the rate divided by twice the timing factor (not
+    below 10 Hz: the controller and the simulator share the guest's two CPUs), every bound in seconds that many
+    times longer, and moves at 1/sqrt(factor) of the speed (`guest_speed()`): the simulator answers late by the same
+    factor, and the distance a leg covers meanwhile is what the tracking bound sees. That bound grows by the
+    distance a leg at that speed covers in two of the longer periods (the readings it compares with are a period
+    old, the drives answer a period later) and in the simulator's occasional late answers under emulation (~0.6 s at
+    factor 18 and ~1.0 s at factor 19 were seen; two of six legs 0.5 s late at factor 11). So k (`stale_cycles`)
+    covers those late answers too, and the stall budget allows `GUEST_MAX_STALLED_FRACTION` of a minute."""
     factor = timing_factor()
     if factor <= 1.0:
         return config
