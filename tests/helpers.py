@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from hil import logformat as fmt
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_GEOMETRY = REPO_ROOT / "configs" / "default.toml"
 
@@ -14,3 +16,11 @@ def stewart(*args: str, timeout: float = 300.0, cwd: Path | None = None) -> subp
     """Run `python -m hil.cli ARGS` in a subprocess (the same code as the `stewart` script); text output."""
     return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=cwd or REPO_ROOT)
+
+
+def samples_logged(log: Path) -> int:
+    """The samples in a log that a run is still writing; 0 before its writer has put out the header."""
+    try:
+        return len(fmt.read_log(log, [fmt.TOPIC_SAMPLES]).topic(fmt.TOPIC_SAMPLES))
+    except fmt.LogFormatError:  # absent, or opened and still empty
+        return 0

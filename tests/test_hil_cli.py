@@ -21,7 +21,7 @@ from hil.figures import CALIBRATION_FIGURES
 from hil.states import ControllerConfig
 from hil.trajectory import plan_move
 from kinematics import load_geometry
-from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, stewart
+from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, samples_logged, stewart
 
 NOMINAL = load_geometry(DEFAULT_GEOMETRY)
 
@@ -120,7 +120,7 @@ def test_sigint_stops_the_platform_and_closes_the_log(tmp_path: Path) -> None:
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO_ROOT)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
-        if log.exists() and len(fmt.read_log(log, [fmt.TOPIC_SAMPLES]).topic(fmt.TOPIC_SAMPLES)) >= 1:
+        if samples_logged(log) >= 1:
             break
         time.sleep(0.2)
     process.send_signal(signal.SIGINT)

@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from hil import logformat as fmt
-from tests.helpers import REPO_ROOT
+from tests.helpers import REPO_ROOT, samples_logged
 
 OPTIONS = ("--realtime", "0")  # default thresholds and no fault resets: host stalls are ridden through
 POSES = [[0, 0, 1800, 0, 0, 0], [60, -30, 1770, 2, -1, 3], [-60, 40, 1830, -2, 3, -2], [30, 80, 1760, 3, 1, -3],
@@ -72,7 +72,7 @@ def kill_mid_campaign(poses: Path, log: Path, stderr_path: Path, after_samples: 
         sim: list[int] = []
         while time.monotonic() < deadline and process.poll() is None:
             sim = sim if len(sim) == 2 else children_of(process.pid)
-            if log.exists() and len(fmt.read_log(log, [fmt.TOPIC_SAMPLES]).topic(fmt.TOPIC_SAMPLES)) >= after_samples:
+            if samples_logged(log) >= after_samples:
                 break
             time.sleep(0.05)
         assert process.poll() is None, f"the run ended before the kill: {stderr_path.read_text()[-2000:]}"

@@ -23,7 +23,7 @@ from hil import logformat as fmt
 from hil.cli import main
 from kinematics import inverse_kinematics, load_geometry
 from kinematics.pose import pose_from_display
-from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, stewart
+from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, samples_logged, stewart
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
 
@@ -204,7 +204,7 @@ def test_sigterm_stops_like_sigint(tmp_path: Path) -> None:
                                 "--no-progress"], cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                text=True, start_new_session=True)
     try:
-        assert wait_for(lambda: log.exists() and len(fmt.read_log(log).topic(fmt.TOPIC_SAMPLES)) >= 1, 120)
+        assert wait_for(lambda: samples_logged(log) >= 1, 120)
         os.killpg(process.pid, signal.SIGTERM)  # as `timeout` and process managers do: the whole group
         _, err = process.communicate(timeout=60)
     finally:
