@@ -3,7 +3,8 @@
 In one process, the writer thread's JSON encoding and MCAP records (about 190 µs of interpreter time per
 500 Hz cycle) compete with the control loop for the interpreter lock. Here the control process keeps only
 the queue (`QueuedLog`: `log()` appends, never blocks) and a sender thread that pickles everything queued
-every 10 ms, in pieces of a cycle's messages, into one pipe write (about 15 µs per cycle);
+every 10 ms, in pieces of a cycle's messages, into one pipe write (about 15 µs per cycle), woken by the loop
+as it ends a cycle, so that the pickling falls in the loop's idle time;
 `python -m hil.logprocess` unpickles it into a `LogWriter` (JSON, zstd, fsync every `flush_interval_s`).
 
 The log survives its writer's parent: when the control process dies, even by SIGKILL, the writer process reads the
@@ -145,7 +146,7 @@ class ProcessLogWriter(QueuedLog):
         queue = self._queue
         try:
             while True:
-                self._wake.wait(self._drain_interval_s)
+                self._wake.wait(self._drain_wait_s())
                 self._wake.clear()
                 batch, stop = [], False
                 while queue:

@@ -7,8 +7,10 @@ dropped and counted, and the count is logged as an event once the writer catches
 
 `log()` appends to a deque (atomic, no lock, no wake-up) and the writer drains it every `drain_interval_s`
 (10 ms): a `queue.Queue` woke the writer thread for every message, ~4000 hand-overs of the interpreter lock
-a second between it and the control loop at 500 Hz. The queue front is `QueuedLog`; `stewart run` writes
-through hil.logprocess.ProcessLogWriter, which runs this writer in a process of its own.
+a second between it and the control loop at 500 Hz. While a control loop runs, it wakes the drain as it ends
+a cycle (`cycle_ended`), so the drain does not take the lock at the moment the loop wakes for its deadline.
+The queue front is `QueuedLog`; `stewart run` writes through hil.logprocess.ProcessLogWriter, which runs this
+writer in a process of its own.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from hil.realtime import drop_realtime_for_this_thread
 logger = logging.getLogger(__name__)
 _STOP = object()
 METADATA = "__metadata__"  # the topic of a queued metadata record
+PACED_FALLBACK = 5  # a drain paced by the loop's cycles waits at most this many drain intervals for the next
 
 
 class QueuedLog:
@@ -40,6 +43,8 @@ class QueuedLog:
         self._queue_size = queue_size
         self._wake = threading.Event()  # set by finish() and by a waiting log(): drain now
         self._drain_interval_s = drain_interval_s
+        self._next_drain_ns = 0  # by cycle_ended()
+        self._paced_until_ns = 0
         self._lock = threading.Lock()
         self._finished = False
         self.dropped = 0
@@ -59,6 +64,22 @@ class QueuedLog:
             return False
         self._queue.append(item)
         return True
+
+    def cycle_ended(self) -> None:
+        """The control loop ends a cycle and sleeps till its next deadline: drain now if an interval has passed,
+        so that the drain runs in the loop's idle time, not at a random moment such as the loop's next wake-up
+        (the pickling holds the interpreter lock that the waking loop needs)."""
+        now_ns = time.monotonic_ns()
+        if now_ns >= self._next_drain_ns:
+            interval_ns = round(self._drain_interval_s * 1e9)
+            self._next_drain_ns = now_ns + interval_ns
+            self._paced_until_ns = now_ns + PACED_FALLBACK * interval_ns
+            self._wake.set()
+
+    def _drain_wait_s(self) -> float:
+        """The drain's sleep: a drain interval, or, while the loop's cycles pace it, a longer fallback."""
+        paced = time.monotonic_ns() < self._paced_until_ns
+        return self._drain_interval_s * (PACED_FALLBACK if paced else 1)
 
     def _wait_for_room(self, wait_s: float) -> bool:
         """Wait at most `wait_s` for the writer to make room (never for the control loop: it passes 0)."""
@@ -205,7 +226,7 @@ class LogWriter(QueuedLog):
                     if time.monotonic() >= next_flush:
                         break
                 if time.monotonic() < next_flush and not queue:
-                    self._wake.wait(min(self._drain_interval_s, max(0.0, next_flush - time.monotonic())))
+                    self._wake.wait(min(self._drain_wait_s(), max(0.0, next_flush - time.monotonic())))
                     self._wake.clear()
                 if time.monotonic() >= next_flush:
                     self._report_drops()

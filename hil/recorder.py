@@ -83,6 +83,7 @@ class Recorder:
                                 "frames": [{"t_ns": t, "id": i, "data": d.hex()} for t, i, d in frames]})
         log.log(fmt.TOPIC_TIMING, {"t_ns": deadline_ns, "cycle": index, "lateness_ns": lateness_ns,
                                    "work_ns": work_ns, "overruns_in_a_row": overruns_in_a_row})
+        log.cycle_ended()
 
     def _take(self, direction: str) -> list[Frame]:
         frames = self._rx if direction == "rx" else self._tx

@@ -117,6 +117,8 @@ class Logger(Protocol):
 
     def event(self, message: str, level: int = ..., time_ns: int | None = None) -> bool: ...
 
+    def cycle_ended(self) -> None: ...  # the loop's cycle is over: a moment to hand the queue over
+
 
 class Legs(Protocol):
     """What the controller needs of the leg network (drivers.legs.LegNetwork)."""

@@ -169,6 +169,10 @@ class LogFanout:
         t = time.time_ns() if time_ns is None else time_ns
         return self.log(fmt.TOPIC_EVENTS, fmt.log_event(message, t, level), t)
 
+    def cycle_ended(self) -> None:
+        """The loop's cycle is over: the writer's moment to hand its queue over."""
+        self.writer.cycle_ended()
+
     def __getattr__(self, name: str) -> Any:  # metadata(), pending(), finish(): the writer's own
         return getattr(self.writer, name)
 

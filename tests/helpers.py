@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 from hil import logformat as fmt
@@ -24,3 +26,13 @@ def samples_logged(log: Path) -> int:
         return len(fmt.read_log(log, [fmt.TOPIC_SAMPLES]).topic(fmt.TOPIC_SAMPLES))
     except fmt.LogFormatError:  # absent, or opened and still empty
         return 0
+
+
+def wait_for(condition: Callable[[], bool], timeout_s: float = 2.0, poll_s: float = 0.002) -> bool:
+    """Poll `condition` every `poll_s` until true (True) or `timeout_s` has passed (False)."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(poll_s)
+    return True

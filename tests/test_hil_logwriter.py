@@ -20,7 +20,7 @@ from mcap.reader import make_reader
 from hil import logformat as fmt
 from hil.logprocess import ProcessLogWriter
 from hil.logwriter import LogWriter
-from tests.helpers import REPO_ROOT
+from tests.helpers import REPO_ROOT, wait_for
 
 
 def test_round_trip_through_bytesio_with_schemas_and_metadata() -> None:
@@ -122,6 +122,22 @@ def test_writer_process_round_trip_and_bad_payloads_cost_only_themselves(tmp_pat
     with path.open("rb") as stream:
         metadata = {m.name: m.metadata for m in make_reader(stream).iter_metadata()}
     assert metadata[fmt.META_SOFTWARE] == {"name": "stewart-hil"} and metadata[fmt.META_CONFIG] == {"rate_hz": "500"}
+
+
+def test_the_loop_paces_the_hand_over_at_its_cycle_ends_once_per_drain_interval(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    with ProcessLogWriter(path, drain_interval_s=2.0) as writer:
+        for i in range(3):
+            writer.log(fmt.TOPIC_TIMING, {"t_ns": i})
+        time.sleep(0.3)
+        assert writer.pending == 3  # the sender sleeps its drain interval
+        writer.cycle_ended()  # an interval since the last hand-over: now
+        assert wait_for(lambda: writer.pending == 0, 1.0)
+        writer.log(fmt.TOPIC_TIMING, {"t_ns": 3})
+        writer.cycle_ended()  # within the interval: the next cycle end's turn
+        time.sleep(0.3)
+        assert writer.pending == 1
+    assert [m.payload["t_ns"] for m in fmt.read_log(path).topic(fmt.TOPIC_TIMING)] == [0, 1, 2, 3]
 
 
 def test_writer_process_that_cannot_open_the_file_is_an_error_naming_it(tmp_path: Path) -> None:

@@ -35,7 +35,7 @@ from hil.controller import Controller, ControllerConfig, State
 from hil.logwriter import LogWriter
 from hil.session import Endpoints, SimProcess, open_hardware
 from kinematics import load_geometry
-from tests.helpers import DEFAULT_GEOMETRY
+from tests.helpers import DEFAULT_GEOMETRY, wait_for
 from tests.transports import Rig, VirtualRig
 from tests.vcan_guest import scaled_config, scaled_s, timing_factor
 
@@ -283,16 +283,6 @@ class DyingVirtualBus(VirtualBus):
             raise SystemExit("injected: receive thread killed")
         result: tuple[can.Message | None, bool] = super()._recv_internal(timeout)
         return result
-
-
-def wait_for(condition: Callable[[], bool], timeout_s: float = 2.0) -> bool:
-    """Poll `condition` until true or the timeout (s)."""
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.002)
-    return True
 
 
 def test_error_frames_are_counted_and_raise_once_per_check() -> None:

@@ -9,8 +9,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +21,7 @@ from hil import logformat as fmt
 from hil.cli import main
 from kinematics import inverse_kinematics, load_geometry
 from kinematics.pose import pose_from_display
-from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, samples_logged, stewart
+from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, samples_logged, stewart, wait_for
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
 
@@ -189,22 +187,13 @@ def test_a_bad_input_in_a_subprocess_prints_no_traceback(tmp_path: Path) -> None
     assert result.stderr.startswith("error: ") and "empty.mcap" in result.stderr
 
 
-def wait_for(predicate: Callable[[], bool], timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.1)
-    return False
-
-
 def test_sigterm_stops_like_sigint(tmp_path: Path) -> None:
     log = tmp_path / "run.mcap"
     process = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--sim", "-o", str(log), "--realtime", "0",
                                 "--no-progress"], cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                text=True, start_new_session=True)
     try:
-        assert wait_for(lambda: samples_logged(log) >= 1, 120)
+        assert wait_for(lambda: samples_logged(log) >= 1, 120, poll_s=0.1)
         os.killpg(process.pid, signal.SIGTERM)  # as `timeout` and process managers do: the whole group
         _, err = process.communicate(timeout=60)
     finally:
