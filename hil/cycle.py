@@ -58,16 +58,24 @@ class CycleController(StateMachine):
             self._timing(now_ns, late_ns)
             self._update(now_ns)
             self._stall_ended()
-        except Exception as error:  # never let the loop die: stop the platform and keep cycling
-            if self._state not in (State.FAULT, State.STOPPING):  # one traceback, not 500 a second
-                logger.exception("control cycle failed")
-            self.stop(f"exception in the control cycle: {error!r}")
+        except Exception as error:  # never let the loop die
+            self._cycle_failed(error)
         self._last_deadline_ns = now_ns
 
     def cycle_done(self, deadline_ns: int, index: int, lateness_ns: int, work_ns: int, overrun: bool) -> None:
-        """The loop's report on the cycle just run: timing to the log, overruns counted (ridden through)."""
-        self.supervisor.cycle_timing(overrun)
-        self.recorder.cycle(deadline_ns, index, lateness_ns, work_ns, self.supervisor.overruns_in_a_row)
+        """The loop's report on the cycle just run: timing to the log, overruns counted (ridden through); never
+        raises, as `update`."""
+        try:
+            self.supervisor.cycle_timing(overrun)
+            self.recorder.cycle(deadline_ns, index, lateness_ns, work_ns, self.supervisor.overruns_in_a_row)
+        except Exception as error:
+            self._cycle_failed(error)
+
+    def _cycle_failed(self, error: Exception) -> None:
+        """A bug in the cycle: stop the platform and keep cycling; one traceback, not 500 a second."""
+        if self._state not in (State.FAULT, State.STOPPING):
+            logger.exception("control cycle failed")
+        self.stop(f"exception in the control cycle: {error!r}")
 
     def _timing(self, now_ns: int, late_ns: int) -> None:
         """Host stalls of the loop: ridden through; over the budget, a stop."""

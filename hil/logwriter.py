@@ -41,7 +41,7 @@ class QueuedLog:
     def __init__(self, queue_size: int, drain_interval_s: float) -> None:
         self._queue: deque[Any] = deque()
         self._queue_size = queue_size
-        self._wake = threading.Event()  # set by finish() and by a waiting log(): drain now
+        self._wake = threading.Event()  # set by finish(), a waiting log() and cycle_ended(): drain now
         self._drain_interval_s = drain_interval_s
         self._next_drain_ns = 0  # by cycle_ended()
         self._paced_until_ns = 0
@@ -72,7 +72,8 @@ class QueuedLog:
         now_ns = time.monotonic_ns()
         if now_ns >= self._next_drain_ns:
             interval_ns = round(self._drain_interval_s * 1e9)
-            self._next_drain_ns = now_ns + interval_ns
+            on_grid = now_ns - self._next_drain_ns < interval_ns  # steps of an interval, not of when cycles end
+            self._next_drain_ns = (self._next_drain_ns if on_grid else now_ns) + interval_ns
             self._paced_until_ns = now_ns + PACED_FALLBACK * interval_ns
             self._wake.set()
 

@@ -267,6 +267,29 @@ def test_cycle_by_cycle_a_move_ends_on_its_planned_cycle(cycle_rig: tuple[Virtua
     np.testing.assert_allclose(measured[:3], target[:3], atol=0.01)
 
 
+@pytest.mark.parametrize("part", ["update", "cycle_done"])
+def test_cycle_by_cycle_a_bug_in_the_cycle_or_in_its_report_is_a_controlled_stop_not_an_exception(
+        cycle_rig: tuple[VirtualRig, LegNetwork], part: str) -> None:
+    stepper = enabled(cycle_rig[1])
+    core = stepper.core
+    stepper.step(3)
+
+    def bug(*args: Any) -> None:
+        raise RuntimeError("injected: recorder bug")
+
+    setattr(core.recorder, "setpoints" if part == "update" else "cycle", bug)
+    stepper.step()
+    core.cycle_done(stepper.now_ns, 0, 0, 0, False)  # raises nothing: the loop thread would have ended
+    stepper.until(State.FAULT)
+    assert "exception in the control cycle: RuntimeError('injected: recorder bug')" in core.fault_reason
+    sent = len(stepper.setpoints)
+    for _ in range(3):
+        stepper.step()
+        core.cycle_done(stepper.now_ns, 0, 0, 0, False)
+    assert core.state == State.FAULT and len(stepper.setpoints) == sent  # latched, and still cycling
+    cycle_rig[0].call("clear_faults")
+
+
 def test_cycle_by_cycle_a_silent_encoder_stops_on_the_kth_stale_cycle(
         cycle_rig: tuple[VirtualRig, LegNetwork]) -> None:
     rig, legs = cycle_rig

@@ -20,6 +20,7 @@ from mcap.reader import make_reader
 from hil import logformat as fmt
 from hil.logprocess import ProcessLogWriter
 from hil.logwriter import LogWriter
+from hil.recorder import Recorder
 from tests.helpers import REPO_ROOT, wait_for
 
 
@@ -138,6 +139,24 @@ def test_the_loop_paces_the_hand_over_at_its_cycle_ends_once_per_drain_interval(
         time.sleep(0.3)
         assert writer.pending == 1
     assert [m.payload["t_ns"] for m in fmt.read_log(path).topic(fmt.TOPIC_TIMING)] == [0, 1, 2, 3]
+
+
+def test_the_recorder_ends_each_cycle_on_the_writer_and_a_paced_drain_falls_back_to_its_own_timer(
+        tmp_path: Path) -> None:
+    with ProcessLogWriter(tmp_path / "recorder.mcap", drain_interval_s=2.0) as writer:
+        time.sleep(0.1)
+        Recorder(writer).cycle(1, 1, 0, 0, 0)  # its timing message, then the cycle's end: handed over now
+        assert wait_for(lambda: writer.pending == 0, 1.0)
+    path = tmp_path / "run.mcap"
+    with ProcessLogWriter(path, drain_interval_s=0.2) as writer:
+        writer.log(fmt.TOPIC_TIMING, {"t_ns": 1})
+        writer.cycle_ended()  # handed over, and paced from now on
+        assert wait_for(lambda: writer.pending == 0, 1.0)
+        writer.log(fmt.TOPIC_TIMING, {"t_ns": 2})  # then no cycle ends any more: the loop stopped
+        time.sleep(0.3)
+        assert writer.pending == 1  # not on the sender's own 0.2 s timer while paced
+        assert wait_for(lambda: writer.pending == 0, 3.0)  # but on its fallback (1 s)
+    assert [m.payload["t_ns"] for m in fmt.read_log(path).topic(fmt.TOPIC_TIMING)] == [1, 2]
 
 
 def test_writer_process_that_cannot_open_the_file_is_an_error_naming_it(tmp_path: Path) -> None:
