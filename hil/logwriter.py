@@ -141,7 +141,8 @@ class QueuedLog:
         dropped = self.dropped
         if dropped > self._dropped_reported and (force or len(self._queue) < self._queue_size // 2):
             now = time.time_ns()
-            text = f"log writer dropped {dropped - self._dropped_reported} messages under back-pressure ({dropped} in all)"
+            text = (f"log writer dropped {dropped - self._dropped_reported} messages: a full queue, or payloads it "
+                    f"could not encode ({dropped} in all)")
             logger.warning(text)
             self._dropped_reported = dropped
             return fmt.TOPIC_EVENTS, now, fmt.log_event(text, now, fmt.LOG_WARNING)
