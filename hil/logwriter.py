@@ -43,8 +43,8 @@ class QueuedLog:
         self._queue_size = queue_size
         self._wake = threading.Event()  # set by finish(), a waiting log() and cycle_ended(): drain now
         self._drain_interval_s = drain_interval_s
-        self._next_drain_ns = 0  # by cycle_ended()
-        self._paced_until_ns = 0
+        self._drain_interval_ns = round(drain_interval_s * 1e9)
+        self._next_drain_ns = 0  # the next cycle end that wakes the drain (cycle_ended)
         self._lock = threading.Lock()
         self._finished = False
         self.dropped = 0
@@ -69,17 +69,16 @@ class QueuedLog:
         """The control loop ends a cycle and sleeps till its next deadline: drain now if an interval has passed,
         so that the drain runs in the loop's idle time, not at a random moment such as the loop's next wake-up
         (the pickling holds the interpreter lock that the waking loop needs)."""
-        now_ns = time.monotonic_ns()
+        now_ns, interval_ns = time.monotonic_ns(), self._drain_interval_ns
         if now_ns >= self._next_drain_ns:
-            interval_ns = round(self._drain_interval_s * 1e9)
             on_grid = now_ns - self._next_drain_ns < interval_ns  # steps of an interval, not of when cycles end
             self._next_drain_ns = (self._next_drain_ns if on_grid else now_ns) + interval_ns
-            self._paced_until_ns = now_ns + PACED_FALLBACK * interval_ns
             self._wake.set()
 
     def _drain_wait_s(self) -> float:
-        """The drain's sleep: a drain interval, or, while the loop's cycles pace it, a longer fallback."""
-        paced = time.monotonic_ns() < self._paced_until_ns
+        """The drain's sleep: a drain interval, or, while the loop's cycles pace it (one woke it within the last
+        `PACED_FALLBACK` intervals), that many intervals."""
+        paced = time.monotonic_ns() < self._next_drain_ns + (PACED_FALLBACK - 1) * self._drain_interval_ns
         return self._drain_interval_s * (PACED_FALLBACK if paced else 1)
 
     def _wait_for_room(self, wait_s: float) -> bool:
