@@ -75,7 +75,8 @@ def machine_floor() -> dict[str, float]:
     whole machine, which no scheduling inside it can avoid). `STEWART_BENCH_LOOP_S` seconds (default 60)."""
     cpus = sorted(os.sched_getaffinity(0))[:2] if hasattr(os, "sched_getaffinity") else [0]
     probes = [subprocess.Popen([sys.executable, __file__, "--stall-probe", str(cpu), str(LOOP_SECONDS)],
-                               stdout=subprocess.PIPE, text=True) for cpu in cpus]
+                               stdout=subprocess.PIPE, text=True, cwd=REPO_ROOT,
+                               env=dict(os.environ, PYTHONPATH=str(REPO_ROOT))) for cpu in cpus]
     stalls = [[tuple(map(int, line.split())) for line in probe.communicate()[0].splitlines()] for probe in probes]
     if any(probe.returncode for probe in probes):
         raise RuntimeError("a stall probe failed; see its traceback above")
