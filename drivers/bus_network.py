@@ -1,7 +1,8 @@
 """`BusNetwork`: the shim of `drivers.network` on a python-can bus the caller owns, with its receive thread.
 
-It never opens or shuts the bus. Sends are serialised under one lock; a bus with `send_batch` (the
-`stewart_slcan` adapter) gets a batch of frames in one write. The receive thread feeds `notify`, logs and counts
+It never opens or shuts the bus. Sends are serialised under one lock; a bus with `send_frames` and
+`recv_frames` (the `stewart_slcan` adapter) gets a batch of frames in one write and hands over every frame it
+holds at once, with no `can.Message` on either path. The receive thread feeds `notify`, logs and counts
 bus errors (`receive_errors`, `error_frames`) and never dies silently: `receiver_ok()` turns False and
 `receiver_died` says why.
 """
@@ -27,7 +28,9 @@ class BusNetwork(Network):
         self.bus = bus
         self._poll_s = poll_s
         self._send_lock = threading.Lock()
-        self._send_batch: Callable[[list[can.Message]], None] | None = getattr(bus, "send_batch", None)
+        self._send_frames: Callable[[Sequence[tuple[int, bytes]], bool], None] | None = getattr(bus, "send_frames", None)
+        self._recv_frames: Callable[[float], list[tuple[int, bytearray, bool, float]]] | None = getattr(
+            bus, "recv_frames", None)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._receive_errors = 0
@@ -43,21 +46,25 @@ class BusNetwork(Network):
     def send_messages(self, frames: Sequence[tuple[int, bytes]], remote: bool = False) -> None:
         """Send frames back to back, in order (thread safe); raises can.CanError if the interface refuses one.
 
-        A bus with `send_batch` (the `stewart_slcan` adapter) gets them in one write: one system call and one
+        A bus with `send_frames` (the `stewart_slcan` adapter) gets them in one write: one system call and one
         hand-over of the interpreter lock per batch instead of one per frame, which is what a 500 Hz loop in
         Python pays for. Other buses get them one `send` at a time.
         """
-        messages = [can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_remote_frame=remote)
-                    for can_id, data in frames]
-        with self._send_lock:
-            if self._send_batch is not None:
-                self._send_batch(messages)
-            else:
+        if self._send_frames is not None:
+            try:
+                with self._send_lock:
+                    self._send_frames(frames, remote)
+            except ValueError as error:  # what can.Message would refuse, as python-can's own error
+                raise can.CanError(str(error)) from error
+        else:
+            messages = [can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_remote_frame=remote)
+                        for can_id, data in frames]
+            with self._send_lock:
                 for msg in messages:
                     self.bus.send(msg)
         if self._taps:
-            for msg in messages:
-                self._tap("tx", msg.arbitration_id, msg.data)
+            for can_id, data in frames:
+                self._tap("tx", can_id, data)
 
     def send_periodic(self, can_id: int, data: bytes, period: float, remote: bool = False) -> can.CyclicSendTaskABC:
         """Let the bus send a frame every `period` s (canopen compatibility, e.g. node guarding)."""
@@ -101,14 +108,14 @@ class BusNetwork(Network):
             logger.exception("the CAN receive thread died; check_health() reports it")
 
     def _receive_loop(self) -> None:
+        if self._recv_frames is not None and not self.bus.filters:
+            self._receive_frames_loop(self._recv_frames)
+            return
         while not self._stop.is_set():
             try:
                 msg = self.bus.recv(timeout=self._poll_s)
             except Exception as exc:
-                self._receive_errors += 1
-                self._last_error = repr(exc)
-                logger.exception("receiving from the CAN bus failed (%d errors so far)", self._receive_errors)
-                self._stop.wait(0.05)
+                self._receive_failed(exc)
                 continue
             if msg is None or msg.is_remote_frame:
                 continue
@@ -116,6 +123,33 @@ class BusNetwork(Network):
                 self._on_error_frame(msg)
                 continue
             self.notify(msg.arbitration_id, msg.data, msg.timestamp)
+
+    def _receive_frames_loop(self, recv_frames: Callable[[float], list[tuple[int, bytearray, bool, float]]]) -> None:
+        """`_receive_loop` for a bus that hands over every frame it holds at once (no error frames: slcan)."""
+        bad_lines = 0
+        while not self._stop.is_set():
+            try:
+                frames = recv_frames(self._poll_s)
+            except Exception as exc:
+                self._receive_failed(exc)
+                continue
+            for can_id, data, remote, timestamp in frames:
+                if not remote:
+                    self.notify(can_id, data, timestamp)
+            unreadable = getattr(self.bus, "bad_lines", 0)
+            if unreadable != bad_lines:
+                self._receive_errors += unreadable - bad_lines
+                bad_lines = unreadable
+                self._last_error = (f"unreadable line from the CAN adapter: {getattr(self.bus, 'last_bad_line', '')!r} "
+                                    f"({bad_lines} so far)")
+                if self._receive_errors == 1 or self._receive_errors % 1000 == 0:
+                    logger.warning("%s; the frames around it were kept", self._last_error)
+
+    def _receive_failed(self, exc: Exception) -> None:
+        self._receive_errors += 1
+        self._last_error = repr(exc)
+        logger.exception("receiving from the CAN bus failed (%d errors so far)", self._receive_errors)
+        self._stop.wait(0.05)
 
     def _on_error_frame(self, msg: can.Message) -> None:
         self._error_frames += 1

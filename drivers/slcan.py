@@ -9,6 +9,9 @@ frames in order without it. And it writes with `os.write` on the non-blocking po
 when the kernel has no room: pyserial selects after every write, and on a pty that select can sleep for 2-4 ms
 behind the kernel's tty buffer worker (seen with ftrace in the loop benchmark). `send_batch` writes several
 frames at once (the six set-points of a cycle).
+`send_frames` and `recv_frames` do the same without a `can.Message` per frame: (CAN id, data) in, every frame
+the port holds out, in python-can's wire encoding. `drivers.bus_network.BusNetwork` uses them on its hot paths
+(a Message and `BusABC.recv` cost ~4 µs a frame, 12 frames a cycle at 500 Hz; benchmarks/bench_can.py).
 Wire protocol, constructor arguments and behaviour are python-can's. Registered as the python-can interface
 `stewart_slcan` (entry point), so `can.Bus(interface="stewart_slcan", channel=PORT, bitrate=...)` works.
 """
@@ -17,6 +20,7 @@ from __future__ import annotations
 
 import os
 import select
+import time
 from collections.abc import Sequence
 
 import can
@@ -49,6 +53,57 @@ class FastSlcanBus(slcanBus):
         finally:
             self._batch = None
         self._write_bytes(lines)
+
+    def send_frames(self, frames: Sequence[tuple[int, bytes]], remote: bool = False,
+                    timeout: float | None = None) -> None:
+        """Send classic 11-bit frames (CAN id, up to 8 data bytes), in order, in one write to the port.
+
+        The lines are what `slcanBus.send` writes for the same frames through `can.Message`: t with the data in
+        upper-case hex, or r with length 0 for a remote frame (a Message drops a remote frame's data).
+        """
+        port = self.serialPortOrig
+        if timeout != port.write_timeout:
+            port.write_timeout = timeout
+        lines = []
+        for can_id, data in frames:
+            if not 0 <= can_id <= 0x7FF or len(data) > 8:
+                raise ValueError(f"CAN id 0x{can_id:X} with {len(data)} data bytes: not a classic 11-bit frame")
+            line = f"r{can_id:03X}0" if remote else f"t{can_id:03X}{len(data):d}{data.hex().upper()}"
+            lines.append(line.encode() + self.LINE_TERMINATOR)
+        self._write_bytes(b"".join(lines))
+
+    bad_lines = 0  # lines `recv_frames` could not read (dropped, the frames around them kept)
+    last_bad_line = ""
+
+    def recv_frames(self, timeout: float | None) -> list[tuple[int, bytearray, bool, float]]:
+        """Every frame the port holds now, waiting up to `timeout` s for the first: (CAN id, data, remote,
+        time.time() when read). Lines other than t/T/r/R (CAN FD, replies) go through python-can's parser; an
+        unreadable line is counted in `bad_lines` and skipped, the frames around it are kept."""
+        frames: list[tuple[int, bytearray, bool, float]] = []
+        line = self._read(timeout)
+        now = time.time()
+        while line is not None:
+            try:
+                frames.extend(self._parse(line, now))
+            except (ValueError, IndexError):
+                self.bad_lines += 1
+                self.last_bad_line = line
+            line = self._pop_line()
+        return frames
+
+    def _parse(self, line: str, now: float) -> list[tuple[int, bytearray, bool, float]]:
+        kind = line[:1]
+        if kind in ("t", "r", "T", "R"):
+            id_end = 4 if kind in ("t", "r") else 9
+            length = int(line[id_end])
+            remote = kind in ("r", "R")
+            data = bytearray() if remote else bytearray.fromhex(line[id_end + 1:id_end + 1 + 2 * length])
+            if len(data) != (0 if remote else length):
+                raise ValueError(f"{length} data bytes announced, {len(data)} sent")
+            return [(int(line[1:id_end], 16), data, remote, now)]
+        self._queue.put_nowait(line)  # python-can's parser takes it from there
+        msg, _ = self._recv_internal(0)
+        return [] if msg is None else [(msg.arbitration_id, msg.data, msg.is_remote_frame, msg.timestamp)]
 
     def _write(self, string: str) -> None:
         """Hand one command line to the port without waiting for it to drain (or keep it for `send_batch`)."""

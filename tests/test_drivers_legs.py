@@ -17,6 +17,7 @@ import pytest
 
 from drivers import LegNetwork, NodeFault, StaleReadingError
 from drivers import can_protocol as cp
+from drivers.bus_network import BusNetwork
 from drivers.network import Network, enlarge_receive_buffer
 from drivers.slcan import FastSlcanBus
 from sim_backend.network import SimNetwork
@@ -180,6 +181,47 @@ def test_fast_slcan_reads_what_stock_slcan_reads() -> None:
     assert len(out[FastSlcanBus]) == 4
 
 
+def test_fast_slcan_hands_over_every_frame_it_holds_as_stock_slcan_reads_them() -> None:
+    """`recv_frames` (no can.Message) against python-can's own parser, on classic, extended, remote and FD lines."""
+    lines = b"t18150011223344\rt701105\r\rt0800\rT123456782ABCD\rr1232\rR000001230\rd2019" + b"AB" * 12 + b"\r"
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    with can.interfaces.slcan.slcanBus(channel=os.ttyname(slave), bitrate=1_000_000, sleep_after_open=0) as bus:
+        os.write(master, lines)
+        stock = [bus.recv(0.5) for _ in range(7)]
+    with FastSlcanBus(channel=os.ttyname(slave), bitrate=1_000_000, sleep_after_open=0) as bus:
+        os.write(master, lines)
+        deadline, frames = time.monotonic() + 2.0, []
+        while len(frames) < 7 and time.monotonic() < deadline:
+            frames += bus.recv_frames(0.1)
+    os.close(master)
+    os.close(slave)
+    assert [(f[0], bytes(f[1]), f[2]) for f in frames] == [
+        (m.arbitration_id, bytes(m.data), m.is_remote_frame) for m in stock if m is not None]
+    assert len(frames) == 7 and frames[-1][1] == bytearray(b"\xab" * 12) and bus.bad_lines == 0
+
+
+def test_an_unreadable_line_from_the_adapter_is_a_receive_error_and_the_frames_around_it_are_kept() -> None:
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    bus = FastSlcanBus(channel=os.ttyname(slave), bitrate=1_000_000, sleep_after_open=0)
+    try:
+        with LegNetwork(bus, use_canopen_nodes=False, poll_s=0.01) as net:
+            tpdo = [f"t{cp.TPDO1_BASE + leg:03X}5{cp.encode_encoder_tpdo(1.5 + leg, 1).hex().upper()}\r"
+                    for leg in (1, 2)]
+            os.write(master, (tpdo[0] + "t18Z5!!\r" + tpdo[1]).encode())
+            deadline = time.monotonic() + 2.0
+            while net.latest_readings().readings_mm[1] != 3.5 and time.monotonic() < deadline:
+                time.sleep(0.005)
+            health = net.health()
+            assert list(net.latest_readings().readings_mm[:2]) == [2.5, 3.5]
+            assert health.receive_errors == 1 and "unreadable line" in health.last_error and "t18Z5" in health.last_error
+    finally:
+        bus.shutdown()
+        os.close(master)
+        os.close(slave)
+
+
 def _read_all(master: int, size: int, timeout_s: float = 1.0, until: bytes = b"") -> bytes:
     data, deadline = b"", time.monotonic() + timeout_s
     while (len(data) < size or not data.endswith(until)) and time.monotonic() < deadline:
@@ -218,6 +260,26 @@ def test_setpoints_over_fast_slcan_are_one_write_of_what_stock_slcan_sends(monke
     lines = wire[FastSlcanBus].split(b"\r")[:-1]
     assert [int(line[1:4], 16) for line in lines] == [cp.RPDO1_BASE + node for node in cp.DRIVE_NODE_IDS]
     assert writes[FastSlcanBus] == 1 and writes[can.interfaces.slcan.slcanBus] == 6
+
+
+def test_remote_frames_go_out_as_stock_slcan_writes_them_and_a_frame_too_long_is_refused() -> None:
+    wire = {}
+    for cls in (FastSlcanBus, can.interfaces.slcan.slcanBus):
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        os.set_blocking(master, False)
+        with cls(channel=os.ttyname(slave), bitrate=1_000_000, sleep_after_open=0) as bus:
+            assert _read_all(master, 1, timeout_s=5.0, until=b"O\rO\r").endswith(b"O\rO\r")
+            network = BusNetwork(bus)
+            network.send_message(0x701, b"\x00", remote=True)
+            network.send_message(0x000, b"\x01\x05")
+            if cls is FastSlcanBus:
+                with pytest.raises(can.CanError, match="not a classic 11-bit frame"):
+                    network.send_message(0x201, bytes(9))
+            wire[cls] = _read_all(master, 10, until=b"\r")
+        os.close(master)
+        os.close(slave)
+    assert wire[FastSlcanBus] == wire[can.interfaces.slcan.slcanBus] == b"r7010\rt00020105\r"
 
 
 def test_fast_slcan_waits_for_room_when_the_port_is_full() -> None:
