@@ -29,7 +29,7 @@ from hil.timing import CycleTimer
 from kinematics import default_geometry_path, load_geometry
 
 LOOP_SECONDS = float(os.environ.get("STEWART_BENCH_LOOP_S", "60"))
-BARE_SECONDS = float(os.environ.get("STEWART_BENCH_BARE_S", "30"))
+BARE_SECONDS = float(os.environ.get("STEWART_BENCH_BARE_S", "60"))  # as long as the loop: overrun counts compare
 LOOP_REPEATS = int(os.environ.get("STEWART_BENCH_LOOP_REPEATS", "3"))
 RATE_HZ = 500.0  # of the loop and of the empty loops that measure the machine
 # "process" (what `stewart run` uses: hil.logprocess) or "thread" (hil.logwriter in the control process)
@@ -41,15 +41,15 @@ KEEP_FAILED = os.environ.get("STEWART_BENCH_KEEP_FAILED", "")  # a folder for th
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-def bare_loop(seconds: float, rate_hz: float = RATE_HZ) -> tuple[float, float]:
+def bare_loop(seconds: float, rate_hz: float = RATE_HZ) -> tuple[float, float, int]:
     """The machine's own floor: an empty sleep/spin loop at `rate_hz` on this thread (no I/O, no other threads).
 
-    Returns (p99 lateness µs, % of cycles more than a period late).
+    Returns (p99 lateness µs, % of cycles more than a period late, how many cycles that is).
     """
     timer = CycleTimer(rate_hz, ControllerConfig.spin_us)
     late = np.array([timer.wait().lateness_ns for _ in range(int(seconds * rate_hz))]) / 1e3
-    over = np.sum(late > timer.period_ns / 1e3) + timer.skipped
-    return float(np.percentile(late, 99)), float(100.0 * over / (len(late) + timer.skipped))
+    over = int(np.sum(late > timer.period_ns / 1e3)) + timer.skipped
+    return float(np.percentile(late, 99)), float(100.0 * over / (len(late) + timer.skipped)), over
 
 
 def stall_probe(cpu: int, seconds: float) -> list[tuple[int, int]]:
@@ -96,13 +96,14 @@ def machine_floor() -> dict[str, float]:
 
 
 def loop_once(rate_hz: float = RATE_HZ, profile: cProfile.Profile | None = None) -> dict[str, float]:
-    """One run: 30 s of the empty loop (the machine's own floor), then 60 s of the loop at `rate_hz`, moving,
+    """One run: 60 s of the empty loop (the machine's own floor), then 60 s of the loop at `rate_hz`, moving,
     logging everything (through `STEWART_BENCH_LOG_WRITER`: the writer process, or a thread), sim over
     slcan-pty in its own process. Keys for 500 Hz; `loop_1khz` renames them. With `profile`, no empty loop,
     and every cycle's work runs under that profiler (its figures then include the profiler's cost)."""
     geometry = load_geometry(default_geometry_path())
     scheduling = enable_realtime(DEFAULT_PRIORITY)
-    bare_p99, bare_overrun = bare_loop(BARE_SECONDS, rate_hz) if profile is None else (math.nan, math.nan)
+    bare_p99, bare_overrun, bare_overruns = (bare_loop(BARE_SECONDS, rate_hz) if profile is None
+                                             else (math.nan, math.nan, 0))
     with tempfile.TemporaryDirectory() as folder, \
             SimProcess(seed=0, extra_args=("--realtime", str(DEFAULT_PRIORITY))) as endpoints, \
             open_hardware(endpoints) as (_bus, legs, _cmm), \
@@ -139,6 +140,8 @@ def loop_once(rate_hz: float = RATE_HZ, profile: cProfile.Profile | None = None)
         "loop_missed_deadline_pct": 100.0 * missed / max(cycles, 1),
         "loop_bare_p99_late_us": bare_p99,
         "loop_bare_overrun_pct": bare_overrun,
+        "loop_overrun_cycles": float(work_overruns + missed),
+        "loop_bare_overrun_cycles": float(bare_overruns),
         "loop_cpu_pct": 100.0 * cpu / wall,
         "loop_cycles_per_s": cycles / wall,
         "loop_log_dropped": float(dropped),
@@ -191,16 +194,21 @@ def loop(rate_hz: float = RATE_HZ) -> dict[str, float]:
 
     Overruns are cycles whose work ended after the next deadline plus deadlines skipped whole (a stall of the
     process). The empty loop's figure, measured in the same run, is the machine's own floor; the two ratios
-    against it are per run, then their median.
+    against it are per run, then their median. An overrun ratio against an empty loop with none is NaN (1 if
+    the loop had none either); `loop_overrun_excess_pct` is the loop's overruns less the floor's.
     """
     runs = [loop_once(rate_hz) for _ in range(LOOP_REPEATS)]
     for run in runs:
-        run["loop_overrun_ratio_vs_bare"] = run["loop_overrun_pct"] / max(run["loop_bare_overrun_pct"], 1e-9)
+        loop_pct, bare_pct = run["loop_overrun_pct"], run["loop_bare_overrun_pct"]
+        run["loop_overrun_ratio_vs_bare"] = (loop_pct / bare_pct if bare_pct else 1.0 if not loop_pct else math.nan)
+        run["loop_overrun_excess_pct"] = loop_pct - bare_pct
         run["loop_p99_ratio_vs_bare"] = run["loop_500hz_p99_late_us"] / max(run["loop_bare_p99_late_us"], 1e-9)
     figures = {key: float(np.median([run[key] for run in runs])) for key in runs[0]}
     overruns = [run["loop_overrun_pct"] for run in runs]
     figures.update(loop_overrun_min_pct=min(overruns), loop_overrun_max_pct=max(overruns),
-                   loop_runs=float(len(runs)))
+                   loop_runs=float(len(runs)),
+                   loop_overrun_cycles_all_runs=sum(run["loop_overrun_cycles"] for run in runs),
+                   loop_bare_overrun_cycles_all_runs=sum(run["loop_bare_overrun_cycles"] for run in runs))
     return figures
 
 
