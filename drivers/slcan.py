@@ -7,11 +7,10 @@ changes `_write`: python-can follows every frame with `flush()`, a `tcdrain()` t
 has taken the bytes (a millisecond and more when the adapter or the simulator is busy); the kernel keeps the
 frames in order without it. And it writes with `os.write` on the non-blocking port, waiting in `select` only
 when the kernel has no room: pyserial selects after every write, and on a pty that select can sleep for 2-4 ms
-behind the kernel's tty buffer worker (seen with ftrace in the loop benchmark). `send_batch` writes several
-frames at once (the six set-points of a cycle).
-`send_frames` and `recv_frames` do the same without a `can.Message` per frame: (CAN id, data) in, every frame
-the port holds out, in python-can's wire encoding. `drivers.bus_network.BusNetwork` uses them on its hot paths
-(a Message and `BusABC.recv` cost ~4 µs a frame, 12 frames a cycle at 500 Hz; benchmarks/bench_can.py).
+behind the kernel's tty buffer worker (seen with ftrace in the loop benchmark). `send_frames` writes several
+frames at once (the six set-points of a cycle) and `recv_frames` hands out every frame the port holds, both
+without a `can.Message` per frame, in python-can's wire encoding: `drivers.bus_network.BusNetwork` uses them
+on its hot paths (a Message and `BusABC.recv` cost ~4 µs a frame, 12 frames a cycle at 500 Hz).
 Wire protocol, constructor arguments and behaviour are python-can's. Registered as the python-can interface
 `stewart_slcan` (entry point), so `can.Bus(interface="stewart_slcan", channel=PORT, bitrate=...)` works.
 """
@@ -40,19 +39,6 @@ class FastSlcanBus(slcanBus):
         line = buf[:end + 1].decode("ascii", "replace")
         del buf[:end + 1]
         return line
-
-    _batch: list[bytes] | None = None  # command lines collected by `send_batch`
-
-    def send_batch(self, msgs: Sequence[can.Message], timeout: float | None = None) -> None:
-        """Send several frames, in order, with one write to the port (python-can's encoding of each)."""
-        self._batch = []
-        try:
-            for msg in msgs:
-                self.send(msg, timeout)
-            lines = b"".join(self._batch)
-        finally:
-            self._batch = None
-        self._write_bytes(lines)
 
     def send_frames(self, frames: Sequence[tuple[int, bytes]], remote: bool = False,
                     timeout: float | None = None) -> None:
@@ -106,12 +92,8 @@ class FastSlcanBus(slcanBus):
         return [] if msg is None else [(msg.arbitration_id, msg.data, msg.is_remote_frame, msg.timestamp)]
 
     def _write(self, string: str) -> None:
-        """Hand one command line to the port without waiting for it to drain (or keep it for `send_batch`)."""
-        line = string.encode() + self.LINE_TERMINATOR
-        if self._batch is not None:
-            self._batch.append(line)
-        else:
-            self._write_bytes(line)
+        """Hand one command line to the port without waiting for it to drain."""
+        self._write_bytes(string.encode() + self.LINE_TERMINATOR)
 
     def _write_bytes(self, data: bytes) -> None:
         port = self.serialPortOrig

@@ -191,7 +191,8 @@ def test_fast_slcan_hands_over_every_frame_it_holds_as_stock_slcan_reads_them() 
         stock = [bus.recv(0.5) for _ in range(7)]
     with FastSlcanBus(channel=os.ttyname(slave), bitrate=1_000_000, sleep_after_open=0) as bus:
         os.write(master, lines)
-        deadline, frames = time.monotonic() + 2.0, []
+        deadline = time.monotonic() + 2.0
+        frames: list[tuple[int, bytearray, bool, float]] = []
         while len(frames) < 7 and time.monotonic() < deadline:
             frames += bus.recv_frames(0.1)
     os.close(master)
