@@ -29,7 +29,7 @@ from hil.timing import CycleTimer
 from kinematics import default_geometry_path, load_geometry
 
 LOOP_SECONDS = float(os.environ.get("STEWART_BENCH_LOOP_S", "60"))
-BARE_SECONDS = float(os.environ.get("STEWART_BENCH_BARE_S", "60"))  # as long as the loop: overrun counts compare
+BARE_SECONDS = float(os.environ.get("STEWART_BENCH_BARE_S", str(LOOP_SECONDS)))  # as long: the counts compare
 LOOP_REPEATS = int(os.environ.get("STEWART_BENCH_LOOP_REPEATS", "3"))
 RATE_HZ = 500.0  # of the loop and of the empty loops that measure the machine
 # "process" (what `stewart run` uses: hil.logprocess) or "thread" (hil.logwriter in the control process)
@@ -76,7 +76,8 @@ def machine_floor() -> dict[str, float]:
     cpus = sorted(os.sched_getaffinity(0))[:2] if hasattr(os, "sched_getaffinity") else [0]
     probes = [subprocess.Popen([sys.executable, __file__, "--stall-probe", str(cpu), str(LOOP_SECONDS)],
                                stdout=subprocess.PIPE, text=True, cwd=REPO_ROOT,
-                               env=dict(os.environ, PYTHONPATH=str(REPO_ROOT))) for cpu in cpus]
+                               env=dict(os.environ, PYTHONPATH=os.pathsep.join(
+                                   filter(None, (str(REPO_ROOT), os.environ.get("PYTHONPATH")))))) for cpu in cpus]
     stalls = [[tuple(map(int, line.split())) for line in probe.communicate()[0].splitlines()] for probe in probes]
     if any(probe.returncode for probe in probes):
         raise RuntimeError("a stall probe failed; see its traceback above")
@@ -96,14 +97,14 @@ def machine_floor() -> dict[str, float]:
 
 
 def loop_once(rate_hz: float = RATE_HZ, profile: cProfile.Profile | None = None) -> dict[str, float]:
-    """One run: 60 s of the empty loop (the machine's own floor), then 60 s of the loop at `rate_hz`, moving,
+    """One run: the empty loop (the machine's own floor), then the loop at `rate_hz` as long (60 s), moving,
     logging everything (through `STEWART_BENCH_LOG_WRITER`: the writer process, or a thread), sim over
     slcan-pty in its own process. Keys for 500 Hz; `loop_1khz` renames them. With `profile`, no empty loop,
     and every cycle's work runs under that profiler (its figures then include the profiler's cost)."""
     geometry = load_geometry(default_geometry_path())
     scheduling = enable_realtime(DEFAULT_PRIORITY)
     bare_p99, bare_overrun, bare_overruns = (bare_loop(BARE_SECONDS, rate_hz) if profile is None
-                                             else (math.nan, math.nan, 0))
+                                             else (math.nan, math.nan, math.nan))
     with tempfile.TemporaryDirectory() as folder, \
             SimProcess(seed=0, extra_args=("--realtime", str(DEFAULT_PRIORITY))) as endpoints, \
             open_hardware(endpoints) as (_bus, legs, _cmm), \
@@ -195,7 +196,8 @@ def loop(rate_hz: float = RATE_HZ) -> dict[str, float]:
     Overruns are cycles whose work ended after the next deadline plus deadlines skipped whole (a stall of the
     process). The empty loop's figure, measured in the same run, is the machine's own floor; the two ratios
     against it are per run, then their median. An overrun ratio against an empty loop with none is NaN (1 if
-    the loop had none either); `loop_overrun_excess_pct` is the loop's overruns less the floor's.
+    the loop had none either): the median is over the other runs, and `loop_overrun_ratio_nan_runs` counts
+    them; `loop_overrun_excess_pct` is the loop's overruns less the floor's.
     """
     runs = [loop_once(rate_hz) for _ in range(LOOP_REPEATS)]
     for run in runs:
@@ -203,10 +205,12 @@ def loop(rate_hz: float = RATE_HZ) -> dict[str, float]:
         run["loop_overrun_ratio_vs_bare"] = (loop_pct / bare_pct if bare_pct else 1.0 if not loop_pct else math.nan)
         run["loop_overrun_excess_pct"] = loop_pct - bare_pct
         run["loop_p99_ratio_vs_bare"] = run["loop_500hz_p99_late_us"] / max(run["loop_bare_p99_late_us"], 1e-9)
-    figures = {key: float(np.median([run[key] for run in runs])) for key in runs[0]}
+    figures = {key: float(np.nanmedian([run[key] for run in runs]) if any(not math.isnan(run[key]) for run in runs)
+                          else math.nan) for key in runs[0]}
     overruns = [run["loop_overrun_pct"] for run in runs]
     figures.update(loop_overrun_min_pct=min(overruns), loop_overrun_max_pct=max(overruns),
                    loop_runs=float(len(runs)),
+                   loop_overrun_ratio_nan_runs=float(sum(math.isnan(run["loop_overrun_ratio_vs_bare"]) for run in runs)),
                    loop_overrun_cycles_all_runs=sum(run["loop_overrun_cycles"] for run in runs),
                    loop_bare_overrun_cycles_all_runs=sum(run["loop_bare_overrun_cycles"] for run in runs))
     return figures

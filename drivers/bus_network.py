@@ -54,7 +54,7 @@ class BusNetwork(Network):
             try:
                 with self._send_lock:
                     self._send_frames(frames, remote)
-            except ValueError as error:  # what can.Message would refuse, as python-can's own error
+            except ValueError as error:  # not a classic 11-bit frame: refused before anything is written
                 raise can.CanError(str(error)) from error
         else:
             messages = [can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_remote_frame=remote)
@@ -64,7 +64,7 @@ class BusNetwork(Network):
                     self.bus.send(msg)
         if self._taps:
             for can_id, data in frames:
-                self._tap("tx", can_id, data)
+                self._tap("tx", can_id, b"" if remote else data)  # a remote frame carries no data
 
     def send_periodic(self, can_id: int, data: bytes, period: float, remote: bool = False) -> can.CyclicSendTaskABC:
         """Let the bus send a frame every `period` s (canopen compatibility, e.g. node guarding)."""
@@ -125,25 +125,28 @@ class BusNetwork(Network):
             self.notify(msg.arbitration_id, msg.data, msg.timestamp)
 
     def _receive_frames_loop(self, recv_frames: Callable[[float], list[tuple[int, bytearray, bool, float]]]) -> None:
-        """`_receive_loop` for a bus that hands over every frame it holds at once (no error frames: slcan)."""
-        bad_lines = 0
+        """`_receive_loop` for a bus that hands over every frame it holds at once (no error frames: slcan).
+
+        Filters set on the bus after the thread started are not applied here (the slower path applies them)."""
+        bad_lines = already = getattr(self.bus, "bad_lines", 0)  # counted by an earlier receive thread
         while not self._stop.is_set():
             try:
                 frames = recv_frames(self._poll_s)
             except Exception as exc:
                 self._receive_failed(exc)
                 continue
-            for can_id, data, remote, timestamp in frames:
-                if not remote:
-                    self.notify(can_id, data, timestamp)
             unreadable = getattr(self.bus, "bad_lines", 0)
-            if unreadable != bad_lines:
+            if unreadable != bad_lines:  # counted before the frames around them reach anyone
+                warn = bad_lines == already or unreadable // 1000 != bad_lines // 1000  # the first, then per 1000
                 self._receive_errors += unreadable - bad_lines
                 bad_lines = unreadable
                 self._last_error = (f"unreadable line from the CAN adapter: {getattr(self.bus, 'last_bad_line', '')!r} "
                                     f"({bad_lines} so far)")
-                if self._receive_errors == 1 or self._receive_errors % 1000 == 0:
+                if warn:
                     logger.warning("%s; the frames around it were kept", self._last_error)
+            for can_id, data, remote, timestamp in frames:
+                if not remote:
+                    self.notify(can_id, data, timestamp)
 
     def _receive_failed(self, exc: Exception) -> None:
         self._receive_errors += 1

@@ -63,9 +63,12 @@ class FastSlcanBus(slcanBus):
 
     def recv_frames(self, timeout: float | None) -> list[tuple[int, bytearray, bool, float]]:
         """Every frame the port holds now, waiting up to `timeout` s for the first: (CAN id, data, remote,
-        time.time() when read). Lines other than t/T/r/R (CAN FD, replies) go through python-can's parser; an
-        unreadable line is counted in `bad_lines` and skipped, the frames around it are kept."""
+        time.time() when read). Lines other than t/T/r/R (CAN FD, replies) go through python-can's parser. A
+        frame line that cannot be read, or that carries fewer data bytes than its length says (python-can would
+        hand out the short frame), is counted in `bad_lines` and skipped; the frames around it are kept."""
         frames: list[tuple[int, bytearray, bool, float]] = []
+        while self._queue.qsize():  # lines python-can's own calls left there (`get_version`): theirs, not frames
+            self._queue.get_nowait()
         line = self._read(timeout)
         now = time.time()
         while line is not None:

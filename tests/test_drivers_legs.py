@@ -206,17 +206,24 @@ def test_an_unreadable_line_from_the_adapter_is_a_receive_error_and_the_frames_a
     master, slave = os.openpty()
     tty.setraw(slave)
     bus = FastSlcanBus(channel=os.ttyname(slave), bitrate=1_000_000, sleep_after_open=0)
+    tpdo = [f"t{cp.TPDO1_BASE + leg:03X}5{cp.encode_encoder_tpdo(1.5 + leg, 1).hex().upper()}\r" for leg in (1, 2, 3)]
+
+    def wait_for_leg(net: LegNetwork, leg: int, value: float) -> None:
+        deadline = time.monotonic() + 2.0
+        while net.latest_readings().readings_mm[leg - 1] != value and time.monotonic() < deadline:
+            time.sleep(0.005)
+
     try:
         with LegNetwork(bus, use_canopen_nodes=False, poll_s=0.01) as net:
-            tpdo = [f"t{cp.TPDO1_BASE + leg:03X}5{cp.encode_encoder_tpdo(1.5 + leg, 1).hex().upper()}\r"
-                    for leg in (1, 2)]
-            os.write(master, (tpdo[0] + "t18Z5!!\r" + tpdo[1]).encode())
-            deadline = time.monotonic() + 2.0
-            while net.latest_readings().readings_mm[1] != 3.5 and time.monotonic() < deadline:
-                time.sleep(0.005)
+            os.write(master, (tpdo[0] + "t18Z5!!\r" + tpdo[1] + "t1832AB\r").encode())  # garbage; a short frame
+            wait_for_leg(net, 2, 3.5)
             health = net.health()
             assert list(net.latest_readings().readings_mm[:2]) == [2.5, 3.5]
-            assert health.receive_errors == 1 and "unreadable line" in health.last_error and "t18Z5" in health.last_error
+            assert health.receive_errors == 2 and "unreadable line" in health.last_error and "t1832AB" in health.last_error
+        with LegNetwork(bus, use_canopen_nodes=False, poll_s=0.01) as net:  # a new receive thread on the same bus
+            os.write(master, tpdo[2].encode())
+            wait_for_leg(net, 3, 4.5)
+            assert net.latest_readings().readings_mm[2] == 4.5 and net.health().receive_errors == 0
     finally:
         bus.shutdown()
         os.close(master)
