@@ -67,20 +67,21 @@ class FastSlcanBus(slcanBus):
         frame line that cannot be read, or that carries fewer data bytes than its length says (python-can would
         hand out the short frame), is counted in `bad_lines` and skipped; the frames around it are kept."""
         frames: list[tuple[int, bytearray, bool, float]] = []
-        while self._queue.qsize():  # lines python-can's own calls left there (`get_version`): theirs, not frames
-            self._queue.get_nowait()
         line = self._read(timeout)
         now = time.time()
         while line is not None:
             try:
-                frames.extend(self._parse(line, now))
+                frame = self._parse(line, now)
             except (ValueError, IndexError):
                 self.bad_lines += 1
                 self.last_bad_line = line
+            else:
+                if frame is not None:
+                    frames.append(frame)
             line = self._pop_line()
         return frames
 
-    def _parse(self, line: str, now: float) -> list[tuple[int, bytearray, bool, float]]:
+    def _parse(self, line: str, now: float) -> tuple[int, bytearray, bool, float] | None:
         kind = line[:1]
         if kind in ("t", "r", "T", "R"):
             id_end = 4 if kind in ("t", "r") else 9
@@ -89,10 +90,12 @@ class FastSlcanBus(slcanBus):
             data = bytearray() if remote else bytearray.fromhex(line[id_end + 1:id_end + 1 + 2 * length])
             if len(data) != (0 if remote else length):
                 raise ValueError(f"{length} data bytes announced, {len(data)} sent")
-            return [(int(line[1:id_end], 16), data, remote, now)]
+            return int(line[1:id_end], 16), data, remote, now
+        while self._queue.qsize():  # lines python-can's own calls left there (`get_version`): not this one
+            self._queue.get_nowait()
         self._queue.put_nowait(line)  # python-can's parser takes it from there
         msg, _ = self._recv_internal(0)
-        return [] if msg is None else [(msg.arbitration_id, msg.data, msg.is_remote_frame, msg.timestamp)]
+        return None if msg is None else (msg.arbitration_id, msg.data, msg.is_remote_frame, msg.timestamp)
 
     def _write(self, string: str) -> None:
         """Hand one command line to the port without waiting for it to drain."""
