@@ -130,13 +130,12 @@ class BrakingMove(PoseMove):
 
 def check_target(geometry: Geometry, target: Pose) -> None:
     """Raise LimitError unless the pose lies in the workspace box (the box is convex, so the path does too)."""
-    outside = [(axis, value) for axis, value, lo, hi in
-               zip(("x", "y", "z", "roll", "pitch", "yaw"), pose_to_display(target),
-                   pose_to_display(geometry.workspace_min), pose_to_display(geometry.workspace_max), strict=True)
-               if not lo - 1e-9 <= value <= hi + 1e-9]
     if not np.all(np.isfinite(target)):
         raise LimitError(f"target {target.tolist()} is not finite; refused, nothing sent")
-    if outside:
+    inside = (geometry.workspace_min - 1e-9 <= target) & (target <= geometry.workspace_max + 1e-9)  # mm, rad
+    if not inside.all():
+        outside = [(axis, value) for axis, value, ok in
+                   zip(("x", "y", "z", "roll", "pitch", "yaw"), pose_to_display(target), inside, strict=True) if not ok]
         text = ", ".join(f"{axis} = {value:.3f}" for axis, value in outside)
         raise LimitError(f"target outside the workspace of '{geometry.name}' ({text}); refused, nothing sent. "
                          "Fix: keep targets within [workspace] min/max of the geometry file")

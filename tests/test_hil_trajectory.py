@@ -61,6 +61,14 @@ def test_targets_outside_the_workspace_are_refused_by_name(axis: int, sign: floa
         plan_move(GEOMETRY, GEOMETRY.home, target, LIMITS)
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_a_huge_finite_angle_is_refused_by_name_without_a_numeric_warning() -> None:
+    target = GEOMETRY.home.copy()
+    target[3] = 1e307  # rad: beyond what degrees can hold
+    with pytest.raises(LimitError, match=r"outside the workspace .*\(roll = inf\); refused"):
+        plan_move(GEOMETRY, GEOMETRY.home, target, LIMITS)
+
+
 def test_non_finite_target_is_refused() -> None:
     with pytest.raises(LimitError, match="not finite"):
         plan_move(GEOMETRY, GEOMETRY.home, np.full(6, np.nan), LIMITS)
