@@ -149,7 +149,8 @@ def loop_once(rate_hz: float = RATE_HZ, profile: cProfile.Profile | None = None)
     }
     print(f"[loop: {scheduling}; log writer: {LOG_WRITER}; {cycles} cycles in {wall:.1f} s; {written} messages logged, {dropped} dropped; "
           f"overruns {figures['loop_overrun_pct']:.3f} % ({work_overruns} work, {missed} missed), "
-          f"empty loop {bare_overrun:.3f} %]", file=sys.stderr)
+          f"empty loop {bare_overrun:.3f} %; p99 late {figures['loop_500hz_p99_late_us']:.2f} µs, empty loop {bare_p99:.2f} µs]",
+          file=sys.stderr)
     return figures
 
 
@@ -197,7 +198,8 @@ def loop(rate_hz: float = RATE_HZ) -> dict[str, float]:
     process). The empty loop's figure, measured in the same run, is the machine's own floor; the two ratios
     against it are per run, then their median. An overrun ratio against an empty loop with none is NaN (1 if
     the loop had none either): the median is over the other runs, and `loop_overrun_ratio_nan_runs` counts
-    them; `loop_overrun_excess_pct` is the loop's overruns less the floor's.
+    them; `loop_overrun_excess_pct` is the loop's overruns less the floor's. The p99 ratio's range over the runs is
+    printed too: the empty loop's p99 moves most (alone on the machine, its wake-ups feel the VM's idle CPU).
     """
     runs = [loop_once(rate_hz) for _ in range(LOOP_REPEATS)]
     for run in runs:
@@ -208,7 +210,9 @@ def loop(rate_hz: float = RATE_HZ) -> dict[str, float]:
     figures = {key: float(np.nanmedian([run[key] for run in runs]) if any(not math.isnan(run[key]) for run in runs)
                           else math.nan) for key in runs[0]}
     overruns = [run["loop_overrun_pct"] for run in runs]
+    p99_ratios = [run["loop_p99_ratio_vs_bare"] for run in runs]
     figures.update(loop_overrun_min_pct=min(overruns), loop_overrun_max_pct=max(overruns),
+                   loop_p99_ratio_min_vs_bare=min(p99_ratios), loop_p99_ratio_max_vs_bare=max(p99_ratios),
                    loop_runs=float(len(runs)),
                    loop_overrun_ratio_nan_runs=float(sum(math.isnan(run["loop_overrun_ratio_vs_bare"]) for run in runs)),
                    loop_overrun_cycles_all_runs=sum(run["loop_overrun_cycles"] for run in runs),
