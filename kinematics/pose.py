@@ -87,7 +87,7 @@ def euler_from_quaternion(quaternion: ArrayLike) -> Vector3:
 def pose_to_display(pose: ArrayLike) -> NDArray[np.float64]:
     """Pose(s) in mm and rad -> mm and degrees, for files and CLI output; (6,) or (N, 6)."""
     out = np.array(pose, dtype=np.float64)
-    with np.errstate(over="ignore"):  # an angle beyond 1e306 rad shows as inf degrees
+    with np.errstate(over="ignore"):  # an angle beyond ~3e306 rad shows as inf degrees
         out[..., 3:] = np.degrees(out[..., 3:])
     return out
 
