@@ -73,11 +73,12 @@ def machine_floor() -> dict[str, float]:
     """Two empty 500 Hz loops at once, one per CPU, each in its own process: how often and how long each CPU
     stopped running its loop, and how many of those stops hit both CPUs at the same time (a pause of the
     whole machine, which no scheduling inside it can avoid). `STEWART_BENCH_LOOP_S` seconds (default 60)."""
+    from tests.helpers import checkout_pythonpath
+
     cpus = sorted(os.sched_getaffinity(0))[:2] if hasattr(os, "sched_getaffinity") else [0]
     probes = [subprocess.Popen([sys.executable, __file__, "--stall-probe", str(cpu), str(LOOP_SECONDS)],
                                stdout=subprocess.PIPE, text=True, cwd=REPO_ROOT,
-                               env=dict(os.environ, PYTHONPATH=os.pathsep.join(
-                                   filter(None, (str(REPO_ROOT), os.environ.get("PYTHONPATH")))))) for cpu in cpus]
+                               env=dict(os.environ, PYTHONPATH=checkout_pythonpath())) for cpu in cpus]
     stalls = [[tuple(map(int, line.split())) for line in probe.communicate()[0].splitlines()] for probe in probes]
     if any(probe.returncode for probe in probes):
         raise RuntimeError("a stall probe failed; see its traceback above")

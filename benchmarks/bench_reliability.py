@@ -247,6 +247,7 @@ def _hypothesis_fuzz(name: str, target: Callable[[bytes], None], runs: int) -> f
 
 def _atheris_fuzz(name: str, runs: int) -> tuple[float, int, str]:
     """Run the atheris harness of one target in a subprocess; (seconds, exit code, last lines)."""
+    from tests.helpers import checkout_pythonpath
     from tests.test_reliability_fuzz import SEEDS
 
     with tempfile.TemporaryDirectory() as corpus:
@@ -255,7 +256,7 @@ def _atheris_fuzz(name: str, runs: int) -> tuple[float, int, str]:
         start = time.perf_counter()
         result = subprocess.run([sys.executable, __file__, "--atheris", name, f"-runs={runs}", "-max_len=4096",
                                  corpus], capture_output=True, text=True, cwd=REPO_ROOT, timeout=1800,
-                                env=dict(os.environ, PYTHONPATH=str(REPO_ROOT)))
+                                env=dict(os.environ, PYTHONPATH=checkout_pythonpath()))
     tail = "\n".join((result.stdout + result.stderr).strip().splitlines()[-3:])
     return time.perf_counter() - start, result.returncode, tail
 

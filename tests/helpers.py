@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
@@ -12,6 +13,11 @@ from hil import logformat as fmt
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_GEOMETRY = REPO_ROOT / "configs" / "default.toml"
+
+
+def checkout_pythonpath() -> str:
+    """PYTHONPATH for a child process: this checkout first (whichever clone is installed), then the caller's."""
+    return os.pathsep.join([str(REPO_ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])
 
 
 def stewart(*args: str, timeout: float = 300.0, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:

@@ -30,7 +30,7 @@ import pytest
 from hil import logformat as fmt
 from hil.states import ControllerConfig
 from hil.viewer import SCENE_RATE_HZ
-from tests.helpers import REPO_ROOT, stewart
+from tests.helpers import REPO_ROOT, checkout_pythonpath, stewart
 from tests.transports import call_sim_process, sim_stderr_so_far, start_sim_process, stop_sim_process
 from tests.vcan_guest import guest_speed, inside_guest, scaled_config, timing_factor
 
@@ -149,7 +149,7 @@ def write_plan(path: Path, count: int) -> Path:
 
 def start_run(endpoints: dict[str, Any], plan: Path, log: Path, rate: int) -> subprocess.Popen[str]:
     """`stewart run` over socketcan in its own process."""
-    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(os.environ, PYTHONPATH=checkout_pythonpath())
     return subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--can-interface", "socketcan", "--can-channel",
                              CHANNEL, "--cmm", endpoints["cmm_port"], "--poses", str(plan), "-o", str(log),
                              *run_args(rate)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

@@ -22,7 +22,7 @@ import can
 from drivers.slcan import FastSlcanBus
 from sim_backend.plant import PlantConfig
 from sim_backend.simulator import SimConfig, Simulator, control_call
-from tests.helpers import REPO_ROOT
+from tests.helpers import REPO_ROOT, checkout_pythonpath
 from tests.vcan_guest import scaled_s
 
 CMM_TIME_S = 0.1
@@ -83,7 +83,7 @@ _SIM_STDERR: dict[int, IO[str]] = {}  # pid -> the sim's stderr, a file (the sim
 
 def start_sim_process(*extra: str) -> tuple[subprocess.Popen[str], dict[str, Any]]:
     """`stewart sim` in its own process with the control channel; returns it and its endpoints."""
-    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(os.environ, PYTHONPATH=checkout_pythonpath())
     errors = tempfile.TemporaryFile("w+")  # noqa: SIM115 - open while the sim runs; _sim_stderr closes it
     proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "sim", "--control-stdin", *extra],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=errors, text=True,

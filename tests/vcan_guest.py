@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from tests.helpers import REPO_ROOT
+from tests.helpers import REPO_ROOT, checkout_pythonpath
 
 if TYPE_CHECKING:
     from hil.states import ControllerConfig
@@ -380,7 +380,7 @@ def run_pytest_in_guest(args: list[str], timeout_s: float = 1500.0) -> PytestRun
     report_path = Path(name)
     folder_env = {
         # the checkout under test, whichever clone the editable install points at
-        "PYTHONPATH": os.pathsep.join([str(REPO_ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]),
+        "PYTHONPATH": checkout_pythonpath(),
         ENV_REPORT: str(report_path), ENV_HOST_WORKLOAD: f"{host_workload:.6f}",
         # compiled kernels for the guest's CPU kept apart from the host's, and kept between runs
         "NUMBA_CACHE_DIR": str(cache_dir() / "numba"),
