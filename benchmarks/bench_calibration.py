@@ -18,11 +18,11 @@ from scipy.optimize import least_squares
 from benchmarks.common import median_seconds
 from calibration.identify import forward_residual, identify, with_default_covariances
 from calibration.model import ParameterModel
-from calibration.noise_trials import FACTORS, noise_table, run_noise_trials
 from calibration.observability import pose_set_figures
 from calibration.poses import coordinate_exchange, random_poses
 from calibration.samples import SampleSet
 from calibration.simulate import perturbed_geometry, simulate_samples
+from calibration.study.noise_trials import FACTORS, noise_table, run_noise_trials
 from configs import shipped_path
 from kinematics import default_geometry_path, load_geometry, warm_up
 

@@ -34,7 +34,7 @@ def _try_realtime(prio: int) -> bool:
 def _sync_run(interface: str, seconds: float, realtime: bool, hz: float = 500.0) -> dict[str, float]:
     """One run against a fresh `stewart sim --transport slcan` process; figures of that run."""
     from drivers import LegNetwork, StaleReadingError
-    from drivers import can_protocol as cp
+    from drivers.canopen import protocol as cp
     from tests.transports import start_sim_process, stop_sim_process
 
     policy = os.sched_getscheduler(0)
@@ -97,7 +97,7 @@ def _sync_run(interface: str, seconds: float, realtime: bool, hz: float = 500.0)
 
 def can_sync_roundtrip() -> dict[str, float]:
     """SYNC to six fresh readings over slcan-pty to `stewart sim`, 500 Hz: p50/p99 latency, bus load."""
-    from drivers import can_protocol as cp
+    from drivers.canopen import protocol as cp
 
     sys.path.insert(0, str(REPO_ROOT))
     main = _sync_run("stewart_slcan", 30.0, realtime=True)
@@ -162,9 +162,9 @@ def pdo_decode() -> dict[str, float]:
     import canopen
 
     from drivers import LegNetwork
-    from drivers import can_protocol as cp
-    from drivers.network import Network
-    from drivers.rig import load_rig
+    from drivers.can.network import Network
+    from drivers.canopen import protocol as cp
+    from drivers.canopen.rig import load_rig
 
     class _Sink(Network):
         def send_message(self, can_id: int, data: Any, remote: bool = False) -> None:

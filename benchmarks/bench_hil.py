@@ -19,20 +19,20 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import Writer
 
-from hil import logformat as fmt
-from hil.controller import Controller, ControllerConfig
-from hil.logprocess import ProcessLogWriter
-from hil.logwriter import LogWriter
+from hil.log import format as fmt
+from hil.log.process import ProcessLogWriter
+from hil.log.writer import LogWriter
+from hil.loop.controller import Controller, ControllerConfig
+from hil.loop.timing import CycleTimer
 from hil.realtime import DEFAULT_PRIORITY, enable_realtime
 from hil.session import SimProcess, open_hardware
-from hil.timing import CycleTimer
 from kinematics import default_geometry_path, load_geometry
 
 LOOP_SECONDS = float(os.environ.get("STEWART_BENCH_LOOP_S", "60"))
 BARE_SECONDS = float(os.environ.get("STEWART_BENCH_BARE_S", str(LOOP_SECONDS)))  # as long: the counts compare
 LOOP_REPEATS = int(os.environ.get("STEWART_BENCH_LOOP_REPEATS", "3"))
 RATE_HZ = 500.0  # of the loop and of the empty loops that measure the machine
-# "process" (what `stewart run` uses: hil.logprocess) or "thread" (hil.logwriter in the control process)
+# "process" (what `stewart run` uses: hil.log.process) or "thread" (hil.log.writer in the control process)
 LOG_WRITER = os.environ.get("STEWART_BENCH_LOG_WRITER", "process")
 PROFILE_ROWS = 25  # functions shown by loop_profile
 CAMPAIGNS = int(os.environ.get("STEWART_BENCH_CAMPAIGNS", "10"))

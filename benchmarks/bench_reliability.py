@@ -291,9 +291,9 @@ def _atheris_main(argv: list[str]) -> None:
     name = argv[0]
     with atheris.instrument_imports():
         import calibration.samples  # noqa: F401
-        import drivers.can_protocol
-        import drivers.cmm_protocol
-        import drivers.legs  # noqa: F401
+        import drivers.canopen.legs  # noqa: F401
+        import drivers.canopen.protocol  # noqa: F401
+        import drivers.cmm.serial_protocol  # noqa: F401
         import kinematics.geometry  # noqa: F401
         from tests.test_reliability_fuzz import fuzz_targets
     stack = contextlib.ExitStack()  # atheris.Fuzz() exits the process: the OS cleans up
@@ -306,8 +306,8 @@ def _atheris_main(argv: list[str]) -> None:
 
 def soak() -> dict[str, float]:
     """SOAK_S (600) s at 500 Hz, logging on, sim in its own process, moving: lateness, overruns, RSS growth."""
-    from hil.controller import Controller, ControllerConfig, State
-    from hil.logprocess import ProcessLogWriter
+    from hil.log.process import ProcessLogWriter
+    from hil.loop.controller import Controller, ControllerConfig, State
     from hil.realtime import DEFAULT_PRIORITY, enable_realtime
     from hil.session import SimProcess, open_hardware
     from kinematics import load_geometry

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from calibration.executors import (
+from calibration.executors.local import (
     Executor,
     ProcessExecutor,
     SerialExecutor,
@@ -25,7 +25,7 @@ from calibration.executors import (
 from calibration.frames import pose_covariances
 from calibration.observability import pose_set_figures
 from calibration.poses import multistart_exchange, random_poses
-from calibration.study_trials import StudyContext, build_pose_sets, run_trial, setup_worker, study_geometry
+from calibration.study.trials import StudyContext, build_pose_sets, run_trial, setup_worker, study_geometry
 from calibration.validate import cramer_rao
 from kinematics import Geometry, default_geometry_path, load_geometry, parameter_sigmas, warm_up
 

@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from drivers import LegNetwork
-from hil.controller import Controller, ControllerConfig
-from hil.logwriter import LogWriter
+from hil.log.writer import LogWriter
+from hil.loop.controller import Controller, ControllerConfig
 from hil.realtime import DEFAULT_PRIORITY, enable_realtime
 from hil.session import SimProcess, open_hardware
-from hil.viewer import LiveView, LogFanout, ScenePublisher
+from hil.view.viewer import LiveView, LogFanout, ScenePublisher
 from kinematics import default_geometry_path, load_geometry
 
 SECONDS = float(os.environ.get("STEWART_BENCH_VIEWER_S", "30"))

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 
+class FrameError(ValueError):
+    """A frame whose length or content does not fit the protocol."""
+
+
 class DriverError(Exception):
     """Base of all driver errors."""
 

@@ -1,7 +1,7 @@
 """The calibration campaign: register the CMM, then move, settle, average, measure and record at every pose.
 
-`run_campaign` drives a running `Controller` and a `drivers.cmm.CMM`; every sample goes to the MCAP log as a
-`stewart.CalibrationSample` (see hil.logformat) the moment it is taken, so a killed run keeps it. A failed CMM
+`run_campaign` drives a running `Controller` and a `drivers.cmm.serial_cmm.CMM`; every sample goes to the MCAP log as a
+`stewart.CalibrationSample` (see hil.log.format) the moment it is taken, so a killed run keeps it. A failed CMM
 measurement is retried, then the pose is skipped with the reason logged; an unreachable pose is refused and
 skipped. A host stall of the loop during a pose's settle or measurement does not end the campaign: the
 controller rides it through, and the pose is settled and measured again (a sample is only taken after a
@@ -23,12 +23,12 @@ from numpy.typing import NDArray
 
 from calibration.errors import CalibrationError
 from calibration.frames import FrameFit, cmm_to_base, fit_pose
-from drivers.cmm import CMM, CMMMeasurement
+from drivers.cmm.serial_cmm import CMM, CMMMeasurement
 from drivers.errors import CMMError, DriverError
-from hil import logformat as fmt
-from hil.controller import Controller, ControllerError, State
-from hil.logwriter import QueuedLog
-from hil.states import Logger
+from hil.log import format as fmt
+from hil.log.writer import QueuedLog
+from hil.loop.controller import Controller, ControllerError, State
+from hil.loop.states import Logger
 from kinematics import Geometry, LimitError
 from kinematics.pose import Pose, Poses, pose_to_display
 

@@ -25,15 +25,15 @@ from numpy.typing import NDArray
 from calibration.identify import identify, pose_difference
 from calibration.poses import coordinate_exchange, random_poses
 from calibration.validate import ValidationReport, error_row
-from hil import logformat as fmt
 from hil.campaign import CampaignConfig, order_for_travel
-from hil.controller import ControllerConfig
-from hil.figures import plot_pose_errors, write_calibration_figures
+from hil.log import format as fmt
+from hil.loop.controller import ControllerConfig
+from hil.loop.trajectory import MotionLimits
 from hil.realtime import DEFAULT_PRIORITY, enable_realtime
 from hil.run import DEFAULT_POSES, load_plan, run_session
 from hil.session import Endpoints, SessionError, SimProcess
-from hil.trajectory import MotionLimits
-from hil.viewer import LiveView
+from hil.view.figures import plot_pose_errors, write_calibration_figures
+from hil.view.viewer import LiveView
 from kinematics import Geometry, atomic_write_text, default_geometry_path, load_geometry, save_geometry
 from kinematics.pose import Poses
 

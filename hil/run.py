@@ -19,7 +19,6 @@ from tqdm import tqdm
 import configs
 from calibration.samples import read_poses_csv, write_poses_csv
 from configs import shipped_path
-from hil import logformat as fmt
 from hil.campaign import (
     CampaignConfig,
     CampaignResult,
@@ -28,12 +27,13 @@ from hil.campaign import (
     resume_log,
     run_campaign,
 )
-from hil.controller import Controller, ControllerConfig
-from hil.logprocess import ProcessLogWriter
-from hil.logwriter import software_version
+from hil.log import format as fmt
+from hil.log.process import ProcessLogWriter
+from hil.log.writer import software_version
+from hil.loop.controller import Controller, ControllerConfig
+from hil.loop.trajectory import check_target
 from hil.session import Endpoints, open_hardware
-from hil.trajectory import check_target
-from hil.viewer import SCENE_RATE_HZ, LiveView, LogFanout, ScenePublisher
+from hil.view.viewer import SCENE_RATE_HZ, LiveView, LogFanout, ScenePublisher
 from kinematics import (
     Geometry,
     LimitError,

@@ -25,18 +25,18 @@ from typing import Any
 
 import can
 
-from drivers import can_protocol as cp
-from drivers.cmm import CMM
-from drivers.legs import LegNetwork
-from drivers.network import enlarge_receive_buffer
-from drivers.rig import load_rig
+from drivers.can.network import enlarge_receive_buffer
+from drivers.canopen import protocol as cp
+from drivers.canopen.legs import LegNetwork
+from drivers.canopen.rig import load_rig
+from drivers.cmm.serial_cmm import CMM
 
 logger = logging.getLogger(__name__)
 PR_SET_PDEATHSIG = 1
 # A serial read returns as soon as a byte arrives; python-can's 1 ms default only makes the receive thread
 # wake a thousand times a second for nothing (CPU that real-time threads must not waste).
 SLCAN_READ_TIMEOUT_S = 0.05
-FAST_INTERFACES = {"slcan": "stewart_slcan"}  # drivers.slcan.FastSlcanBus
+FAST_INTERFACES = {"slcan": "stewart_slcan"}  # drivers.can.slcan.FastSlcanBus
 CONTROLLER_HEARTBEAT_S = 0.1
 DRIVE_WATCHDOG_MS = 500  # 5 heartbeats: longer than the stalls this machine rides through, far below a person
 NMT_WAIT_S = 3.0  # start-up: every node in the NMT state asked for
@@ -56,7 +56,7 @@ class Endpoints:
     can_bitrate: int
     cmm_port: str
     bus_options: tuple[tuple[str, Any], ...] = ()  # extra python-can Bus keyword arguments
-    rig: str | None = None  # the rig file (node ids, device files); None: our own legs (drivers/eds/)
+    rig: str | None = None  # the rig file (node ids, device files); None: our own legs (drivers/canopen/eds/)
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> Endpoints:

@@ -1,4 +1,4 @@
-"""The simulated CMM on a pseudo-terminal, answering drivers/cmm_protocol.py.
+"""The simulated CMM on a pseudo-terminal, answering drivers/cmm/serial_protocol.py.
 
 On `MEAS,<seq>` it answers `ACK`, takes `cmm_time_s` to measure (the platform pose is sampled at the
 trigger), then sends one BALL line per tooling ball (CMM frame, with noise) and `END`. Faults injected with
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers import cmm_protocol as proto
+from drivers.cmm import serial_protocol as proto
 from sim_backend.ptyserver import PtyServer
 
 logger = logging.getLogger(__name__)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import canopen
 
-from drivers import can_protocol as cp
+from drivers.canopen import protocol as cp
 from sim_backend.network import SimNetwork
 from sim_backend.plant import Plant
 

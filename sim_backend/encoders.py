@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import canopen
 
-from drivers import can_protocol as cp
-from drivers.pdo_layout import (
+from drivers.canopen import protocol as cp
+from drivers.canopen.pdo_layout import (
     ASYNC_TYPES,
     DeviceFile,
     DeviceFileError,

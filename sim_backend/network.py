@@ -1,4 +1,4 @@
-"""`SimNetwork`: the device side of the one network shim (`drivers.network.Network`, protocol-level).
+"""`SimNetwork`: the device side of the one network shim (`drivers.can.network.Network`, protocol-level).
 
 The emulated nodes (canopen `LocalNode`s and the cyclic handlers of sim_backend) subscribe on it by CAN id;
 what they send is queued for the bus hub, and periodic frames (heartbeats) are sent by `LegNodes.tick`.
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-from drivers.network import Network
+from drivers.can.network import Network
 
 
 class PeriodicTask:

@@ -1,10 +1,10 @@
 """Emulation of the six encoders and six drives: the device side of docs/can-protocol.md.
 
-Each node is a canopen `LocalNode` built from the shipped EDS (drivers/eds/), so NMT (state machine, boot-up,
+Each node is a canopen `LocalNode` built from the shipped EDS (drivers/canopen/eds/), so NMT (state machine, boot-up,
 heartbeat producer with 0x1017) and the SDO server are canopen's own, on a `SimNetwork` (the project's one
 network shim). The cyclic traffic (SYNC -> encoder TPDOs, set-point and control-word RPDOs, drive status
 TPDOs) is subscribed on the same network and handled by `SimEncoder` and `Drives` with the codecs of
-`drivers.can_protocol`, answering a SYNC with one batch of frames.
+`drivers.canopen.protocol`, answering a SYNC with one batch of frames.
 
 `LegNodes.deliver(frames)` takes frames from the bus hub; everything the nodes send goes to `send(frames)`.
 `tick()` (called every few ms by the simulator's timer) advances the plant, runs the drives' following-error
@@ -20,9 +20,9 @@ from typing import Any
 
 import canopen
 
-from drivers import can_protocol as cp
-from drivers.pdo_layout import load_device
-from drivers.rig import Rig, default_rig
+from drivers.canopen import protocol as cp
+from drivers.canopen.pdo_layout import load_device
+from drivers.canopen.rig import Rig, default_rig
 from sim_backend.drives import Drives, SimDrive
 from sim_backend.encoders import SimEncoder
 from sim_backend.network import SimNetwork

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 import kinematics
-from drivers import can_protocol as cp
+from drivers.canopen import protocol as cp
 
 FloatArray = NDArray[np.float64]
 Rotation = NDArray[np.float64]  # (3, 3)

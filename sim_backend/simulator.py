@@ -28,10 +28,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 import kinematics
-from drivers import can_protocol as cp
-from drivers.network import enlarge_receive_buffer
-from drivers.pdo_layout import DeviceFileError
-from drivers.rig import RigFileError, default_rig, load_rig
+from drivers.can.network import enlarge_receive_buffer
+from drivers.canopen import protocol as cp
+from drivers.canopen.pdo_layout import DeviceFileError
+from drivers.canopen.rig import RigFileError, default_rig, load_rig
 from sim_backend.cmm_server import CMMServer
 from sim_backend.nodes import Frame, LegNodes
 from sim_backend.plant import Plant, PlantConfig

@@ -9,7 +9,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from hil import logformat as fmt
+from hil.log import format as fmt
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_GEOMETRY = REPO_ROOT / "configs" / "default.toml"

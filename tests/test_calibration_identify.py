@@ -18,7 +18,7 @@ from calibration.report import parameter_table, summary, to_dict
 from calibration.residuals import forward_jacobian, forward_residual, inverse_residual
 from calibration.samples import SampleSet
 from calibration.simulate import perturbed_geometry, simulate_samples
-from calibration.study import study_geometry
+from calibration.study.runner import study_geometry
 from calibration.validate import cramer_rao, pose_errors
 from kinematics import (
     Geometry,

@@ -11,11 +11,11 @@ import pytest
 from calibration.identify import identify
 from calibration.model import model_mask
 from calibration.noise import effective_parameters, update
-from calibration.noise_trials import prior_truth, run_noise_trials
 from calibration.poses import random_poses, stroke_margin
 from calibration.report import summary
 from calibration.samples import SampleSet, write_samples_csv
 from calibration.simulate import simulate_samples
+from calibration.study.noise_trials import prior_truth, run_noise_trials
 from kinematics import Geometry, load_geometry, parameter_sigmas, parameter_vector
 from tests.helpers import REPO_ROOT, stewart
 

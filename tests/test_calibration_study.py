@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from calibration.errors import CalibrationError
-from calibration.paper import PAPER_INITIAL, paper_row
-from calibration.study import rig_scale, run_study, study_geometry
+from calibration.study.paper import PAPER_INITIAL, paper_row
+from calibration.study.runner import rig_scale, run_study, study_geometry
 from kinematics import Geometry, default_geometry_path, load_geometry
 from tests.helpers import REPO_ROOT
 

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 from calibration.identify import identify
-from drivers.encoders import FROZEN_MM
-from hil import logformat as fmt
-from hil.controller import Controller, ControllerConfig, State
+from drivers.canopen.encoders import FROZEN_MM
 from hil.demo import calibration_poses
-from hil.logwriter import LogWriter
+from hil.log import format as fmt
+from hil.log.writer import LogWriter
+from hil.loop.controller import Controller, ControllerConfig, State
 from hil.run import run_session
 from hil.session import Endpoints, SimProcess, open_hardware
 from kinematics import Geometry, load_geometry

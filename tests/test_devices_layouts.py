@@ -17,10 +17,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from drivers import LegNetwork, StaleReadingError
-from drivers import can_protocol as cp
-from drivers.pdo_layout import DeviceFileError, encoder_codec, load_device
-from drivers.rig import RigFileError, default_rig, load_rig
-from drivers.startup import StartupCheckError
+from drivers.canopen import protocol as cp
+from drivers.canopen.pdo_layout import DeviceFileError, encoder_codec, load_device
+from drivers.canopen.rig import RigFileError, default_rig, load_rig
+from drivers.canopen.startup import StartupCheckError
 from sim_backend.simulator import SimConfig, Simulator
 from tests.helpers import REPO_ROOT
 

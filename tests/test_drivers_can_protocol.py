@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from drivers import can_protocol as cp
+from drivers.canopen import protocol as cp
 
 positions = st.floats(min_value=-1000.0, max_value=5000.0, allow_nan=False)
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from drivers import CMM, CMMError, CMMTimeout
-from drivers import cmm_protocol as proto
+from drivers.cmm import serial_protocol as proto
 
 
 def answer(seq: int, balls: dict[str, tuple[float, float, float]], count: int | None = None) -> bytes:

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 
 from drivers import LegNetwork, NodeFault, StaleReadingError
-from drivers import can_protocol as cp
-from drivers.bus_network import BusNetwork
-from drivers.network import Network, enlarge_receive_buffer
-from drivers.slcan import FastSlcanBus
+from drivers.can.bus_network import BusNetwork
+from drivers.can.network import Network, enlarge_receive_buffer
+from drivers.can.slcan import FastSlcanBus
+from drivers.canopen import protocol as cp
 from sim_backend.network import SimNetwork
 
 
@@ -66,7 +66,7 @@ def test_bad_frames_and_failing_callbacks_are_counted_not_raised(net: LegNetwork
         raise RuntimeError("boom")
 
     net.subscribe(0x123, broken)
-    with caplog.at_level(logging.ERROR, logger="drivers.legs"):
+    with caplog.at_level(logging.ERROR, logger="drivers.canopen.legs"):
         net.notify(0x123, b"", 0.0)
     health = net.health()
     assert health.protocol_errors == 2 and health.callback_errors == 1

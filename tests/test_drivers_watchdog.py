@@ -16,7 +16,7 @@ import pytest
 
 import kinematics
 from drivers import ConfigMismatch, LegNetwork
-from drivers import can_protocol as cp
+from drivers.canopen import protocol as cp
 from sim_backend.nodes import Frame, LegNodes
 from sim_backend.plant import Plant
 from tests.transports import Rig

@@ -17,13 +17,13 @@ import pytest
 from mcap.reader import make_reader
 
 from calibration.identify import identify
-from drivers.cmm import CMMMeasurement
-from hil import logformat as fmt
+from drivers.cmm.serial_cmm import CMMMeasurement
 from hil.campaign import CampaignConfig, CampaignError, register_cmm, run_campaign
-from hil.controller import Controller, ControllerConfig, State
-from hil.cycle import CycleController
 from hil.demo import calibration_poses
-from hil.logwriter import LogWriter
+from hil.log import format as fmt
+from hil.log.writer import LogWriter
+from hil.loop.controller import Controller, ControllerConfig, State
+from hil.loop.cycle import CycleController
 from hil.run import run_session
 from hil.session import Endpoints, SimProcess, open_hardware
 from kinematics import Geometry, forward_kinematics_batch, load_geometry, readings_from_poses

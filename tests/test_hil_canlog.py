@@ -8,10 +8,10 @@ from typing import Any
 import can
 import pytest
 
-from hil import logformat as fmt
-from hil.canlog import CanExportError, frames_from_log, read_can_log, write_can_log
 from hil.cli import main
-from hil.logwriter import LogWriter
+from hil.log import format as fmt
+from hil.log.can_export import CanExportError, frames_from_log, read_can_log, write_can_log
+from hil.log.writer import LogWriter
 
 READABLE = (".blf", ".asc", ".log", ".csv", ".trc")
 

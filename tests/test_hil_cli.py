@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil import logformat as fmt
-from hil.canlog import frames_from_log, read_can_log
-from hil.figures import CALIBRATION_FIGURES
-from hil.states import ControllerConfig
-from hil.trajectory import plan_move
+from hil.log import format as fmt
+from hil.log.can_export import frames_from_log, read_can_log
+from hil.loop.states import ControllerConfig
+from hil.loop.trajectory import plan_move
+from hil.view.figures import CALIBRATION_FIGURES
 from kinematics import load_geometry
 from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, samples_logged, stewart
 

@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from drivers import can_protocol as cp
-from drivers.legs import LegNetwork
-from hil import logformat as fmt
-from hil.controller import Controller, ControllerConfig, ControllerError, State
-from hil.cycle import CycleController
-from hil.logwriter import LogWriter
+from drivers.canopen import protocol as cp
+from drivers.canopen.legs import LegNetwork
+from hil.log import format as fmt
+from hil.log.writer import LogWriter
+from hil.loop.controller import Controller, ControllerConfig, ControllerError, State
+from hil.loop.cycle import CycleController
+from hil.loop.supervisor import Supervisor
 from hil.session import Endpoints, open_hardware
-from hil.supervisor import Supervisor
 from kinematics import LimitError, load_geometry
 from tests.helpers import DEFAULT_GEOMETRY
 from tests.transports import Rig, VirtualRig
@@ -416,7 +416,7 @@ def test_stalls_older_than_a_minute_leave_the_budget() -> None:
 
 def _heartbeat_health(last_heard_s: dict[int, float], now_s: float) -> Any:
     """The network's health at `now_s` with each node last heard at `last_heard_s[node]` (s)."""
-    from drivers.health import NetworkHealth, NodeHealth
+    from drivers.canopen.health import NetworkHealth, NodeHealth
 
     nodes = tuple(NodeHealth(nid, "drive" if nid in cp.DRIVE_NODE_IDS else "encoder", nid & 0x0F, None,
                              now_s - heard, False, None, 0, None, None) for nid, heard in last_heard_s.items())
@@ -529,7 +529,7 @@ def test_cycle_by_cycle_six_silent_encoders_mid_move_brake_it_to_rest_then_it_re
 
 def test_cycle_by_cycle_a_loop_stall_while_braking_holds_the_last_set_point_and_the_move_still_arrives(
         cycle_rig: tuple[VirtualRig, LegNetwork]) -> None:
-    from hil.trajectory import BrakingMove
+    from hil.loop.trajectory import BrakingMove
 
     rig, legs = cycle_rig
     stepper = enabled(legs)
@@ -556,7 +556,7 @@ def test_cycle_by_cycle_a_loop_stall_while_braking_holds_the_last_set_point_and_
 
 def test_cycle_by_cycle_readings_back_and_gone_again_while_braking_do_not_brake_twice_and_a_stop_clears_it(
         cycle_rig: tuple[VirtualRig, LegNetwork]) -> None:
-    from hil.trajectory import BrakingMove
+    from hil.loop.trajectory import BrakingMove
 
     rig, legs = cycle_rig
     stepper = enabled(legs)
@@ -594,14 +594,14 @@ def test_a_simulator_process_stopped_mid_move_is_ridden_through_and_the_move_com
     at this speed, over the 40 mm tracking bound), and once the readings are back the move goes on to its target.
 
     The legs move at up to 200 mm/s here, not 450: the brake begins `stall_periods` cycles after the readings
-    stop, later when the loop itself runs late meanwhile (those cycles are the host's, hil/supervisor.py), and
+    stop, later when the loop itself runs late meanwhile (those cycles are the host's, hil/loop/supervisor.py), and
     the set-points go that much further at full speed (docs/controller.md)."""
     import dataclasses
     import os
     import signal
 
+    from hil.loop.trajectory import MotionLimits
     from hil.session import SimProcess
-    from hil.trajectory import MotionLimits
 
     config = dataclasses.replace(CONFIG, limits=MotionLimits(leg_velocity=200.0))
     buffer = io.BytesIO()

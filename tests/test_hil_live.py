@@ -15,8 +15,8 @@ from typing import Any
 import matplotlib.image as plt_image
 import websockets
 
-from hil import logformat as fmt
 from hil.cli import main
+from hil.log import format as fmt
 from tests.helpers import REPO_ROOT
 from tests.test_hil_scene import validate_foxglove
 

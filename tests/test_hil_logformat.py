@@ -8,8 +8,8 @@ import jsonschema
 import numpy as np
 import pytest
 
-from hil import logformat as fmt
-from hil.logwriter import LogWriter
+from hil.log import format as fmt
+from hil.log.writer import LogWriter
 from kinematics.pose import quaternion_from_euler
 
 

@@ -17,10 +17,10 @@ from typing import Any
 import pytest
 from mcap.reader import make_reader
 
-from hil import logformat as fmt
-from hil.logprocess import ProcessLogWriter
-from hil.logwriter import LogWriter
-from hil.recorder import Recorder
+from hil.log import format as fmt
+from hil.log.process import ProcessLogWriter
+from hil.log.writer import LogWriter
+from hil.loop.recorder import Recorder
 from tests.helpers import REPO_ROOT, wait_for
 
 
@@ -167,8 +167,8 @@ def test_writer_process_that_cannot_open_the_file_is_an_error_naming_it(tmp_path
 
 CONTROL_PROCESS = """
 import sys, time
-from hil import logformat as fmt
-from hil.logprocess import ProcessLogWriter
+from hil.log import format as fmt
+from hil.log.process import ProcessLogWriter
 writer = ProcessLogWriter(sys.argv[1], flush_interval_s=0.5)
 for i in range(2000):
     writer.log(fmt.TOPIC_READINGS, {"t_ns": i, "readings_mm": [float(i)] * 6, "age_ns": [0] * 6})

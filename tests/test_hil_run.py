@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil import logformat as fmt
+from hil.log import format as fmt
 from hil.run import load_plan, plan_from_log, poses_csv_text
 
 

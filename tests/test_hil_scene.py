@@ -11,9 +11,9 @@ import jsonschema
 import numpy as np
 import pytest
 
-from hil import logformat as fmt
-from hil.layout import layout_json
-from hil.scene import COLOURS, RigSnapshot, leg_states, platform_points, scene_update
+from hil.log import format as fmt
+from hil.view.layout import layout_json
+from hil.view.scene import COLOURS, RigSnapshot, leg_states, platform_points, scene_update
 from kinematics import load_geometry, readings_from_poses
 from tests.helpers import DEFAULT_GEOMETRY
 
@@ -100,7 +100,7 @@ def test_our_stored_schemas_accept_what_the_official_ones_accept(name: str) -> N
 
 def test_the_shipped_layout_is_the_generated_one_and_names_only_logged_fields() -> None:
     shipped = (Path(__file__).parents[1] / "docs" / "foxglove-layout.json").read_text()
-    assert shipped == layout_json(), "regenerate it: python -m hil.layout > docs/foxglove-layout.json"
+    assert shipped == layout_json(), "regenerate it: python -m hil.view.layout > docs/foxglove-layout.json"
     document = json.loads(shipped)
     assert {k.split("!")[0] for k in document["configById"]} == {"3D", "Plot", "StateTransitions", "RosOut"}
     paths = [p["value"] for c in document["configById"].values() for p in c.get("paths", [])]

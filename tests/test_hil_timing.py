@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from hil.timing import CycleTimer
+from hil.loop.timing import CycleTimer
 
 
 def test_deadlines_are_absolute_and_never_start_early() -> None:

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.trajectory import MotionLimits, PoseMove, plan_move
+from hil.loop.trajectory import MotionLimits, PoseMove, plan_move
 from kinematics import LimitError, load_geometry, readings_from_poses
 from tests.helpers import DEFAULT_GEOMETRY
 from tests.kinematics_strategies import workspace_poses

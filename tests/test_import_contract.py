@@ -19,8 +19,8 @@ ALLOWED: dict[str, set[str]] = {
     "hil": {"kinematics", "drivers", "calibration", "sim_backend", "configs"},
 }
 # sim_backend speaks the protocols drivers defines: frame codecs and the network shim, never the driver classes.
-SIM_MAY_USE_FROM_DRIVERS = {"drivers.can_protocol", "drivers.cmm_protocol", "drivers.network", "drivers.pdo_layout",
-                            "drivers.rig"}
+SIM_MAY_USE_FROM_DRIVERS = {"drivers.canopen.protocol", "drivers.cmm.serial_protocol", "drivers.can.network", "drivers.canopen.pdo_layout",
+                            "drivers.canopen.rig"}
 STRING_IMPORTS = {"import_module", "__import__"}
 
 
@@ -75,9 +75,9 @@ def test_every_import_runs_down_the_layers() -> None:
 def test_the_checker_sees_an_arrow_that_runs_back(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     fake = tmp_path / "calibration"
     fake.mkdir()
-    (fake / "bad.py").write_text("import importlib\n\n\ndef f():\n    from hil import logformat\n"
-                                 "    return importlib.import_module('hil.logformat')\n")
+    (fake / "bad.py").write_text("import importlib\n\n\ndef f():\n    from hil.log import format as logformat\n"
+                                 "    return importlib.import_module('hil.log.format')\n")
     monkeypatch.setattr("tests.test_import_contract.REPO_ROOT", tmp_path)
     monkeypatch.setattr("tests.test_import_contract.ALLOWED", {"calibration": {"kinematics"}, "hil": set()})
-    assert arrow_violations() == ["calibration/bad.py:5: calibration -> hil.logformat",
+    assert arrow_violations() == ["calibration/bad.py:5: calibration -> hil.log.format",
                                   "calibration/bad.py:6: import by string"]

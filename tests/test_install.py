@@ -14,7 +14,7 @@ import can
 import pytest
 from can.interfaces.slcan import slcanBus
 
-from drivers.slcan import FastSlcanBus
+from drivers.can.slcan import FastSlcanBus
 from tests.helpers import REPO_ROOT
 
 
@@ -64,7 +64,7 @@ def test_the_wheel_runs_ik_poses_and_calibrate_from_any_folder(installed: Path, 
     calibrate = run([stewart, "calibrate", "samples.csv", "--folds", "0", "-o", "cal.toml"], tmp_path)
     assert calibrate.returncode == 0, calibrate.stderr
     assert "wrote cal.toml" in calibrate.stdout and (tmp_path / "cal.toml").is_file()
-    eds = run([str(installed / "python"), "-c", "from drivers import can_protocol as cp; "
+    eds = run([str(installed / "python"), "-c", "from drivers.canopen import protocol as cp; "
                "print(*[cp.eds_path(d).is_file() for d in ('encoder', 'drive')])"], tmp_path)
     assert eds.returncode == 0 and eds.stdout.split() == ["True", "True"], eds.stdout + eds.stderr
 

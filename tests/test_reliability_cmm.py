@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from drivers import CMM, CMMError, CMMTimeout
-from drivers import cmm_protocol as proto
+from drivers.cmm import serial_protocol as proto
 from tests.transports import VirtualRig
 
 T = TypeVar("T")

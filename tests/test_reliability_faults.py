@@ -29,10 +29,10 @@ from can.interfaces.virtual import VirtualBus
 from mcap.reader import make_reader
 
 from drivers import BusError, LegNetwork
-from drivers import can_protocol as cp
-from hil import logformat as fmt
-from hil.controller import Controller, ControllerConfig, State
-from hil.logwriter import LogWriter
+from drivers.canopen import protocol as cp
+from hil.log import format as fmt
+from hil.log.writer import LogWriter
+from hil.loop.controller import Controller, ControllerConfig, State
 from hil.session import Endpoints, SimProcess, open_hardware
 from kinematics import load_geometry
 from tests.helpers import DEFAULT_GEOMETRY, wait_for
@@ -236,7 +236,7 @@ def test_can_error_frames_stop_the_controller(capsys: pytest.CaptureFixture[str]
 def test_a_killed_simulator_process_stops_the_controller() -> None:
     """The far end of the adapter vanishes (SIGKILL of the sim process): the next SYNC, a stale reading or a
     receive failure stops the controller, and check_health() reports the dead link."""
-    from drivers.slcan import FastSlcanBus
+    from drivers.can.slcan import FastSlcanBus
 
     sim = SimProcess(seed=3, extra_args=("--cmm-time", "0.1"))
     endpoints = sim.start()
@@ -312,7 +312,7 @@ def test_a_failing_handler_in_the_receive_thread_raises_and_the_thread_lives_on(
             raise ZeroDivisionError("injected")
 
         legs.subscribe(0x123, broken)
-        with caplog.at_level(logging.ERROR, logger="drivers.legs"):
+        with caplog.at_level(logging.ERROR, logger="drivers.canopen.legs"):
             other.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=b"\x01"))
             assert wait_for(lambda: legs.health().callback_errors == 1)
         assert "ZeroDivisionError" in caplog.text and "Traceback" in caplog.text
@@ -329,7 +329,7 @@ def test_a_dead_receive_thread_is_reported_not_silent(caplog: pytest.LogCaptureF
     try:
         legs = LegNetwork(bus, use_canopen_nodes=False, poll_s=0.01).start()
         legs.check_health(math.inf)
-        with caplog.at_level(logging.ERROR, logger="drivers.legs"):
+        with caplog.at_level(logging.ERROR, logger="drivers.canopen.legs"):
             bus.die = True
             assert wait_for(lambda: not legs.health().receiver_alive)
         assert "receive thread died" in caplog.text and "SystemExit" in caplog.text
@@ -344,7 +344,7 @@ def test_a_dead_receive_thread_is_reported_not_silent(caplog: pytest.LogCaptureF
 def test_receive_failures_of_an_unplugged_adapter_raise_bus_error() -> None:
     import tty
 
-    from drivers.slcan import FastSlcanBus
+    from drivers.can.slcan import FastSlcanBus
 
     master, slave = os.openpty()
     tty.setraw(slave)

@@ -24,8 +24,8 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 from drivers import LegNetwork
-from drivers import can_protocol as cp
-from hil.controller import Controller, ControllerConfig, State
+from drivers.canopen import protocol as cp
+from hil.loop.controller import Controller, ControllerConfig, State
 from kinematics import (
     DEFAULT_SETTINGS,
     FKError,

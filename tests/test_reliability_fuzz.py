@@ -22,8 +22,8 @@ from hypothesis import strategies as st
 from calibration.errors import CalibrationError
 from calibration.samples import read_poses_csv, read_samples_csv
 from drivers import CMM, CMMError, LegNetwork
-from drivers import can_protocol as cp
-from drivers import cmm_protocol as proto
+from drivers.canopen import protocol as cp
+from drivers.cmm import serial_protocol as proto
 from kinematics import GeometryError, load_geometry
 from tests.helpers import DEFAULT_GEOMETRY
 

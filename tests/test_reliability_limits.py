@@ -24,11 +24,11 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
-from hil import logformat as fmt
-from hil.controller import Controller, ControllerConfig, ControllerError, State
-from hil.logwriter import LogWriter
+from hil.log import format as fmt
+from hil.log.writer import LogWriter
+from hil.loop.controller import Controller, ControllerConfig, ControllerError, State
+from hil.loop.trajectory import MotionLimits, PoseMove, check_target, plan_move
 from hil.session import Endpoints, open_hardware
-from hil.trajectory import MotionLimits, PoseMove, check_target, plan_move
 from kinematics import Geometry, LimitError, inverse_kinematics, load_geometry, readings_for_pose
 from tests.helpers import DEFAULT_GEOMETRY
 from tests.test_reliability_faults import log_messages
@@ -172,7 +172,7 @@ def commanded_rates(t_ns: NDArray[np.int64], setpoints: NDArray[np.float64]) -> 
     """`setpoint_rates` of what the controller commanded: across a stall of the host (no set-point for
     `stall_periods` periods or more) the drives held and nothing was commanded, so the runs on either side
     are differenced on their own. After a stall the held set-point is sent until the move is re-planned
-    from rest at the measured pose (hil.cycle): where a drive's watchdog held it short of that set-point,
+    from rest at the measured pose (hil.loop.cycle): where a drive's watchdog held it short of that set-point,
     the first re-planned one is where the leg is, not a step of the command. Each run after a stall is
     differenced from its first re-planned set-point on."""
     gap_ns = ControllerConfig().stall_periods * PERIOD_NS

@@ -24,8 +24,8 @@ from mcap.records import Message
 from mcap.stream_reader import StreamReader
 
 from calibration.errors import CalibrationError
-from hil import logformat as fmt
-from hil.logwriter import LogWriter
+from hil.log import format as fmt
+from hil.log.writer import LogWriter
 from kinematics import load_geometry
 from tests.helpers import DEFAULT_GEOMETRY
 

@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from hil import logformat as fmt
+from hil.log import format as fmt
 from tests.helpers import REPO_ROOT, samples_logged
 
 OPTIONS = ("--realtime", "0")  # default thresholds and no fault resets: host stalls are ridden through

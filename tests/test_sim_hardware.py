@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from drivers import CMM, HeartbeatLost, LegNetwork, NodeFault, StaleReadingError
-from drivers import can_protocol as cp
+from drivers.canopen import protocol as cp
 from tests.transports import Rig
 from tests.vcan_guest import scaled_s
 

@@ -4,7 +4,7 @@ python-can's `send_periodic` on socketcan hands the period to CAN_BCM, so the ke
 Python in the loop. Its jitter is measured here against a Python thread that sends SYNC on its own clock
 (sleep to 100 us before the deadline, then spin, as the controller's loop does); the figures are printed,
 and only the behaviour is asserted (the rate is kept; under emulation, that SYNC keeps coming), not how good
-the jitter is. And the receive buffer that `drivers.network.enlarge_receive_buffer` gives the controller's and
+the jitter is. And the receive buffer that `drivers.can.network.enlarge_receive_buffer` gives the controller's and
 the simulator's sockets keeps every frame through a pause of the reader.
 """
 
@@ -22,8 +22,8 @@ import can
 import numpy as np
 import pytest
 
-from drivers import can_protocol as cp
-from drivers.network import RECEIVE_BUFFER_BYTES, enlarge_receive_buffer
+from drivers.can.network import RECEIVE_BUFFER_BYTES, enlarge_receive_buffer
+from drivers.canopen import protocol as cp
 from tests.vcan_guest import inside_guest, timing_factor
 
 pytestmark = pytest.mark.socketcan

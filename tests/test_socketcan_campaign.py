@@ -27,9 +27,9 @@ from typing import Any
 
 import pytest
 
-from hil import logformat as fmt
-from hil.states import ControllerConfig
-from hil.viewer import SCENE_RATE_HZ
+from hil.log import format as fmt
+from hil.loop.states import ControllerConfig
+from hil.view.viewer import SCENE_RATE_HZ
 from tests.helpers import REPO_ROOT, checkout_pythonpath, stewart
 from tests.transports import call_sim_process, sim_stderr_so_far, start_sim_process, stop_sim_process
 from tests.vcan_guest import guest_speed, inside_guest, scaled_config, timing_factor

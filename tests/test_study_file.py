@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from calibration.errors import CalibrationError
-from calibration.study_file import load_study_file, study_hash
+from calibration.study.study_file import load_study_file, study_hash
 from hil.cli import main
 from tests.helpers import REPO_ROOT
 

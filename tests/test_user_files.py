@@ -17,8 +17,8 @@ import pytest
 from calibration.poses import random_poses
 from calibration.samples import SampleSet, write_samples_csv
 from calibration.simulate import perturbed_geometry, simulate_samples
-from hil import logformat as fmt
 from hil.cli import main
+from hil.log import format as fmt
 from kinematics import inverse_kinematics, load_geometry
 from kinematics.pose import pose_from_display
 from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, samples_logged, stewart, wait_for

@@ -19,7 +19,7 @@ from typing import IO, Any
 
 import can
 
-from drivers.slcan import FastSlcanBus
+from drivers.can.slcan import FastSlcanBus
 from sim_backend.plant import PlantConfig
 from sim_backend.simulator import SimConfig, Simulator, control_call
 from tests.helpers import REPO_ROOT, checkout_pythonpath

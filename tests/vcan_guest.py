@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, Any
 from tests.helpers import REPO_ROOT, checkout_pythonpath
 
 if TYPE_CHECKING:
-    from hil.states import ControllerConfig
+    from hil.loop.states import ControllerConfig
 
 ENV_INSIDE = "STEWART_VCAN_GUEST"  # "1" inside the guest: use vcan0 directly
 ENV_REPORT = "STEWART_GUEST_REPORT"  # inside the guest: where the pytest plugin writes the per-test reports

@@ -15,14 +15,14 @@ import can
 from calibration.errors import CalibrationError
 from drivers.errors import DriverError
 from hil.campaign import CampaignError
-from hil.canlog import CanExportError
 from hil.cli import calibrate, demo, export, ik_fk, poses, run, sim, study
 from hil.cli.options import join_negative_values, value_options
 from hil.cli.outputs import OutputError
-from hil.controller import ControllerError
-from hil.logformat import LogFormatError
+from hil.log.can_export import CanExportError
+from hil.log.format import LogFormatError
+from hil.loop.controller import ControllerError
 from hil.session import SessionError
-from hil.viewer import LiveViewError
+from hil.view.viewer import LiveViewError
 from kinematics import KinematicsError
 
 COMMAND_MODULES = (ik_fk, sim, run, calibrate, export, poses, study, demo)

@@ -15,10 +15,10 @@ from calibration.noise import NOISE_MODES
 from calibration.report import parameter_table, summary, to_dict
 from calibration.samples import SampleSet, read_samples_csv
 from calibration.validate import cross_validate
-from hil import logformat
 from hil.cli.options import add_force, add_geometry
 from hil.cli.outputs import OutputPlan, check_output_folder
-from hil.figures import CALIBRATION_FIGURES, write_calibration_figures
+from hil.log import format as logformat
+from hil.view.figures import CALIBRATION_FIGURES, write_calibration_figures
 from kinematics import atomic_write_text, load_geometry, save_geometry
 
 SAMPLE_SUFFIXES = (".csv", ".mcap")

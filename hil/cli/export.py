@@ -12,11 +12,11 @@ from typing import Any
 
 from calibration.errors import CalibrationError
 from calibration.samples import write_samples_csv
-from hil import logformat as fmt
-from hil.canlog import CAN_SUFFIXES, frames_from_log, write_can_log
 from hil.cli.options import add_force
 from hil.cli.outputs import OutputPlan
-from hil.figures import plot_scene
+from hil.log import format as fmt
+from hil.log.can_export import CAN_SUFFIXES, frames_from_log, write_can_log
+from hil.view.figures import plot_scene
 
 
 def add_subparser(subparsers: Any) -> None:

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from calibration.executors import make_executor
+from calibration.executors.local import make_executor
 from calibration.frames import pose_covariances
 from calibration.observability import INDEX_KINDS, pose_set_figures
 from calibration.poses import METHODS, generate_poses, multistart_exchange, random_poses
@@ -79,7 +79,7 @@ def run_poses(args: argparse.Namespace) -> int:
 
 
 def _exchange(args: argparse.Namespace, geometry: Geometry) -> Any:
-    from calibration.study_trials import progress_bar
+    from calibration.study.trials import progress_bar
 
     count = 100 if args.n is None else args.n
     executor = make_executor(args.jobs, args.dask)

@@ -16,7 +16,7 @@ import threading
 from types import FrameType
 from typing import Any
 
-from drivers import can_protocol as cp
+from drivers.canopen import protocol as cp
 from hil.cli.options import add_force, add_geometry
 from hil.cli.outputs import OutputPlan
 from sim_backend.plant import PlantConfig

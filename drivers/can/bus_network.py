@@ -1,0 +1,161 @@
+"""`BusNetwork`: the shim of `drivers.can.network` on a python-can bus the caller owns, with its receive thread.
+
+It never opens or shuts the bus. Sends are serialised under one lock; a bus with `send_frames` and
+`recv_frames` (the `stewart_slcan` adapter) gets a batch of frames in one write and hands over every frame it
+holds at once, with no `can.Message` on either path. The receive thread feeds `notify`, logs and counts
+bus errors (`receive_errors`, `error_frames`) and never dies silently: `receiver_ok()` turns False and
+`receiver_died` says why.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable, Sequence
+
+import can
+
+from drivers.can.network import Network
+
+logger = logging.getLogger(__name__)
+
+
+class BusNetwork(Network):
+    """A `Network` whose frames go to and come from `bus`; `start()`/`close()` run the receive thread."""
+
+    def __init__(self, bus: can.BusABC, poll_s: float = 0.05) -> None:
+        super().__init__()
+        self.bus = bus
+        self._poll_s = poll_s
+        self._send_lock = threading.Lock()
+        self._send_frames: Callable[[Sequence[tuple[int, bytes]], bool], None] | None = getattr(bus, "send_frames", None)
+        self._recv_frames: Callable[[float], list[tuple[int, bytearray, bool, float]]] | None = getattr(
+            bus, "recv_frames", None)
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._receive_errors = 0
+        self._error_frames = 0
+        self._receiver_died = ""
+
+    # --- sending ----------------------------------------------------------------------------------------
+
+    def send_message(self, can_id: int, data: bytes | bytearray | Sequence[int], remote: bool = False) -> None:
+        """Send one frame on the bus (thread safe); raises can.CanError if the interface refuses it."""
+        self.send_messages([(can_id, bytes(data))], remote)
+
+    def send_messages(self, frames: Sequence[tuple[int, bytes]], remote: bool = False) -> None:
+        """Send frames back to back, in order (thread safe); raises can.CanError if the interface refuses one.
+
+        A bus with `send_frames` (the `stewart_slcan` adapter) gets them in one write: one system call and one
+        hand-over of the interpreter lock per batch instead of one per frame, which is what a 500 Hz loop in
+        Python pays for. Other buses get them one `send` at a time.
+        """
+        if self._send_frames is not None:
+            try:
+                with self._send_lock:
+                    self._send_frames(frames, remote)
+            except ValueError as error:  # not a classic 11-bit frame: refused before anything is written
+                raise can.CanError(str(error)) from error
+        else:
+            messages = [can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_remote_frame=remote)
+                        for can_id, data in frames]
+            with self._send_lock:
+                for msg in messages:
+                    self.bus.send(msg)
+        if self._taps:
+            for can_id, data in frames:
+                self._tap("tx", can_id, b"" if remote else data)  # a remote frame carries no data
+
+    def send_periodic(self, can_id: int, data: bytes, period: float, remote: bool = False) -> can.CyclicSendTaskABC:
+        """Let the bus send a frame every `period` s (canopen compatibility, e.g. node guarding)."""
+        msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_remote_frame=remote)
+        task = self.bus.send_periodic(msg, period)
+        assert isinstance(task, can.CyclicSendTaskABC)
+        return task
+
+    # --- receive thread ---------------------------------------------------------------------------------
+
+    def start_receiving(self) -> None:
+        """Start the receive thread (idempotent)."""
+        if self._thread is None or not self._thread.is_alive():
+            self._stop.clear()
+            self._receiver_died = ""
+            self._thread = threading.Thread(target=self._run, name="can-legnetwork-rx", daemon=True)
+            self._thread.start()
+
+    def stop_receiving(self) -> None:
+        """Stop and join the receive thread; the bus stays open (it belongs to the caller)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+    def receiver_ok(self) -> bool:
+        """False once the receive thread died (or stopped without being asked to)."""
+        thread = self._thread
+        return not self._receiver_died and (thread is None or thread.is_alive() or self._stop.is_set())
+
+    @property
+    def receiver_died(self) -> str:
+        """Why the receive thread died ("" while it lives)."""
+        return self._receiver_died
+
+    def _run(self) -> None:
+        try:
+            self._receive_loop()
+        except BaseException as exc:  # never die silently: check_health() reports it from now on
+            self._receiver_died = repr(exc)
+            logger.exception("the CAN receive thread died; check_health() reports it")
+
+    def _receive_loop(self) -> None:
+        if self._recv_frames is not None and not self.bus.filters:
+            self._receive_frames_loop(self._recv_frames)
+            return
+        while not self._stop.is_set():
+            try:
+                msg = self.bus.recv(timeout=self._poll_s)
+            except Exception as exc:
+                self._receive_failed(exc)
+                continue
+            if msg is None or msg.is_remote_frame:
+                continue
+            if msg.is_error_frame:
+                self._on_error_frame(msg)
+                continue
+            self.notify(msg.arbitration_id, msg.data, msg.timestamp)
+
+    def _receive_frames_loop(self, recv_frames: Callable[[float], list[tuple[int, bytearray, bool, float]]]) -> None:
+        """`_receive_loop` for a bus that hands over every frame it holds at once (no error frames: slcan).
+
+        Filters set on the bus after the thread started are not applied here (the slower path applies them)."""
+        bad_lines = already = getattr(self.bus, "bad_lines", 0)  # counted by an earlier receive thread
+        while not self._stop.is_set():
+            try:
+                frames = recv_frames(self._poll_s)
+            except Exception as exc:
+                self._receive_failed(exc)
+                continue
+            unreadable = getattr(self.bus, "bad_lines", 0)
+            if unreadable != bad_lines:  # counted before the frames around them reach anyone
+                warn = bad_lines == already or unreadable // 1000 != bad_lines // 1000  # the first, then per 1000
+                self._receive_errors += unreadable - bad_lines
+                bad_lines = unreadable
+                self._last_error = (f"unreadable line from the CAN adapter: {getattr(self.bus, 'last_bad_line', '')!r} "
+                                    f"({bad_lines} so far)")
+                if warn:
+                    logger.warning("%s; the frames around it were kept", self._last_error)
+            for can_id, data, remote, timestamp in frames:
+                if not remote:
+                    self.notify(can_id, data, timestamp)
+
+    def _receive_failed(self, exc: Exception) -> None:
+        self._receive_errors += 1
+        self._last_error = repr(exc)
+        logger.exception("receiving from the CAN bus failed (%d errors so far)", self._receive_errors)
+        self._stop.wait(0.05)
+
+    def _on_error_frame(self, msg: can.Message) -> None:
+        self._error_frames += 1
+        self._last_error = f"CAN error frame (id 0x{msg.arbitration_id:X}, data {bytes(msg.data).hex() or '-'})"
+        if self._error_frames == 1 or self._error_frames % 1000 == 0:
+            logger.warning("%s; %d error frames so far", self._last_error, self._error_frames)

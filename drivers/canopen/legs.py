@@ -1,0 +1,292 @@
+"""Host side of the leg CAN network: six CiA 406-style encoders and six CiA 408-style servo-valve drives.
+
+`LegNetwork(bus)` takes a `can.BusABC` that the caller opened and never opens or shuts it. It is the façade
+over five rooms, each with its own lock:
+
+- the shim and receive thread (`drivers.can.bus_network.BusNetwork`, which LegNetwork *is*: canopen's
+  `RemoteNode`/`NmtMaster` need one network object, and a pushed frame stays one call deep in `notify`);
+- `encoders` (`drivers.canopen.encoders.EncoderBank`): readings, freshness, stale errors;
+- `drives` (`drivers.canopen.drives.DriveBank`): set-points, control words, drive states;
+- `management` (`drivers.canopen.nmt.NodeManager`): NMT, SDO, node heartbeats, the controller's heartbeat, the
+  drives' watchdog configuration;
+- `emcy` and `drivers.canopen.health`: EMCY bookkeeping, `health()` and `check_health()`.
+
+Typical loop (the HIL controller)::
+
+    with can.Bus(interface="slcan", channel=port, bitrate=1_000_000) as bus, LegNetwork(bus) as legs:
+        legs.start_nodes(); legs.wait_nmt_state(NMTState.OPERATIONAL, 1.0)
+        legs.configure_drive_watchdog(300); legs.start_heartbeat(0.1)   # drives HOLD if the host falls silent
+        legs.enable(); legs.wait_drive_state(DriveState.ACTIVE, 1.0)
+        while running:
+            t = legs.send_sync()                         # time.monotonic_ns() of the SYNC
+            r = legs.wait_fresh(t, timeout_s=0.0015)     # all six readings sampled on that SYNC, or StaleReadingError
+            legs.send_setpoints(next_readings_mm)        # set-points in sensor-reading mm
+            legs.check_health(max_heartbeat_age_s=0.35)  # HeartbeatLost / NodeFault
+
+The cyclic PDOs use the thin codecs of `drivers.canopen.protocol` straight over python-can: ~1.3 µs per received
+TPDO including the freshness bookkeeping, against ~8.5 µs through canopen's PDO maps (benchmarks/bench_can.py,
+`pdo_decode`); the cost that matters is the serial adapter (see drivers/can/slcan.py). Errors in callbacks are
+logged with `logger.exception` and counted; `check_health()` raises BusError for any new error frame, receive
+failure or handler failure since the previous check, and when the receive thread is not running.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import struct
+import time
+from collections.abc import Sequence
+
+import can
+import canopen
+from numpy.typing import ArrayLike
+
+from drivers.can.bus_network import BusNetwork
+from drivers.canopen import protocol as cp
+from drivers.canopen.drives import DriveBank
+from drivers.canopen.encoders import NEVER, EncoderBank, LegReadings, Readings
+from drivers.canopen.health import Counts, EmcyMonitor, NetworkHealth, NodeHealth, raise_for
+from drivers.canopen.nmt import NodeManager
+from drivers.canopen.pdo_layout import ASYNC_TYPES
+from drivers.canopen.rig import Rig, default_rig
+from drivers.canopen.startup import check_devices
+
+__all__ = ["LegNetwork", "LegReadings", "NetworkHealth", "NodeHealth", "Readings"]
+
+
+class LegNetwork(BusNetwork):
+    """The six encoders and six drives on a bus the caller owns; see the module docstring."""
+
+    def __init__(self, bus: can.BusABC, *, encoder_ids: Sequence[int] | None = None,
+                 drive_ids: Sequence[int] | None = None, poll_s: float = 0.05,
+                 use_canopen_nodes: bool = True, rig: Rig | None = None) -> None:
+        self.rig = rig or default_rig()
+        encoder_ids = self.rig.encoder_ids if encoder_ids is None else encoder_ids
+        drive_ids = self.rig.drive_ids if drive_ids is None else drive_ids
+        if len(encoder_ids) != cp.LEGS or len(drive_ids) != cp.LEGS:
+            raise ValueError(f"need {cp.LEGS} encoder and {cp.LEGS} drive node ids")
+        super().__init__(bus, poll_s)
+        self.encoder_ids = tuple(encoder_ids)
+        self.drive_ids = tuple(drive_ids)
+        self._roles = {nid: ("encoder", i + 1) for i, nid in enumerate(self.encoder_ids)}
+        self._roles.update({nid: ("drive", i + 1) for i, nid in enumerate(self.drive_ids)})
+        codecs = self.rig.codecs
+        if self.encoder_ids != self.rig.encoder_ids:  # other node ids, same layout: TPDO1 of those ids
+            codecs = tuple(dataclasses.replace(c, tpdo=dataclasses.replace(c.tpdo, cob_id=cp.TPDO1_BASE + nid))
+                           for c, nid in zip(codecs, self.encoder_ids, strict=True))
+        self.encoders = EncoderBank(self, self.encoder_ids, codecs, _graces(self.rig))
+        self.drives = DriveBank(self, self.drive_ids)
+        self.emcy = EmcyMonitor(self, self._roles)
+        devices = {n.node_id: n.device.od for n in (*self.rig.encoders, *self.rig.drives)}
+        self.management = NodeManager(self, {nid: role for nid, (role, _) in self._roles.items()},
+                                      use_canopen_nodes=use_canopen_nodes, on_bootup=self.emcy.clear,
+                                      devices=devices)
+        self._checked: Counts = (0, 0, 0)  # error frames, receive errors, callback errors at the last check
+
+    @property
+    def nmt(self) -> canopen.nmt.NmtMaster:
+        """canopen's NMT master on this network."""
+        return self.management.nmt
+
+    @property
+    def nodes(self) -> dict[int, canopen.RemoteNode]:
+        """canopen's RemoteNode (SDO client, EDS object dictionary) of each node id; empty after close()."""
+        return self.management.nodes
+
+    # --- life cycle -------------------------------------------------------------------------------------
+
+    def start(self) -> LegNetwork:
+        """Start the receive thread (idempotent)."""
+        self.start_receiving()
+        return self
+
+    def close(self) -> None:
+        """Stop the controller heartbeat and the receive thread; the bus stays open (it belongs to the caller)."""
+        self.management.stop_heartbeat()
+        self.stop_receiving()
+        self.management.close()
+
+    def __enter__(self) -> LegNetwork:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- cyclic exchange --------------------------------------------------------------------------------
+
+    def send_sync(self) -> int:
+        """Send a SYNC; returns its `time.monotonic_ns()` (pass it to `wait_fresh`)."""
+        now = time.monotonic_ns()
+        self.send_message(cp.SYNC_ID, b"")
+        return now
+
+    def latest_readings(self, max_age_s: float | None = None) -> LegReadings:
+        """The latest readings (6,) mm with reception times and ages; StaleReadingError if older than max_age_s."""
+        return self.encoders.latest(max_age_s)
+
+    def wait_fresh(self, since_ns: int, timeout_s: float) -> LegReadings:
+        """Wait until all six encoders sent a fresh reading at or after `since_ns`; StaleReadingError on timeout."""
+        return self.encoders.wait_fresh(since_ns, timeout_s)
+
+    def sync_and_wait(self, timeout_s: float = 0.002) -> LegReadings:
+        """SYNC, then the six readings it triggered (see `wait_fresh`)."""
+        return self.encoders.wait_fresh(self.send_sync(), timeout_s)
+
+    def send_setpoints(self, readings_mm: ArrayLike) -> None:
+        """Send six position set-points in sensor-reading mm (drives follow them only when ACTIVE)."""
+        self.drives.send_setpoints(readings_mm)
+        self.encoders.note_setpoints(readings_mm)
+
+    # --- drive states -----------------------------------------------------------------------------------
+
+    def send_control(self, control_word: int, legs: Sequence[int] | None = None) -> None:
+        """Send a control word to the drives of `legs` (1-based; default all six)."""
+        self.drives.send_control(control_word, legs)
+
+    def enable(self) -> None:
+        """Drives to ACTIVE: hydraulics on, follow the set-points (they hold position until the first one)."""
+        self.drives.send_control(cp.CONTROL_ACTIVE)
+
+    def hold(self) -> None:
+        """Drives to HOLD: hydraulics on, hold the actual position, ignore set-points."""
+        self.drives.send_control(cp.CONTROL_HOLD)
+
+    def disable(self) -> None:
+        """Drives to DISABLED: valves closed."""
+        self.drives.send_control(cp.CONTROL_DISABLE)
+
+    def reset_faults(self) -> None:
+        """Clear drive faults (FAULT -> DISABLED) with a rising edge of the reset bit."""
+        for word in (cp.CONTROL_DISABLE, cp.CONTROL_RESET, cp.CONTROL_DISABLE):
+            self.drives.send_control(word)
+
+    def drive_states(self) -> list[cp.DriveState | None]:
+        """The last reported state of each of the six drives (None before its first status TPDO)."""
+        return self.drives.states()
+
+    def wait_drive_state(self, state: cp.DriveState, timeout_s: float, legs: Sequence[int] | None = None) -> None:
+        """Wait until the drives of `legs` (1-based, default all) report `state`.
+
+        NodeFault if one of them is in FAULT (unless FAULT is awaited), NodeStateError on timeout.
+        """
+        self.drives.wait_state(state, timeout_s, legs)
+
+    def watchdog_tripped(self) -> list[int]:
+        """Legs (1-based) whose drive reports SW_WATCHDOG: it went to HOLD because the controller fell silent."""
+        words = self.drives.status_words()
+        return [leg for leg, word in enumerate(words, 1) if word is not None and word & cp.SW_WATCHDOG]
+
+    # --- NMT, SDO, heartbeats, watchdog -------------------------------------------------------------------
+
+    def start_nodes(self) -> None:
+        """NMT start all nodes (OPERATIONAL: PDOs flow)."""
+        self.management.set_state("OPERATIONAL")
+
+    def stop_nodes(self) -> None:
+        """NMT stop all nodes (STOPPED: only heartbeats and NMT)."""
+        self.management.set_state("STOPPED")
+
+    def preoperational_nodes(self) -> None:
+        """NMT pre-operational all nodes (SDO yes, PDO no)."""
+        self.management.set_state("PRE-OPERATIONAL")
+
+    def reset_nodes(self) -> None:
+        """NMT reset all nodes; they boot up to PRE-OPERATIONAL (and forget their watchdog: 0x1016 off)."""
+        self.management.set_state("RESET")
+
+    def wait_nmt_state(self, state: cp.NMTState, timeout_s: float) -> None:
+        """Wait until every node's heartbeat reports `state`; NodeStateError naming the others on timeout."""
+        self.management.wait_state(state, timeout_s)
+
+    def sdo_read(self, node_id: int, index: int, subindex: int = 0) -> bytes:
+        """Read an object over SDO (canopen client); NodeFault if the node does not answer."""
+        return self.management.sdo_read(node_id, index, subindex)
+
+    def set_sdo_timeout(self, timeout_s: float) -> None:
+        """How long an SDO request waits for each answer (canopen's default 0.3 s); longer on a slow machine."""
+        self.management.set_sdo_timeout(timeout_s)
+
+    def sdo_write(self, node_id: int, index: int, subindex: int, data: bytes) -> None:
+        """Write an object over SDO (canopen client); NodeFault if the node refuses or does not answer."""
+        self.management.sdo_write(node_id, index, subindex, data)
+
+    def set_heartbeat_time(self, ms: int) -> None:
+        """Set the producer heartbeat time (0x1017) of all twelve nodes over SDO."""
+        for nid in self._roles:
+            self.management.sdo_write(nid, cp.OD_HEARTBEAT_TIME, 0, struct.pack("<H", ms))
+
+    def device_name(self, node_id: int) -> str:
+        """The manufacturer device name (0x1008) of a node, over SDO."""
+        return self.management.sdo_read(node_id, cp.OD_DEVICE_NAME).decode("ascii", "replace")
+
+    def start_heartbeat(self, period_s: float = cp.HEARTBEAT_MS / 1000) -> None:
+        """Send the controller heartbeat (0x77F, OPERATIONAL) every `period_s` s from a thread; close() stops it."""
+        self.management.start_heartbeat(period_s)
+
+    def stop_heartbeat(self) -> None:
+        """Stop the controller heartbeat: drives with a watchdog go to HOLD after its timeout."""
+        self.management.stop_heartbeat()
+
+    def check_devices(self) -> None:
+        """The start-up check (drivers.canopen.startup): configure each node's TPDO by SDO where allowed, read everything
+        back and compare with the device files and the rig file; StartupCheckError with one line per mismatch.
+        Nodes must be PRE-OPERATIONAL (PDO configuration is refused while OPERATIONAL)."""
+        check_devices(self.management, self.rig)
+
+    def configure_drive_watchdog(self, timeout_ms: int) -> None:
+        """Six drives consume the controller heartbeat with `timeout_ms` ms (0x1016:1; 0 = off), read back.
+
+        ConfigMismatch (node, index:subindex, expected, found) if a drive kept another value, NodeFault if one
+        does not answer. Call it after every NMT reset (a reset turns the watchdog off) and before enable().
+        """
+        self.management.configure_watchdog(self.drive_ids, timeout_ms)
+
+    # --- health -------------------------------------------------------------------------------------------
+
+    def health(self) -> NetworkHealth:
+        """Heartbeat age, NMT state, EMCY and drive state of every node, plus the error counters."""
+        now = time.monotonic_ns()
+        beats, states = self.management.heartbeats()
+        last, active, count = self.emcy.snapshot()
+        words = dict(zip(self.drive_ids, self.drives.status_words(), strict=True))
+        nodes = []
+        for nid, (role, leg) in self._roles.items():
+            word = words.get(nid)
+            nodes.append(NodeHealth(
+                node_id=nid, role=role, leg=leg, nmt_state=_nmt_state(states[nid]),
+                heartbeat_age_s=float("inf") if beats[nid] == NEVER else (now - beats[nid]) / 1e9,
+                emcy_active=active[nid], last_emcy=last[nid], emcy_count=count[nid],
+                drive_state=None if word is None else cp.status_state(word), status_word=word))
+        return NetworkHealth(tuple(nodes), self._frames, self._receive_errors, self._callback_errors,
+                             self._protocol_errors, self._last_error, self._error_frames, self.receiver_ok())
+
+    def check_health(self, max_heartbeat_age_s: float = 0.35) -> None:
+        """Raise BusError (error frames, receive or handler failures since the last check, receive thread not
+        running), else HeartbeatLost or NodeFault for the first node that lost its heartbeat or reports a fault."""
+        health = self.health()
+        counts = (health.error_frames, health.receive_errors, health.callback_errors)
+        try:
+            raise_for(health, self._checked, max_heartbeat_age_s, self.receiver_died)
+        finally:
+            self._checked = counts
+
+
+def _nmt_state(code: int | None) -> cp.NMTState | None:
+    if code is None:
+        return None
+    try:
+        return cp.NMTState(code)
+    except ValueError:
+        return None
+
+
+def _graces(rig: Rig) -> list[int]:
+    """Per encoder, how long (ns) a reading stays fresh beyond the SYNC: its event timer if asynchronous, else 0."""
+    out = []
+    for node in rig.encoders:
+        assert node.codec is not None
+        tpdo = node.codec.tpdo
+        ttype = tpdo.transmission_type if node.transmission_type is None else node.transmission_type
+        timer = tpdo.event_timer_ms if node.event_timer_ms is None else node.event_timer_ms
+        out.append(timer * 1_000_000 if ttype in ASYNC_TYPES else 0)
+    return out

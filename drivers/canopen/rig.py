@@ -1,0 +1,211 @@
+"""The rig file: which node id, device file and position object each leg's encoder and drive has.
+
+Protocol-level (host and simulator read the same file). A TOML file with a `[rig]` table (it may sit in a
+geometry TOML or beside it):
+
+    [rig]
+    name = "CiA 406 linear sensors"
+    [rig.encoder]                      # defaults for the six encoders; any key may be set per leg too
+    device = "cia406-linear.eds"       # relative to this file, else a shipped drivers/canopen/eds/ file
+    position = "0x6020:1"              # the object that carries the position
+    # mm_per_count = 0.001             # default: 0x6005:1 of the device file (nm)
+    # device_type = 0x00010196         # checked against 0x1000; default: the device file's
+    # vendor_id / product_code / revision = ...   checked against 0x1018:1/2/3 when given
+    # transmission_type = 254, event_timer_ms = 1 # written at start-up; default: the device file's
+    [rig.drive]
+    device = "leg_drive.eds"
+    [[rig.leg]]                        # six of them, legs 1..6 in order
+    encoder_node = 1
+    drive_node = 0x11
+
+Paths in the file are relative to it. `default_rig()` is the layout of drivers/canopen/eds/ with node ids 1..6, 0x11..0x16.
+"""
+
+from __future__ import annotations
+
+import functools
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from drivers.canopen import protocol as cp
+from drivers.canopen.pdo_layout import (
+    DeviceFile,
+    DeviceFileError,
+    EncoderCodec,
+    encoder_codec,
+    load_device,
+    parse_object,
+)
+
+SHIPPED = Path(__file__).resolve().parent / "eds"
+IDENTITY_KEYS = {"vendor_id": 1, "product_code": 2, "revision": 3}
+ENCODER_KEYS = {"device", "position", "mm_per_count", "mm_s_per_count", "device_type", "transmission_type",
+                "event_timer_ms", *IDENTITY_KEYS}
+DRIVE_KEYS = {"device", "device_type", *IDENTITY_KEYS}
+
+
+class RigFileError(ValueError):
+    """A rig file that cannot be used; says which key of which leg and what to write."""
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One node of the rig: id, role, leg (1-based), device file, what 0x1000/0x1018 must read, TPDO settings."""
+
+    node_id: int
+    role: str  # "encoder" or "drive"
+    leg: int
+    device: DeviceFile
+    device_type: int
+    identity: dict[int, int] = field(default_factory=dict)  # 0x1018 subindex -> value
+    codec: EncoderCodec | None = None  # encoders only
+    transmission_type: int | None = None  # encoders only: what to write to 0x1800+n:2
+    event_timer_ms: int | None = None  # encoders only: 0x1800+n:5
+
+
+@dataclass(frozen=True)
+class Rig:
+    """The twelve nodes of a rig, legs 1..6 in order; `source` is the file it came from ("" = default)."""
+
+    name: str
+    encoders: tuple[NodeSpec, ...]
+    drives: tuple[NodeSpec, ...]
+    source: str = ""
+
+    @property
+    def encoder_ids(self) -> tuple[int, ...]:
+        """Node ids of the encoders of legs 1..6."""
+        return tuple(n.node_id for n in self.encoders)
+
+    @property
+    def drive_ids(self) -> tuple[int, ...]:
+        """Node ids of the drives of legs 1..6."""
+        return tuple(n.node_id for n in self.drives)
+
+    @property
+    def codecs(self) -> tuple[EncoderCodec, ...]:
+        """The encoder codecs of legs 1..6."""
+        return tuple(n.codec for n in self.encoders if n.codec is not None)
+
+
+def _device_path(name: str, folder: Path) -> Path:
+    for candidate in (folder / name, SHIPPED / name):
+        if candidate.is_file():
+            return candidate
+    raise RigFileError(f"device file {name!r} not found beside the rig file nor among the shipped ones "
+                       f"({', '.join(p.name for p in sorted(SHIPPED.glob('*.eds')))}); fix its path")
+
+
+def _int(value: Any, what: str) -> int:
+    try:
+        return int(value, 0) if isinstance(value, str) else int(value)
+    except (TypeError, ValueError):
+        raise RigFileError(f"{what} = {value!r}: give an integer (e.g. 0x11)") from None
+
+
+def _node(settings: dict[str, Any], role: str, leg: int, node_id: int, folder: Path,
+          cache: dict[tuple[Path, int], DeviceFile]) -> NodeSpec:
+    where = f"rig file, leg {leg} {role}"
+    if "device" not in settings:
+        raise RigFileError(f"{where}: no device file; set rig.{role}.device")
+    path = _device_path(str(settings["device"]), folder)
+    device = cache.get((path, node_id)) or load_device(path, node_id)
+    cache[(path, node_id)] = device
+    identity = {sub: _int(settings[k], f"{where}: {k}") for k, sub in IDENTITY_KEYS.items() if k in settings}
+    device_type = _int(settings.get("device_type", device.device_type), f"{where}: device_type")
+    if role == "drive":
+        _check_drive_layout(device, where)
+        return NodeSpec(node_id, role, leg, device, device_type, identity)
+    try:
+        position = parse_object(settings.get("position", "0x6004:0"))
+        scale = settings.get("mm_per_count")
+        speed_scale = settings.get("mm_s_per_count")
+        codec = encoder_codec(device, position, None if scale is None else float(scale),
+                              mm_s_per_count=None if speed_scale is None else float(speed_scale))
+    except (DeviceFileError, ValueError) as exc:
+        raise RigFileError(f"{where}: {exc}") from None
+    ttype = settings.get("transmission_type")
+    timer = settings.get("event_timer_ms")
+    return NodeSpec(node_id, role, leg, device, device_type, identity, codec,
+                    None if ttype is None else _int(ttype, f"{where}: transmission_type"),
+                    None if timer is None else _int(timer, f"{where}: event_timer_ms"))
+
+
+# the drive codecs are can_protocol's: status word + actual value out, set-point and control word in
+DRIVE_MAPPINGS = {(0x1A00, 1): (cp.OD_STATUS_WORD << 16) | 16, (0x1A00, 2): (cp.OD_ACTUAL_VALUE << 16) | 32,
+                  (0x1600, 1): (cp.OD_SETPOINT << 16) | 32, (0x1601, 1): (cp.OD_CONTROL_WORD << 16) | 16}
+
+
+def _check_drive_layout(device: DeviceFile, where: str) -> None:
+    for (index, sub), value in DRIVE_MAPPINGS.items():
+        found = device.value(index, sub)
+        if found != value:
+            raise RigFileError(f"{where}: {device.path.name} maps 0x{index:04X}:{sub} = "
+                               f"{'nothing' if found is None else f'0x{found:08X}'}, the drive codecs need "
+                               f"0x{value:08X}; drives with other PDO layouts are not supported yet")
+
+
+def build_rig(table: dict[str, Any], folder: Path, source: str = "") -> Rig:
+    """A Rig from the `[rig]` table of a TOML file (paths relative to `folder`)."""
+    defaults = {"encoder": dict(table.get("encoder", {})), "drive": dict(table.get("drive", {}))}
+    legs = table.get("leg")
+    if not isinstance(legs, list) or len(legs) != cp.LEGS:
+        raise RigFileError(f"rig file needs {cp.LEGS} [[rig.leg]] tables (legs 1..6 in order), "
+                           f"found {len(legs) if isinstance(legs, list) else 0}")
+    cache: dict[tuple[Path, int], DeviceFile] = {}
+    encoders: list[NodeSpec] = []
+    drives: list[NodeSpec] = []
+    for leg, entry in enumerate(legs, 1):
+        for role, keys, out in (("encoder", ENCODER_KEYS, encoders), ("drive", DRIVE_KEYS, drives)):
+            settings = dict(defaults[role])
+            settings.update({k[len(role) + 1:]: v for k, v in entry.items() if k.startswith(role + "_")})
+            node_key = "node"
+            if node_key not in settings:
+                raise RigFileError(f"rig file, leg {leg}: no {role}_node; give the node id (1..127)")
+            node_id = _int(settings.pop(node_key), f"rig file, leg {leg}: {role}_node")
+            unknown = set(settings) - keys
+            if unknown:
+                raise RigFileError(f"rig file, leg {leg} {role}: unknown keys {', '.join(sorted(unknown))}; "
+                                   f"known: {', '.join(sorted(keys))}")
+            out.append(_node(settings, role, leg, node_id, folder, cache))
+    ids = [n.node_id for n in encoders + drives]
+    if len(set(ids)) != len(ids) or not all(1 <= i <= 0x7E for i in ids):
+        raise RigFileError(f"rig file: node ids {ids} must be distinct and within 1..126 (0x7F is the controller)")
+    return Rig(str(table.get("name", "")), tuple(encoders), tuple(drives), source)
+
+
+def load_rig(path: str | Path) -> Rig:
+    """The rig described by the `[rig]` table of a TOML file; RigFileError (or DeviceFileError) saying what to fix."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise RigFileError(f"cannot read rig file {path}: {exc}") from exc
+    if "rig" not in data:
+        raise RigFileError(f"{path} has no [rig] table; see docs/can-protocol.md, 'Bringing your own devices'")
+    return build_rig(data["rig"], path.resolve().parent, str(path))
+
+
+@functools.cache
+def _our_rig() -> Rig:
+    return default_rig(SHIPPED / "leg_encoder.eds", "0x6004:0")
+
+
+def default_rig(encoder_device: str | Path | None = None, position: str | None = None) -> Rig:
+    """Our own legs (drivers/canopen/eds/), or six encoders of another device file with `position` (default: guessed)."""
+    if encoder_device is None:
+        return _our_rig()
+    encoder: dict[str, Any] = {"device": str(encoder_device or SHIPPED / "leg_encoder.eds")}
+    if position is None and encoder_device is not None:
+        device = load_device(_device_path(str(encoder_device), Path.cwd()), 1)
+        for candidate in ((0x6004, 0), (0x6020, 1)):
+            if any(t.slot(*candidate) is not None for t in device.tpdos):
+                position = f"0x{candidate[0]:04X}:{candidate[1]}"
+                break
+    if position is not None:
+        encoder["position"] = position
+    legs = [{"encoder_node": e, "drive_node": d} for e, d in zip(cp.ENCODER_NODE_IDS, cp.DRIVE_NODE_IDS, strict=True)]
+    table = {"name": "default", "encoder": encoder, "drive": {"device": str(SHIPPED / "leg_drive.eds")}, "leg": legs}
+    return build_rig(table, Path.cwd())
