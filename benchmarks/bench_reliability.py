@@ -291,8 +291,8 @@ def _atheris_main(argv: list[str]) -> None:
     name = argv[0]
     with atheris.instrument_imports():
         import calibration.samples  # noqa: F401
-        import drivers.canopen.legs  # noqa: F401
-        import drivers.canopen.protocol  # noqa: F401
+        import drivers.canopen.legs
+        import drivers.canopen.protocol
         import drivers.cmm.serial_protocol  # noqa: F401
         import kinematics.geometry  # noqa: F401
         from tests.test_reliability_fuzz import fuzz_targets
