@@ -33,8 +33,9 @@ def _try_realtime(prio: int) -> bool:
 
 def _sync_run(interface: str, seconds: float, realtime: bool, hz: float = 500.0) -> dict[str, float]:
     """One run against a fresh `stewart sim --transport slcan` process; figures of that run."""
-    from drivers import LegNetwork, StaleReadingError
+    from drivers.canopen import LegNetwork
     from drivers.canopen import protocol as cp
+    from drivers.errors import StaleReadingError
     from tests.transports import start_sim_process, stop_sim_process
 
     policy = os.sched_getscheduler(0)
@@ -161,8 +162,8 @@ def pdo_decode() -> dict[str, float]:
     the hand-written codec they replaced (same run, ratio) and canopen's PDO map (RemoteNode.tpdo)."""
     import canopen
 
-    from drivers import LegNetwork
     from drivers.can.network import Network
+    from drivers.canopen import LegNetwork
     from drivers.canopen import protocol as cp
     from drivers.canopen.rig import load_rig
 

@@ -160,7 +160,7 @@ def cmm_line() -> dict[str, float]:
     import os as _os
     import tty
 
-    from drivers import CMM
+    from drivers.cmm import CMM
     from tests import test_reliability_cmm as t
 
     overshoots: dict[str, list[float]] = {"silent": [], "unplugged": [], "jammed": [], "noisy": []}
@@ -294,7 +294,7 @@ def _atheris_main(argv: list[str]) -> None:
         import drivers.canopen.legs
         import drivers.canopen.protocol
         import drivers.cmm.serial_protocol  # noqa: F401
-        import kinematics.geometry  # noqa: F401
+        import kinematics.geometry_file  # noqa: F401
         from tests.test_reliability_fuzz import fuzz_targets
     stack = contextlib.ExitStack()  # atheris.Fuzz() exits the process: the OS cleans up
     atheris.Setup([sys.argv[0], *argv[1:]], fuzz_targets(stack)[name])

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from calibration.executors.local import (
+from calibration.executors import (
     Executor,
     ProcessExecutor,
     SerialExecutor,

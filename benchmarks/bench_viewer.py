@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers import LegNetwork
+from drivers.canopen import LegNetwork
 from hil.log.writer import LogWriter
 from hil.loop.controller import Controller, ControllerConfig
 from hil.realtime import DEFAULT_PRIORITY, enable_realtime

@@ -15,20 +15,30 @@ from calibration.frames import (
     pose_covariances,
     register_base,
 )
-from calibration.identify import CalibrationResult, Outlier, estimation_error, identify
+from calibration.identify import DEFAULT_BALL_SIGMA_MM, CalibrationResult, Outlier, estimation_error, identify
 from calibration.initial import inverse_identify
 from calibration.model import ParameterModel, model_mask, parameter_units
-from calibration.noise import NoiseEstimate
-from calibration.observability import Combination, Observability, PoseSetFigures, pose_set_figures
+from calibration.noise import NOISE_MODES, NoiseEstimate
+from calibration.observability import (
+    INDEX_KINDS,
+    Combination,
+    Observability,
+    PoseSetFigures,
+    pose_set_figures,
+)
 from calibration.poses import (
+    METHODS,
     coordinate_exchange,
     factorial_poses,
     generate_poses,
+    multistart_exchange,
     random_poses,
     stroke_margin,
     within_stroke,
 )
-from calibration.residuals import forward_jacobian, forward_residual, inverse_residual
+from calibration.report import parameter_table, summary, to_dict
+from calibration.residuals import forward_jacobian, forward_residual, inverse_residual, pose_difference
+from calibration.robust import ROBUST_LOSSES
 from calibration.samples import (
     SampleSet,
     read_poses_csv,
@@ -37,15 +47,73 @@ from calibration.samples import (
     write_samples_csv,
 )
 from calibration.simulate import perturbed_geometry, simulate_samples
-from calibration.validate import CramerRao, ValidationReport, cramer_rao, cross_validate, pose_errors
+from calibration.validate import (
+    CramerRao,
+    ValidationReport,
+    cramer_rao,
+    cross_validate,
+    error_row,
+    pose_errors,
+    rotation_angles,
+)
 
 __all__ = [
-    "CalibrationError", "CalibrationResult", "Combination", "ConvergenceError", "CramerRao",
-    "FrameFit", "FrameFits", "IdentifiabilityError", "NoiseEstimate", "Observability", "Outlier", "ParameterModel",
-    "PoseSetFigures", "SampleFormatError", "SampleSet", "ValidationReport", "cmm_to_base", "coordinate_exchange",
-    "cramer_rao", "cross_validate", "estimation_error", "factorial_poses", "fit_pose", "fit_poses",
-    "forward_jacobian", "forward_residual", "generate_poses", "identify", "inverse_identify", "inverse_residual",
-    "measure_platform", "model_mask", "parameter_units", "perturbed_geometry", "pose_covariances",
-    "pose_errors", "pose_set_figures", "random_poses", "read_poses_csv", "read_samples_csv", "register_base",
-    "simulate_samples", "stroke_margin", "within_stroke", "write_poses_csv", "write_samples_csv",
+    "DEFAULT_BALL_SIGMA_MM",
+    "INDEX_KINDS",
+    "METHODS",
+    "NOISE_MODES",
+    "ROBUST_LOSSES",
+    "CalibrationError",
+    "CalibrationResult",
+    "Combination",
+    "ConvergenceError",
+    "CramerRao",
+    "FrameFit",
+    "FrameFits",
+    "IdentifiabilityError",
+    "NoiseEstimate",
+    "Observability",
+    "Outlier",
+    "ParameterModel",
+    "PoseSetFigures",
+    "SampleFormatError",
+    "SampleSet",
+    "ValidationReport",
+    "cmm_to_base",
+    "coordinate_exchange",
+    "cramer_rao",
+    "cross_validate",
+    "error_row",
+    "estimation_error",
+    "factorial_poses",
+    "fit_pose",
+    "fit_poses",
+    "forward_jacobian",
+    "forward_residual",
+    "generate_poses",
+    "identify",
+    "inverse_identify",
+    "inverse_residual",
+    "measure_platform",
+    "model_mask",
+    "multistart_exchange",
+    "parameter_table",
+    "parameter_units",
+    "perturbed_geometry",
+    "pose_covariances",
+    "pose_difference",
+    "pose_errors",
+    "pose_set_figures",
+    "random_poses",
+    "read_poses_csv",
+    "read_samples_csv",
+    "register_base",
+    "rotation_angles",
+    "simulate_samples",
+    "stroke_margin",
+    "summary",
+    "to_dict",
+    "within_stroke",
+    "write_poses_csv",
+    "write_samples_csv",
 ]

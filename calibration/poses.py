@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from calibration.errors import CalibrationError
-from calibration.executors.local import Done, Executor, SerialExecutor, run_map
+from calibration.executors import Done, Executor, SerialExecutor, run_map
 from calibration.model import ModelSpec, model_mask
 from calibration.observability import INDEX_KINDS, contributions, index_from_eigenvalues, information
 from kinematics import Geometry, readings_from_poses, warm_up

@@ -5,6 +5,8 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
+__all__ = ["DEFAULT_GEOMETRY", "DEFAULT_POSES", "shipped_path"]
+
 DEFAULT_GEOMETRY = "default.toml"
 DEFAULT_POSES = "poses-120.csv"
 

@@ -1,29 +1,9 @@
-"""Hardware protocols only: the CANopen leg network (encoders, servo drives) and the CMM serial line.
+"""Hardware protocols only, one room per job; imports nothing else of the project.
 
-Imports nothing else of the project. Frame codecs and constants live in `drivers.canopen.protocol` and
-`drivers.cmm.serial_protocol` (shared with the sim backend); the driver classes are `LegNetwork` and `CMM`.
+- `drivers.can`: CAN transports and the network shim (python-can buses, several buses, fast slcan);
+- `drivers.canopen`: NMT, SDO, PDO layouts from EDS files, the rig file, start-up checks, health, encoders, drives;
+- `drivers.cmm`: coordinate measuring machines (the serial CMM);
+- `drivers.errors`: the typed errors every room raises.
+
+This package imports none of its rooms, so that importing one (or a codec module of one) loads only that room.
 """
-
-from drivers.canopen.legs import LegNetwork, LegReadings, NetworkHealth, NodeHealth
-from drivers.canopen.pdo_layout import DeviceFileError
-from drivers.canopen.rig import Rig, RigFileError, load_rig
-from drivers.canopen.startup import StartupCheckError
-from drivers.cmm.serial_cmm import CMM, CMMMeasurement
-from drivers.errors import (
-    BusError,
-    CMMError,
-    CMMTimeout,
-    ConfigMismatch,
-    DriverError,
-    HeartbeatLost,
-    NodeFault,
-    NodeStateError,
-    ProtocolError,
-    StaleReadingError,
-)
-
-__all__ = [
-    "CMM", "BusError", "CMMError", "CMMMeasurement", "CMMTimeout", "ConfigMismatch", "DeviceFileError", "DriverError",
-    "HeartbeatLost", "LegNetwork", "LegReadings", "NetworkHealth", "NodeFault", "NodeHealth", "NodeStateError",
-    "ProtocolError", "Rig", "RigFileError", "StaleReadingError", "StartupCheckError", "load_rig",
-]

@@ -21,16 +21,14 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from calibration import FrameFit, cmm_to_base, fit_pose
 from calibration.errors import CalibrationError
-from calibration.frames import FrameFit, cmm_to_base, fit_pose
-from drivers.cmm.serial_cmm import CMM, CMMMeasurement
+from drivers.cmm import CMM, CMMMeasurement
 from drivers.errors import CMMError, DriverError
+from hil.log import QueuedLog
 from hil.log import format as fmt
-from hil.log.writer import QueuedLog
-from hil.loop.controller import Controller, ControllerError, State
-from hil.loop.states import Logger
-from kinematics import Geometry, LimitError
-from kinematics.pose import Pose, Poses, pose_to_display
+from hil.loop import Controller, ControllerError, Logger, State
+from kinematics import Geometry, LimitError, Pose, Poses, pose_to_display
 
 Progress = Callable[[int, str], None]  # (poses done so far, status text)
 

@@ -22,20 +22,22 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from calibration.identify import identify, pose_difference
-from calibration.poses import coordinate_exchange, random_poses
-from calibration.validate import ValidationReport, error_row
+from calibration import (
+    ValidationReport,
+    coordinate_exchange,
+    error_row,
+    identify,
+    pose_difference,
+    random_poses,
+)
 from hil.campaign import CampaignConfig, order_for_travel
 from hil.log import format as fmt
-from hil.loop.controller import ControllerConfig
-from hil.loop.trajectory import MotionLimits
+from hil.loop import ControllerConfig, MotionLimits
 from hil.realtime import DEFAULT_PRIORITY, enable_realtime
 from hil.run import DEFAULT_POSES, load_plan, run_session
 from hil.session import Endpoints, SessionError, SimProcess
-from hil.view.figures import plot_pose_errors, write_calibration_figures
-from hil.view.viewer import LiveView
-from kinematics import Geometry, atomic_write_text, default_geometry_path, load_geometry, save_geometry
-from kinematics.pose import Poses
+from hil.view import LiveView, plot_pose_errors, write_calibration_figures
+from kinematics import Geometry, Poses, atomic_write_text, default_geometry_path, load_geometry, save_geometry
 
 MODELS = ("nominal", "42", "48")
 OUTPUT_FILES = ("run.mcap", "truth.toml", "calibrated-42.toml", "calibrated-48.toml", "report.json",
@@ -69,7 +71,7 @@ def embedded_sim(seed: int, truth: Path, realtime: int) -> Iterator[tuple[Endpoi
     except (SessionError, OSError) as error:
         print(f"note: the simulator cannot run as its own process here ({error}); running it in-process on "
               "python-can's virtual bus instead", file=sys.stderr)
-    from sim_backend.simulator import SimConfig, Simulator  # fallback only
+    from sim_backend import SimConfig, Simulator  # fallback only
 
     with Simulator(SimConfig(transport="virtual", channel=f"stewart-demo-{seed}", seed=seed,
                              truth_path=str(truth))) as sim:

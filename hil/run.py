@@ -17,7 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 import configs
-from calibration.samples import read_poses_csv, write_poses_csv
+from calibration import read_poses_csv, write_poses_csv
 from configs import shipped_path
 from hil.campaign import (
     CampaignConfig,
@@ -27,19 +27,17 @@ from hil.campaign import (
     resume_log,
     run_campaign,
 )
+from hil.log import ProcessLogWriter, software_version
 from hil.log import format as fmt
-from hil.log.process import ProcessLogWriter
-from hil.log.writer import software_version
-from hil.loop.controller import Controller, ControllerConfig
-from hil.loop.trajectory import check_target
+from hil.loop import Controller, ControllerConfig, check_target
 from hil.session import Endpoints, open_hardware
-from hil.view.viewer import SCENE_RATE_HZ, LiveView, LogFanout, ScenePublisher
+from hil.view import SCENE_RATE_HZ, LiveView, LogFanout, ScenePublisher
 from kinematics import (
     Geometry,
     LimitError,
+    Poses,
     geometry_to_toml,
 )
-from kinematics.pose import Poses
 
 logger = logging.getLogger(__name__)
 DEFAULT_POSES = shipped_path(configs.DEFAULT_POSES)

@@ -26,10 +26,10 @@ from typing import Any
 import can
 
 from drivers.can.network import enlarge_receive_buffer
+from drivers.canopen import LegNetwork
 from drivers.canopen import protocol as cp
-from drivers.canopen.legs import LegNetwork
 from drivers.canopen.rig import load_rig
-from drivers.cmm.serial_cmm import CMM
+from drivers.cmm import CMM
 
 logger = logging.getLogger(__name__)
 PR_SET_PDEATHSIG = 1

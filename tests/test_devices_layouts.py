@@ -16,11 +16,12 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from drivers import LegNetwork, StaleReadingError
+from drivers.canopen import LegNetwork
 from drivers.canopen import protocol as cp
 from drivers.canopen.pdo_layout import DeviceFileError, encoder_codec, load_device
 from drivers.canopen.rig import RigFileError, default_rig, load_rig
 from drivers.canopen.startup import StartupCheckError
+from drivers.errors import StaleReadingError
 from sim_backend.simulator import SimConfig, Simulator
 from tests.helpers import REPO_ROOT
 

@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers import CMM, CMMError, CMMTimeout
+from drivers.cmm import CMM
 from drivers.cmm import serial_protocol as proto
+from drivers.errors import CMMError, CMMTimeout
 
 
 def answer(seq: int, balls: dict[str, tuple[float, float, float]], count: int | None = None) -> bytes:

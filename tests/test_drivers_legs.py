@@ -15,11 +15,12 @@ import can
 import numpy as np
 import pytest
 
-from drivers import LegNetwork, NodeFault, StaleReadingError
 from drivers.can.bus_network import BusNetwork
 from drivers.can.network import Network, enlarge_receive_buffer
 from drivers.can.slcan import FastSlcanBus
+from drivers.canopen import LegNetwork
 from drivers.canopen import protocol as cp
+from drivers.errors import NodeFault, StaleReadingError
 from sim_backend.network import SimNetwork
 
 

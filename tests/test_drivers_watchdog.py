@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 
 import kinematics
-from drivers import ConfigMismatch, LegNetwork
+from drivers.canopen import LegNetwork
 from drivers.canopen import protocol as cp
+from drivers.errors import ConfigMismatch
 from sim_backend.nodes import Frame, LegNodes
 from sim_backend.plant import Plant
 from tests.transports import Rig

@@ -18,8 +18,9 @@ from typing import TypeVar
 import numpy as np
 import pytest
 
-from drivers import CMM, CMMError, CMMTimeout
+from drivers.cmm import CMM
 from drivers.cmm import serial_protocol as proto
+from drivers.errors import CMMError, CMMTimeout
 from tests.transports import VirtualRig
 
 T = TypeVar("T")

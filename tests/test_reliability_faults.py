@@ -28,8 +28,9 @@ import pytest
 from can.interfaces.virtual import VirtualBus
 from mcap.reader import make_reader
 
-from drivers import BusError, LegNetwork
+from drivers.canopen import LegNetwork
 from drivers.canopen import protocol as cp
+from drivers.errors import BusError
 from hil.log import format as fmt
 from hil.log.writer import LogWriter
 from hil.loop.controller import Controller, ControllerConfig, State

@@ -23,7 +23,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
-from drivers import LegNetwork
+from drivers.canopen import LegNetwork
 from drivers.canopen import protocol as cp
 from hil.loop.controller import Controller, ControllerConfig, State
 from kinematics import (

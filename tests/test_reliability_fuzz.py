@@ -21,9 +21,11 @@ from hypothesis import strategies as st
 
 from calibration.errors import CalibrationError
 from calibration.samples import read_poses_csv, read_samples_csv
-from drivers import CMM, CMMError, LegNetwork
+from drivers.canopen import LegNetwork
 from drivers.canopen import protocol as cp
+from drivers.cmm import CMM
 from drivers.cmm import serial_protocol as proto
+from drivers.errors import CMMError
 from kinematics import GeometryError, load_geometry
 from tests.helpers import DEFAULT_GEOMETRY
 

@@ -12,8 +12,10 @@ import can
 import numpy as np
 import pytest
 
-from drivers import CMM, HeartbeatLost, LegNetwork, NodeFault, StaleReadingError
+from drivers.canopen import LegNetwork
 from drivers.canopen import protocol as cp
+from drivers.cmm import CMM
+from drivers.errors import HeartbeatLost, NodeFault, StaleReadingError
 from tests.transports import Rig
 from tests.vcan_guest import scaled_s
 
@@ -257,7 +259,7 @@ def test_cmm_rejects_spoiled_lines_and_recovers(rig: Rig) -> None:
         for reason in ("checksum", "partial", "garbage", "too_long"):
             assert cmm.rejected[reason] >= 1, cmm.rejected
         rig.call("cmm_fault", delay_s=0.5)
-        from drivers import CMMTimeout
+        from drivers.errors import CMMTimeout
         with pytest.raises(CMMTimeout):
             cmm.measure(timeout_s=0.3)
         rig.call("cmm_fault", delay_s=0.0)

@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 
 from calibration.errors import CalibrationError
-from calibration.executors.local import ProcessExecutor, make_executor, run_map
+from calibration.executors import ProcessExecutor, make_executor, run_map
 from calibration.study.runner import StudyResult, run_study
 from calibration.study.study_file import table_csv
 from hil.cli import main

@@ -14,7 +14,7 @@ from typing import Any
 
 from distributed import Client, LocalCluster, WorkerPlugin, as_completed
 
-from calibration.executors.local import Setup, Task
+from calibration.executors.base import Setup, Task
 
 RETRIES = 3  # per task, for a task that raised on a worker (a lost worker is the scheduler's to recompute)
 _CONTEXTS: dict[str, Any] = {}  # token -> context, on each worker

@@ -16,13 +16,17 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from calibration.frames import pose_covariances
-from calibration.identify import identify
-from calibration.model import model_mask
-from calibration.poses import random_poses
-from calibration.samples import SampleSet
-from calibration.simulate import simulate_samples
-from calibration.validate import cramer_rao, pose_errors, rotation_angles
+from calibration import (
+    SampleSet,
+    cramer_rao,
+    identify,
+    model_mask,
+    pose_covariances,
+    pose_errors,
+    random_poses,
+    rotation_angles,
+    simulate_samples,
+)
 from kinematics import Geometry, geometry_from_vector, parameter_sigmas, parameter_vector, readings_from_poses
 
 FloatArray = NDArray[np.float64]

@@ -29,11 +29,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from calibration import cramer_rao, pose_covariances, pose_set_figures, random_poses
 from calibration.errors import CalibrationError
-from calibration.executors.local import Done, Executor, make_executor, run_map
-from calibration.frames import pose_covariances
-from calibration.observability import pose_set_figures
-from calibration.poses import random_poses
+from calibration.executors import Done, Executor, make_executor, run_map
 from calibration.study.paper import NOISE_VARIANCES, PAPER_INITIAL, PAPER_NAI, PARAMETER_SETS, paper_row
 from calibration.study.trials import (
     POSE_SETS,
@@ -48,7 +46,6 @@ from calibration.study.trials import (
     setup_worker,
     study_geometry,
 )
-from calibration.validate import cramer_rao
 from kinematics import Geometry, parameter_sigmas, warm_up
 
 __all__ = ["NOISE_VARIANCES", "PARAMETER_SETS", "POSE_SETS", "REFERENCE_STROKE_MM", "StudyResult", "StudyRow",

@@ -32,8 +32,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from calibration import METHODS
 from calibration.errors import CalibrationError
-from calibration.poses import METHODS
 from calibration.study.paper import NOISE_VARIANCES, PARAMETER_SETS
 from calibration.study.runner import StudyResult
 from calibration.study.trials import POSE_SETS, TrialOutcome, outcome_from_json, outcome_to_json

@@ -17,13 +17,20 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from calibration import (
+    coordinate_exchange,
+    estimation_error,
+    factorial_poses,
+    identify,
+    parameter_units,
+    perturbed_geometry,
+    pose_errors,
+    random_poses,
+    rotation_angles,
+    simulate_samples,
+)
 from calibration.errors import CalibrationError
-from calibration.identify import estimation_error, identify
-from calibration.model import parameter_units
-from calibration.poses import coordinate_exchange, factorial_poses, random_poses
-from calibration.simulate import perturbed_geometry, simulate_samples
 from calibration.study.paper import PARAMETER_SETS
-from calibration.validate import pose_errors, rotation_angles
 from kinematics import Geometry, Tolerance, readings_from_poses, warm_up
 
 FloatArray = NDArray[np.float64]

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike
 
-from drivers.can.bus_network import BusNetwork
+from drivers.can import BusNetwork
 from drivers.canopen import protocol as cp
 from drivers.canopen.encoders import NEVER
 from drivers.errors import NodeFault, NodeStateError, ProtocolError

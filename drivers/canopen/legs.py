@@ -41,7 +41,7 @@ import can
 import canopen
 from numpy.typing import ArrayLike
 
-from drivers.can.bus_network import BusNetwork
+from drivers.can import BusNetwork
 from drivers.canopen import protocol as cp
 from drivers.canopen.drives import DriveBank
 from drivers.canopen.encoders import NEVER, EncoderBank, LegReadings, Readings

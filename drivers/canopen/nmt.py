@@ -19,7 +19,7 @@ from typing import Any
 
 import canopen
 
-from drivers.can.bus_network import BusNetwork
+from drivers.can import BusNetwork
 from drivers.canopen import protocol as cp
 from drivers.canopen.encoders import NEVER
 from drivers.errors import ConfigMismatch, NodeFault, NodeStateError, ProtocolError

@@ -18,11 +18,11 @@ from hil.campaign import CampaignError
 from hil.cli import calibrate, demo, export, ik_fk, poses, run, sim, study
 from hil.cli.options import join_negative_values, value_options
 from hil.cli.outputs import OutputError
-from hil.log.can_export import CanExportError
+from hil.log import CanExportError
 from hil.log.format import LogFormatError
-from hil.loop.controller import ControllerError
+from hil.loop import ControllerError
 from hil.session import SessionError
-from hil.view.viewer import LiveViewError
+from hil.view import LiveViewError
 from kinematics import KinematicsError
 
 COMMAND_MODULES = (ik_fk, sim, run, calibrate, export, poses, study, demo)

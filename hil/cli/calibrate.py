@@ -8,17 +8,24 @@ import os
 from pathlib import Path
 from typing import Any
 
+from calibration import (
+    DEFAULT_BALL_SIGMA_MM,
+    NOISE_MODES,
+    ROBUST_LOSSES,
+    SampleSet,
+    cross_validate,
+    identify,
+    model_mask,
+    parameter_table,
+    read_samples_csv,
+    summary,
+    to_dict,
+)
 from calibration.errors import CalibrationError, IdentifiabilityError
-from calibration.identify import DEFAULT_BALL_SIGMA_MM, ROBUST_LOSSES, identify
-from calibration.model import model_mask
-from calibration.noise import NOISE_MODES
-from calibration.report import parameter_table, summary, to_dict
-from calibration.samples import SampleSet, read_samples_csv
-from calibration.validate import cross_validate
 from hil.cli.options import add_force, add_geometry
 from hil.cli.outputs import OutputPlan, check_output_folder
 from hil.log import format as logformat
-from hil.view.figures import CALIBRATION_FIGURES, write_calibration_figures
+from hil.view import CALIBRATION_FIGURES, write_calibration_figures
 from kinematics import atomic_write_text, load_geometry, save_geometry
 
 SAMPLE_SUFFIXES = (".csv", ".mcap")

@@ -11,7 +11,7 @@ from hil.cli.options import add_force, add_live, add_progress
 from hil.cli.outputs import check_output_folder
 from hil.demo import OUTPUT_FILES, run_demo
 from hil.realtime import DEFAULT_PRIORITY
-from hil.view.viewer import open_live_view
+from hil.view import open_live_view
 
 
 def add_subparser(subparsers: Any) -> None:

@@ -10,13 +10,13 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from calibration import write_samples_csv
 from calibration.errors import CalibrationError
-from calibration.samples import write_samples_csv
 from hil.cli.options import add_force
 from hil.cli.outputs import OutputPlan
+from hil.log import CAN_SUFFIXES, frames_from_log, write_can_log
 from hil.log import format as fmt
-from hil.log.can_export import CAN_SUFFIXES, frames_from_log, write_can_log
-from hil.view.figures import plot_scene
+from hil.view import plot_scene
 
 
 def add_subparser(subparsers: Any) -> None:

@@ -10,8 +10,14 @@ from typing import Any
 import numpy as np
 
 from hil.cli.options import add_geometry, six_numbers
-from kinematics import forward_kinematics, inverse_kinematics, load_geometry, scaled_condition
-from kinematics.pose import pose_from_display, pose_to_display
+from kinematics import (
+    forward_kinematics,
+    inverse_kinematics,
+    load_geometry,
+    pose_from_display,
+    pose_to_display,
+    scaled_condition,
+)
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 

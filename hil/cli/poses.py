@@ -8,12 +8,18 @@ from typing import Any
 
 import numpy as np
 
-from calibration.executors.local import make_executor
-from calibration.frames import pose_covariances
-from calibration.observability import INDEX_KINDS, pose_set_figures
-from calibration.poses import METHODS, generate_poses, multistart_exchange, random_poses
-from calibration.samples import write_poses_csv
-from calibration.validate import cramer_rao
+from calibration import (
+    INDEX_KINDS,
+    METHODS,
+    cramer_rao,
+    generate_poses,
+    multistart_exchange,
+    pose_covariances,
+    pose_set_figures,
+    random_poses,
+    write_poses_csv,
+)
+from calibration.executors import make_executor
 from hil.cli.options import add_force, add_geometry, add_progress
 from hil.cli.outputs import OutputPlan
 from hil.cli.study import add_backend
@@ -79,7 +85,7 @@ def run_poses(args: argparse.Namespace) -> int:
 
 
 def _exchange(args: argparse.Namespace, geometry: Geometry) -> Any:
-    from calibration.study.trials import progress_bar
+    from calibration.study import progress_bar
 
     count = 100 if args.n is None else args.n
     executor = make_executor(args.jobs, args.dask)

@@ -22,11 +22,11 @@ from hil.campaign import CampaignConfig
 from hil.cli.options import add_force, add_geometry, add_live, add_progress
 from hil.cli.outputs import OutputPlan
 from hil.log import format as fmt
-from hil.loop.controller import ControllerConfig
+from hil.loop import ControllerConfig
 from hil.realtime import DEFAULT_PRIORITY, enable_realtime
 from hil.run import DEFAULT_POSES, check_plan, load_plan, plan_from_log, run_session
 from hil.session import Endpoints, SimProcess
-from hil.view.viewer import SCENE_RATE_HZ, open_live_view
+from hil.view import SCENE_RATE_HZ, open_live_view
 from kinematics import load_geometry
 
 

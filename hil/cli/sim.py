@@ -19,8 +19,7 @@ from typing import Any
 from drivers.canopen import protocol as cp
 from hil.cli.options import add_force, add_geometry
 from hil.cli.outputs import OutputPlan
-from sim_backend.plant import PlantConfig
-from sim_backend.simulator import TRANSPORTS, SimConfig, SimError, Simulator, control_call
+from sim_backend import TRANSPORTS, PlantConfig, SimConfig, SimError, Simulator, control_call
 
 
 def _serve_control(sim: Simulator, done: threading.Event) -> None:

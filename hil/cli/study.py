@@ -7,9 +7,19 @@ import os
 from pathlib import Path
 from typing import Any
 
-from calibration.executors.local import make_executor
-from calibration.study.runner import NOISE_VARIANCES, PARAMETER_SETS, POSE_SETS, StudyResult, run_study
-from calibration.study.study_file import TABLE_FORMATS, Journal, load_study_file, study_hash, write_table
+from calibration.executors import make_executor
+from calibration.study import (
+    NOISE_VARIANCES,
+    PARAMETER_SETS,
+    POSE_SETS,
+    TABLE_FORMATS,
+    Journal,
+    StudyResult,
+    load_study_file,
+    run_study,
+    study_hash,
+    write_table,
+)
 from hil.cli.calibrate import write_json
 from hil.cli.options import add_force, add_geometry, add_progress, csv_list
 from hil.cli.outputs import OutputError, OutputPlan, check_output_folder

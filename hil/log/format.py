@@ -20,7 +20,7 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from kinematics.pose import Pose, pose_to_display, quaternion_xyzw
+from kinematics import Pose, pose_to_display, quaternion_xyzw
 
 PROFILE = "stewart-hil"
 FORMAT_VERSION = "1"
@@ -285,7 +285,7 @@ def read_log(path: str | os.PathLike[str], topics: Sequence[str] | None = None) 
 
 def samples_from_messages(messages: Sequence[LogMessage]) -> Any:
     """A calibration SampleSet from stewart.CalibrationSample messages, one per pose id (the first wins)."""
-    from calibration.samples import SampleSet
+    from calibration import SampleSet
 
     seen: set[int] = set()
     rows = []

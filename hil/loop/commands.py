@@ -27,8 +27,7 @@ from hil.loop.states import (
 )
 from hil.loop.supervisor import Supervisor
 from hil.loop.trajectory import PoseMove, plan_move
-from kinematics import Geometry
-from kinematics.pose import Pose, pose_to_display
+from kinematics import Geometry, Pose, pose_to_display
 
 logger = logging.getLogger("hil.loop.controller")
 VELOCITY_WINDOW = 10  # cycles over which leg velocity is estimated for settling (filters encoder noise)

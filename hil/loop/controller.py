@@ -24,8 +24,7 @@ from hil.loop.states import (
     State,
 )
 from hil.loop.trajectory import PoseMove
-from kinematics import Geometry
-from kinematics.pose import Pose
+from kinematics import Geometry, Pose
 
 __all__ = ["Controller", "ControllerConfig", "ControllerError", "LoopStats", "State"]
 

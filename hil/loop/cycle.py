@@ -18,8 +18,15 @@ from hil.log import format as fmt
 from hil.loop.commands import VELOCITY_WINDOW, StateMachine, logger
 from hil.loop.states import UNDER_CONTROL, Readings, State
 from hil.loop.trajectory import BrakingMove, plan_move
-from kinematics import FKError, LimitError, forward_kinematics, readings_for_pose, warm_up
-from kinematics.pose import Pose, pose_to_display
+from kinematics import (
+    FKError,
+    LimitError,
+    Pose,
+    forward_kinematics,
+    pose_to_display,
+    readings_for_pose,
+    warm_up,
+)
 
 RESYNC_TIMEOUT_S = 0.25  # after a stall or a brake's stop, at most this long to reach the held set-point
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from hil.log import format as fmt
 from hil.loop.states import Logger, Readings
-from kinematics.pose import Pose
+from kinematics import Pose
 
 Frame = tuple[int, int, bytes]  # (time.monotonic_ns(), CAN id, data)
 

@@ -20,8 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from kinematics import Geometry, LimitError, inverse_kinematics
-from kinematics.pose import Pose, pose_to_display
+from kinematics import Geometry, LimitError, Pose, inverse_kinematics, pose_to_display
 
 Vector6 = NDArray[np.float64]  # (6,)
 

@@ -17,9 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from calibration.identify import CalibrationResult
-from calibration.samples import SampleSet
-from calibration.validate import pose_errors
+from calibration import CalibrationResult, SampleSet, pose_errors
 
 FloatArray = NDArray[np.float64]
 TITLES = {"nominal": "nominal parameters", "42": "42 identified parameters", "48": "48 identified parameters"}
