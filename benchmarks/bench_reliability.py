@@ -45,7 +45,7 @@ def _rss_mb(pid: int | str = "self") -> float:
 
 def reliability_faults() -> dict[str, float]:
     """Median and worst detect / stop times of every injected fault, on slcan to a separate sim process."""
-    from tests.test_reliability_faults import EXTRA_FAULTS, FAULTS, run_fault
+    from tests.reliability.test_reliability_faults import EXTRA_FAULTS, FAULTS, run_fault
     from tests.transports import SlcanProcessRig, VirtualRig
 
     out: dict[str, float] = {}
@@ -75,7 +75,7 @@ def limits() -> dict[str, float]:
     """10^5 hypothesis-drawn targets, chained like a campaign, through plan_move and the per-cycle guard."""
     from hypothesis import HealthCheck, Phase, given, settings
 
-    from tests import test_reliability_limits as t
+    from tests.reliability import test_reliability_limits as t
 
     worst = {"velocity": 0.0, "acceleration": 0.0, "outside": 0.0}
     counts = {"accepted": 0, "refused": 0, "cycles": 0}
@@ -161,7 +161,7 @@ def cmm_line() -> dict[str, float]:
     import tty
 
     from drivers.cmm import CMM
-    from tests import test_reliability_cmm as t
+    from tests.reliability import test_reliability_cmm as t
 
     overshoots: dict[str, list[float]] = {"silent": [], "unplugged": [], "jammed": [], "noisy": []}
     for _ in range(10):
@@ -199,7 +199,7 @@ def damaged_logs() -> dict[str, float]:
     """1000 truncations and 2000 bit flips of a campaign-like log: slowest read, peak memory, samples lost."""
     import random
 
-    from tests import test_reliability_logs as t
+    from tests.reliability import test_reliability_logs as t
 
     with tempfile.TemporaryDirectory() as folder:
         intact = Path(folder) / "intact.mcap"
@@ -232,7 +232,7 @@ def damaged_logs() -> dict[str, float]:
 def _hypothesis_fuzz(name: str, target: Callable[[bytes], None], runs: int) -> float:
     from hypothesis import HealthCheck, Phase, given, settings
 
-    from tests.test_reliability_fuzz import fuzz_inputs
+    from tests.reliability.test_reliability_fuzz import fuzz_inputs
 
     @settings(max_examples=runs, deadline=None, database=None, phases=[Phase.generate],
               suppress_health_check=list(HealthCheck))
@@ -248,7 +248,7 @@ def _hypothesis_fuzz(name: str, target: Callable[[bytes], None], runs: int) -> f
 def _atheris_fuzz(name: str, runs: int) -> tuple[float, int, str]:
     """Run the atheris harness of one target in a subprocess; (seconds, exit code, last lines)."""
     from tests.helpers import checkout_pythonpath
-    from tests.test_reliability_fuzz import SEEDS
+    from tests.reliability.test_reliability_fuzz import SEEDS
 
     with tempfile.TemporaryDirectory() as corpus:
         for k, seed in enumerate(SEEDS[name]):
@@ -265,7 +265,7 @@ def fuzz() -> dict[str, float]:
     """FUZZ_RUNS inputs per target with hypothesis, and with atheris when it is installed."""
     import importlib.util
 
-    from tests.test_reliability_fuzz import SEEDS, fuzz_targets
+    from tests.reliability.test_reliability_fuzz import SEEDS, fuzz_targets
 
     out: dict[str, float] = {"fuzz_runs_per_target": float(FUZZ_RUNS)}
     with contextlib.ExitStack() as stack:
@@ -295,7 +295,7 @@ def _atheris_main(argv: list[str]) -> None:
         import drivers.canopen.protocol
         import drivers.cmm.serial_protocol  # noqa: F401
         import kinematics.geometry_file  # noqa: F401
-        from tests.test_reliability_fuzz import fuzz_targets
+        from tests.reliability.test_reliability_fuzz import fuzz_targets
     stack = contextlib.ExitStack()  # atheris.Fuzz() exits the process: the OS cleans up
     atheris.Setup([sys.argv[0], *argv[1:]], fuzz_targets(stack)[name])
     atheris.Fuzz()

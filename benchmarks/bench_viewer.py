@@ -31,7 +31,7 @@ REPEATS = int(os.environ.get("STEWART_BENCH_VIEWER_REPEATS", "2"))
 MODES = ("none", "scene", "live")
 REPO_ROOT = Path(__file__).resolve().parents[1]
 # a Foxglove WebSocket client in its own process, subscribed to every topic (the live-view test's client)
-CLIENT = ("import asyncio, sys; from tests.test_hil_live import watch; "
+CLIENT = ("import asyncio, sys; from tests.hil.test_hil_live import watch; "
           "print(sum(map(len, asyncio.run(watch(sys.argv[1], float(sys.argv[2]), None)).values())))")
 
 

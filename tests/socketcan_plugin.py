@@ -7,7 +7,7 @@ here (a guest that did not boot is an error that says why). Without either they 
 Inside the guest (`STEWART_VCAN_GUEST=1`) they run directly on vcan0 and their reports go to a JSON file.
 `STEWART_SOCKETCAN_GUEST=0` turns the guest off. Python in the emulated guest runs 11-29x slower than on
 the host: the tests take their loop rate, motion speed and bounds in seconds from its measured timing
-factor (tests.vcan_guest.scaled_config, scaled_s).
+factor (tests.guest_timing.scaled_config, scaled_s).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from typing import Any
 import pytest
 from _pytest.reports import TestReport
 
-from tests import vcan_guest
+from tests import guest_timing, vcan_guest
 
 MODE_KEY = pytest.StashKey[str]()
 STATE_KEY = pytest.StashKey[dict[str, Any]]()
@@ -36,7 +36,7 @@ def is_socketcan(item: pytest.Item) -> bool:
 
 def _mode() -> tuple[str, str]:
     """("here" | "guest" | "skip", why)."""
-    if vcan_guest.inside_guest():
+    if guest_timing.inside_guest():
         return "here", "inside the guest, on its vcan0"
     if vcan_guest.host_has_vcan():
         return "here", "this host's vcan0"
@@ -55,17 +55,17 @@ def pytest_configure(config: pytest.Config) -> None:
     mode, why = _mode()
     config.stash[MODE_KEY] = mode
     config.stash[STATE_KEY] = {"why": why, "items": [], "run": None, "error": None}
-    if vcan_guest.inside_guest() and os.environ.get(vcan_guest.ENV_REPORT):
-        host = float(os.environ.get(vcan_guest.ENV_HOST_WORKLOAD, "0") or 0)
-        factor = vcan_guest.workload_seconds() / host if host > 0 else 1.0
-        os.environ[vcan_guest.ENV_FACTOR] = f"{max(1.0, factor):.2f}"
+    if guest_timing.inside_guest() and os.environ.get(vcan_guest.ENV_REPORT):
+        host = float(os.environ.get(guest_timing.ENV_HOST_WORKLOAD, "0") or 0)
+        factor = guest_timing.workload_seconds() / host if host > 0 else 1.0
+        os.environ[guest_timing.ENV_FACTOR] = f"{max(1.0, factor):.2f}"
         config.pluginmanager.register(GuestReporter(Path(os.environ[vcan_guest.ENV_REPORT])), "stewart-guest-report")
 
 
 def pytest_report_header(config: pytest.Config) -> str:
     """Where the socketcan tests run."""
     state = config.stash[STATE_KEY]
-    factor = f", timing factor {vcan_guest.timing_factor():.1f}" if vcan_guest.inside_guest() else ""
+    factor = f", timing factor {guest_timing.timing_factor():.1f}" if guest_timing.inside_guest() else ""
     return f"socketcan: {config.stash[MODE_KEY]} ({state['why']}){factor}"
 
 
@@ -166,7 +166,7 @@ def _reports_for(item: pytest.Item, state: dict[str, Any]) -> list[TestReport]:
 @pytest.fixture
 def timing_factor() -> float:
     """How many times slower than the host this runs (the guest's measured factor; 1.0 off the guest)."""
-    return vcan_guest.timing_factor()
+    return guest_timing.timing_factor()
 
 
 def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: pytest.Config) -> None:
@@ -207,7 +207,7 @@ class GuestReporter:
     def pytest_sessionfinish(self, session: pytest.Session, exitstatus: int) -> None:
         """Write the report file."""
         data = {"reports": self.reports, "exitstatus": int(exitstatus), "tests_s": time.monotonic() - self.start,
-                "factor": vcan_guest.timing_factor()}
+                "factor": guest_timing.timing_factor()}
         partial = self.path.with_suffix(".partial")
         partial.write_text(json.dumps(data))
         partial.replace(self.path)

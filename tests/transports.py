@@ -22,8 +22,8 @@ import can
 from drivers.can.slcan import FastSlcanBus
 from sim_backend.plant import PlantConfig
 from sim_backend.simulator import SimConfig, Simulator, control_call
+from tests.guest_timing import scaled_s
 from tests.helpers import REPO_ROOT, checkout_pythonpath
-from tests.vcan_guest import scaled_s
 
 CMM_TIME_S = 0.1
 

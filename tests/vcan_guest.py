@@ -9,7 +9,7 @@ selection that way and returns the per-test reports that the guest's pytest wrot
 From a shell::
 
     python3 -m tests.vcan_guest                                 # the socketcan tests, in a guest
-    python3 -m tests.vcan_guest -- tests/test_sim_hardware.py -k socketcan
+    python3 -m tests.vcan_guest -- tests/sim/test_sim_hardware.py -k socketcan
     python3 -m tests.vcan_guest --shell 'candump -n 3 vcan0 & cansend vcan0 123#01; wait'
 
 Needs (Debian): `apt-get install qemu-system-x86 linux-image-amd64 can-utils initramfs-tools`.
@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import json
-import math
 import os
 import shlex
 import shutil
@@ -31,17 +29,16 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from tests.guest_timing import (
+    ENV_HOST_WORKLOAD,
+    ENV_INSIDE,
+    workload_seconds,
+)
 from tests.helpers import REPO_ROOT, checkout_pythonpath
 
-if TYPE_CHECKING:
-    from hil.loop.states import ControllerConfig
-
-ENV_INSIDE = "STEWART_VCAN_GUEST"  # "1" inside the guest: use vcan0 directly
 ENV_REPORT = "STEWART_GUEST_REPORT"  # inside the guest: where the pytest plugin writes the per-test reports
-ENV_HOST_WORKLOAD = "STEWART_HOST_WORKLOAD_S"  # the host's time for `workload_seconds()`
-ENV_FACTOR = "STEWART_TIMING_FACTOR"  # guest slowdown against the host (1 where not emulated)
 ENV_DISABLE = "STEWART_SOCKETCAN_GUEST"  # "0": never boot a guest (socketcan tests skip without vcan0)
 INSTALL_HINT = ("apt-get install qemu-system-x86 linux-image-amd64 can-utils initramfs-tools "
                 "(a guest kernel with vcan), or on a kernel with vcan: modprobe vcan && "
@@ -67,56 +64,6 @@ def cache_dir() -> Path:
     return Path(base) / "stewart-hil" / "guest"
 
 
-def inside_guest() -> bool:
-    """True in the guest this module booted."""
-    return os.environ.get(ENV_INSIDE) == "1"
-
-
-def timing_factor() -> float:
-    """How many times slower this machine runs Python than the host that started it (1.0 off the guest)."""
-    try:
-        return max(1.0, float(os.environ.get(ENV_FACTOR, "1")))
-    except ValueError:
-        return 1.0
-
-
-GUEST_LATE_S_PER_FACTOR = 0.08  # the simulator's late answers in the guest: this many s per unit of timing factor
-# The emulation's own pauses: stalls held a guest loop up for 6.1 s of a minute (23 stalls) at factor 11.
-GUEST_MAX_STALLED_FRACTION = 0.5
-
-
-def scaled_s(seconds: float) -> float:
-    """A wall-clock bound of a test, for this machine: `seconds` times the timing factor."""
-    return seconds * timing_factor()
-
-
-def scaled_config(config: ControllerConfig) -> ControllerConfig:
-    """`config` for this machine: unchanged off the guest; in it, the rate divided by twice the timing factor (not
-    below 10 Hz: the controller and the simulator share the guest's two CPUs), every bound in seconds that many
-    times longer, and moves at 1/sqrt(factor) of the speed (`guest_speed()`): the simulator answers late by the same
-    factor, and the distance a leg covers meanwhile is what the tracking bound sees. That bound grows by the
-    distance a leg at that speed covers in two of the longer periods (the readings it compares with are a period
-    old, the drives answer a period later) and in the simulator's occasional late answers under emulation (~0.6 s at
-    factor 18 and ~1.0 s at factor 19 were seen; two of six legs 0.5 s late at factor 11). So k (`stale_cycles`)
-    covers those late answers too, and the stall budget allows `GUEST_MAX_STALLED_FRACTION` of a minute."""
-    factor = timing_factor()
-    if factor <= 1.0:
-        return config
-    rate_hz = max(10.0, config.rate_hz / (2 * factor))
-    slowed = config.slowed(factor).at_speed(guest_speed())
-    late_s = 2 * (1.0 / rate_hz - config.period_s) + GUEST_LATE_S_PER_FACTOR * factor
-    lag_mm = slowed.limits.leg_velocity * late_s
-    stale_cycles = max(config.stale_cycles, math.ceil(GUEST_LATE_S_PER_FACTOR * factor * rate_hz))
-    return dataclasses.replace(slowed, rate_hz=rate_hz, tracking_error_mm=config.tracking_error_mm + lag_mm,
-                               stale_cycles=stale_cycles,
-                               max_stalled_fraction=max(config.max_stalled_fraction, GUEST_MAX_STALLED_FRACTION))
-
-
-def guest_speed() -> float:
-    """The fraction of the motion limits that moves run at here: 1 off the guest, 1/sqrt(timing factor) in it."""
-    return 1.0 / timing_factor() ** 0.5
-
-
 def host_has_vcan(channel: str = "vcan0") -> bool:
     """Whether a socketcan bus opens on `channel` here."""
     try:
@@ -126,20 +73,6 @@ def host_has_vcan(channel: str = "vcan0") -> bool:
     except Exception:  # python-can raises CanError subclasses, OSError, or ImportError off Linux
         return False
     return True
-
-
-def workload_seconds(repeats: int = 3) -> float:
-    """Best of `repeats` times of a fixed pure-Python workload (dicts, floats, calls), seconds."""
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        table: dict[int, float] = {}
-        acc = 0.0
-        for i in range(200_000):
-            table[i & 1023] = acc
-            acc += (i % 7) * 0.5 - table.get((i * 31) & 1023, 0.0) * 1e-6
-        best = min(best, time.perf_counter() - start)
-    return best
 
 
 @dataclass

@@ -16,8 +16,8 @@ from drivers.canopen import LegNetwork
 from drivers.canopen import protocol as cp
 from drivers.cmm import CMM
 from drivers.errors import HeartbeatLost, NodeFault, StaleReadingError
+from tests.guest_timing import scaled_s
 from tests.transports import Rig
-from tests.vcan_guest import scaled_s
 
 LIVE_S = scaled_s(5.0)  # how long a wait that must succeed may take: a liveness bound, not a timing figure
 

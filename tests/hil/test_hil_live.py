@@ -18,7 +18,7 @@ import websockets
 from hil.cli import main
 from hil.log import format as fmt
 from tests.helpers import REPO_ROOT
-from tests.test_hil_scene import validate_foxglove
+from tests.hil.test_hil_scene import validate_foxglove
 
 SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk's server speaks (the successor of foxglove.websocket.v1)
 WANTED = (fmt.TOPIC_POSE, fmt.TOPIC_SCENE)

@@ -24,7 +24,7 @@ import pytest
 
 from drivers.can.network import RECEIVE_BUFFER_BYTES, enlarge_receive_buffer
 from drivers.canopen import protocol as cp
-from tests.vcan_guest import inside_guest, timing_factor
+from tests.guest_timing import inside_guest, timing_factor
 
 pytestmark = pytest.mark.socketcan
 CHANNEL = "vcan0"

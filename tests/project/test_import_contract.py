@@ -105,7 +105,8 @@ def exports_of(path: Path) -> set[str]:
     """The names in a module's literal `__all__` (a package lists its public names there)."""
     for node in ast.parse(path.read_text(encoding="utf-8")).body:
         if isinstance(node, ast.Assign) and any(getattr(t, "id", "") == "__all__" for t in node.targets):
-            return {element.value for element in getattr(node.value, "elts", ()) if isinstance(element, ast.Constant)}
+            return {str(element.value) for element in getattr(node.value, "elts", ())
+                    if isinstance(element, ast.Constant)}
     return set()
 
 
@@ -197,11 +198,11 @@ def test_rooms_stay_small_enough_to_read() -> None:
     files = sorted({path for folder in folders for path in folder.rglob("*.py")})
     long = [f"{path.relative_to(REPO_ROOT)}: {n} lines" for path in files
             if (n := len(path.read_text(encoding="utf-8").splitlines())) > MAX_MODULE_LINES]
-    crowded = {}
+    per_folder: dict[Path, int] = {}
     for path in files:
         if path.name != "__init__.py":
-            crowded.setdefault(path.parent.relative_to(REPO_ROOT), []).append(path)
-    crowded = {str(folder): len(paths) for folder, paths in crowded.items() if len(paths) > MAX_MODULES_PER_FOLDER}
+            per_folder[path.parent] = per_folder.get(path.parent, 0) + 1
+    crowded = {str(folder.relative_to(REPO_ROOT)): n for folder, n in per_folder.items() if n > MAX_MODULES_PER_FOLDER}
     assert (long, crowded) == ([], {})
 
 
@@ -210,8 +211,8 @@ def test_the_checker_sees_an_arrow_that_runs_back(tmp_path: Path, monkeypatch: p
     fake.mkdir()
     (fake / "bad.py").write_text("import importlib\n\n\ndef f():\n    from hil.log import format as logformat\n"
                                  "    return importlib.import_module('hil.log.format')\n")
-    monkeypatch.setattr("tests.test_import_contract.REPO_ROOT", tmp_path)
-    monkeypatch.setattr("tests.test_import_contract.ALLOWED", {"calibration": {"kinematics"}, "hil": set()})
+    monkeypatch.setattr("tests.project.test_import_contract.REPO_ROOT", tmp_path)
+    monkeypatch.setattr("tests.project.test_import_contract.ALLOWED", {"calibration": {"kinematics"}, "hil": set()})
     assert arrow_violations() == ["calibration/bad.py:5: calibration -> hil.log.format",
                                   "calibration/bad.py:6: import by string"]
 
@@ -225,8 +226,8 @@ def test_the_room_checks_see_a_bypass_a_forbidden_room_and_a_circle(tmp_path: Pa
     for name, text in files.items():
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / name).write_text(text)
-    monkeypatch.setattr("tests.test_import_contract.REPO_ROOT", tmp_path)
-    monkeypatch.setattr("tests.test_import_contract.ALLOWED", {"hil": set()})
+    monkeypatch.setattr("tests.project.test_import_contract.REPO_ROOT", tmp_path)
+    monkeypatch.setattr("tests.project.test_import_contract.ALLOWED", {"hil": set()})
     assert room_violations() == [
         "hil/loop/cycle.py:1: hil.loop must not import hil.view.scene",
         "hil/loop/cycle.py:1: hil.view.scene is inside hil.view; import its public names from hil.view",

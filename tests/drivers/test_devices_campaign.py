@@ -23,8 +23,8 @@ from hil.run import run_session
 from hil.session import Endpoints, SimProcess, open_hardware
 from kinematics import Geometry, load_geometry
 from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT
-from tests.test_hil_campaign import pose_error_rms
-from tests.test_reliability_faults import log_messages
+from tests.hil.test_hil_campaign import pose_error_rms
+from tests.reliability.test_reliability_faults import log_messages
 from tests.transports import ProcessRig
 
 NOMINAL = load_geometry(DEFAULT_GEOMETRY)

@@ -36,9 +36,9 @@ from hil.log.writer import LogWriter
 from hil.loop.controller import Controller, ControllerConfig, State
 from hil.session import Endpoints, SimProcess, open_hardware
 from kinematics import load_geometry
+from tests.guest_timing import scaled_config, scaled_s, timing_factor
 from tests.helpers import DEFAULT_GEOMETRY, wait_for
 from tests.transports import Rig, VirtualRig
-from tests.vcan_guest import scaled_config, scaled_s, timing_factor
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
 CONFIG = scaled_config(ControllerConfig())  # the guest's rate and bounds: its timing factor

@@ -30,9 +30,9 @@ import pytest
 from hil.log import format as fmt
 from hil.loop.states import ControllerConfig
 from hil.view.viewer import SCENE_RATE_HZ
+from tests.guest_timing import guest_speed, inside_guest, scaled_config, timing_factor
 from tests.helpers import REPO_ROOT, checkout_pythonpath, stewart
 from tests.transports import call_sim_process, sim_stderr_so_far, start_sim_process, stop_sim_process
-from tests.vcan_guest import guest_speed, inside_guest, scaled_config, timing_factor
 
 pytestmark = pytest.mark.socketcan
 CHANNEL = "vcan0"
@@ -67,7 +67,7 @@ CONTROLLER_PRIORITY = SIM_PRIORITY = 20
 
 def run_args(rate: int) -> list[str]:
     """Thresholds in cycles that keep their meaning in seconds at the scaled rate; bounds in seconds, the
-    speed and the scene's rate that follow the timing factor (tests.vcan_guest.scaled_config)."""
+    speed and the scene's rate that follow the timing factor (tests.guest_timing.scaled_config)."""
     return ["--rate", str(rate), "--realtime", str(CONTROLLER_PRIORITY), "--no-progress",
             "--stale-cycles", str(max(CONFIG.stale_cycles, rate // 10)), "--time-scale", f"{timing_factor():.2f}",
             "--max-stalled-fraction", f"{CONFIG.max_stalled_fraction:g}",

@@ -31,7 +31,7 @@ from hil.loop.trajectory import MotionLimits, PoseMove, check_target, plan_move
 from hil.session import Endpoints, open_hardware
 from kinematics import Geometry, LimitError, inverse_kinematics, load_geometry, readings_for_pose
 from tests.helpers import DEFAULT_GEOMETRY
-from tests.test_reliability_faults import log_messages
+from tests.reliability.test_reliability_faults import log_messages
 from tests.transports import VirtualRig
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)

@@ -17,7 +17,7 @@ from hil.view.scene import COLOURS, RigSnapshot, leg_states, platform_points, sc
 from kinematics import load_geometry, readings_from_poses
 from tests.helpers import DEFAULT_GEOMETRY
 
-SCHEMA_DIR = Path(__file__).parent / "schemas" / "foxglove"
+SCHEMA_DIR = Path(__file__).parents[1] / "schemas" / "foxglove"
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
 POSE = np.array([40.0, -25.0, 1830.0, 0.03, -0.02, 0.05])
 
@@ -99,7 +99,7 @@ def test_our_stored_schemas_accept_what_the_official_ones_accept(name: str) -> N
 
 
 def test_the_shipped_layout_is_the_generated_one_and_names_only_logged_fields() -> None:
-    shipped = (Path(__file__).parents[1] / "docs" / "foxglove-layout.json").read_text()
+    shipped = (Path(__file__).parents[2] / "docs" / "foxglove-layout.json").read_text()
     assert shipped == layout_json(), "regenerate it: python -m hil.view.layout > docs/foxglove-layout.json"
     document = json.loads(shipped)
     assert {k.split("!")[0] for k in document["configById"]} == {"3D", "Plot", "StateTransitions", "RosOut"}
