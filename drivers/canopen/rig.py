@@ -133,7 +133,7 @@ def _node(settings: dict[str, Any], role: str, leg: int, node_id: int, folder: P
                     None if timer is None else _int(timer, f"{where}: event_timer_ms"))
 
 
-# the drive codecs are can_protocol's: status word + actual value out, set-point and control word in
+# the drive codecs are drivers.canopen.protocol's: status word + actual value out, set-point and control word in
 DRIVE_MAPPINGS = {(0x1A00, 1): (cp.OD_STATUS_WORD << 16) | 16, (0x1A00, 2): (cp.OD_ACTUAL_VALUE << 16) | 32,
                   (0x1600, 1): (cp.OD_SETPOINT << 16) | 32, (0x1601, 1): (cp.OD_CONTROL_WORD << 16) | 16}
 
