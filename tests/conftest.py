@@ -113,7 +113,7 @@ def no_leaked_buses() -> Iterator[None]:
     assert not leaked, f"test left CAN buses open: {[f'{type(b).__name__}({b.channel_info})' for b in leaked]}"
 
 
-@pytest.fixture(scope="module", params=["virtual", "slcan-process", "socketcan"])
+@pytest.fixture(scope="module", params=["virtual", "slcan-process"])
 def rig(request: pytest.FixtureRequest) -> Iterator[Any]:
     """One running simulator per transport (tests.transports.RIGS), shared by a module's tests."""
     from tests.transports import RIGS

@@ -4,8 +4,9 @@
 - `SlcanProcessRig`: `python -m hil.cli sim --transport slcan` in its own process; the host connects over a
   pty with python-can's slcan protocol (FastSlcanBus, the `stewart_slcan` interface); faults through the
   sim's `--control-stdin` JSON channel.
-- `SocketcanRig`: `stewart sim --transport socketcan` in its own process on vcan0: this host's, or a guest's
-  (tests/socketcan_plugin.py; skipped with the fix where there is neither).
+SocketCAN is not a rig here: what only the kernel's AF_CAN shows (the socket, the broadcast manager, the
+Linux CAN tools as witnesses, one campaign) is in tests/socketcan/, on vcan0 or in the guest; everything else
+of a transport is proven on these two (docs/testing.md).
 """
 
 from __future__ import annotations
@@ -176,27 +177,4 @@ class SlcanProcessRig(ProcessRig):
                             sleep_after_open=0)
 
 
-class SocketcanRig(ProcessRig):
-    """`stewart sim --transport socketcan` in its own process on vcan0, as separate as real legs on can0.
-
-    The socketcan tests reach this only where vcan0 exists: on a host that has it, or in the guest that
-    tests/socketcan_plugin.py boots (tests/vcan_guest.py); elsewhere the plugin skips them with the fix.
-    """
-
-    name = "socketcan"
-    channel = "vcan0"
-
-    def __init__(self) -> None:
-        try:
-            can.Bus(interface="socketcan", channel=self.channel).shutdown()
-        except (OSError, can.CanError, ImportError) as exc:  # the plugin found vcan0: that it is gone is an error
-            raise RuntimeError(f"socketcan: cannot open {self.channel} ({exc}); create it with: modprobe vcan && "
-                               f"ip link add dev {self.channel} type vcan && ip link set up {self.channel}") from exc
-        super().__init__("--transport", "socketcan", "--channel", self.channel)
-
-    def open_bus(self) -> can.BusABC:
-        """A socketcan bus on vcan0 (the sim's frames and those of every other socket on it)."""
-        return can.Bus(interface="socketcan", channel=self.channel)
-
-
-RIGS = {"virtual": VirtualRig, "slcan-process": SlcanProcessRig, "socketcan": SocketcanRig}
+RIGS = {"virtual": VirtualRig, "slcan-process": SlcanProcessRig}

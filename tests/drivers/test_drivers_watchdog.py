@@ -1,7 +1,7 @@
 """The drives' own watchdog: the controller heartbeat (0x77F), the drives' consumer (0x1016) and its SDO setup.
 
 First the emulated drive on an explicit clock (no threads, no wall-clock bound), then the driver API on every
-rig transport (virtual bus, slcan over a pty to a separate sim process, socketcan where there is vcan).
+rig transport (virtual bus, slcan over a pty to a separate sim process; SocketCAN's own tests are tests/socketcan/).
 """
 
 from __future__ import annotations

@@ -23,7 +23,11 @@ ALL_LEGS = {1, 2, 3, 4, 5, 6}
 
 
 class Stepper:
-    """Runs `CycleController.update` one cycle at a time on a clock the test advances (ns)."""
+    """Runs `CycleController.update` one cycle at a time on a clock the test advances (ns).
+
+    The clock never runs ahead of the wall clock: the simulated legs move in real time, and a cycle run before
+    its deadline would command set-points that no leg could have followed yet. That tracking error would be the
+    test's, not the controller's (it tripped the 40 mm bound on a quiet machine, where cycles ran fastest)."""
 
     def __init__(self, core: CycleController, legs: LegNetwork) -> None:
         self.core, self.legs = core, legs
@@ -54,6 +58,8 @@ class Stepper:
         for k in range(cycles):
             assert self.answers_arrived(), "the simulator did not answer the SYNC"
             self.now_ns += PERIOD_NS + (gap_ns if k == 0 else 0)
+            if (early_ns := self.now_ns - time.monotonic_ns()) > 0:
+                time.sleep(early_ns / 1e9)
             self.core.update(self.now_ns)
             self.syncs += 1
 

@@ -24,8 +24,10 @@ SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk's server speaks (the succes
 WANTED = (fmt.TOPIC_POSE, fmt.TOPIC_SCENE)
 
 
-async def watch(url: str, seconds: float, wanted: tuple[str, ...] | None = WANTED) -> dict[str, list[dict[str, Any]]]:
-    """Subscribe to the `wanted` topics (None: every one) and collect their messages (decoded JSON) for `seconds`."""
+async def watch(url: str, seconds: float, wanted: tuple[str, ...] | None = WANTED,
+                enough: int | None = None) -> dict[str, list[dict[str, Any]]]:
+    """Subscribe to the `wanted` topics (None: every one) and collect their messages (decoded JSON) for `seconds`,
+    or until each wanted topic has `enough` of them."""
     received: dict[str, list[dict[str, Any]]] = {t: [] for t in wanted or ()}
     subscriptions: dict[int, str] = {}
     async with websockets.connect(url, subprotocols=[SUBPROTOCOL]) as ws:  # type: ignore[list-item]
@@ -48,6 +50,8 @@ async def watch(url: str, seconds: float, wanted: tuple[str, ...] | None = WANTE
             elif message[0] == 0x01:  # message data: opcode, subscription id (u32), log time (u64), payload
                 subscription = struct.unpack_from("<I", message, 1)[0]
                 received.setdefault(subscriptions[subscription], []).append(json.loads(message[13:]))
+                if enough is not None and wanted and all(len(received[t]) >= enough for t in wanted):
+                    break
     return received
 
 
@@ -67,7 +71,8 @@ def test_a_viewer_receives_the_pose_and_the_scene_while_the_campaign_runs(tmp_pa
                 and lines[-1]:
             lines.append(process.stderr.readline())
         assert found, "".join(lines)
-        received = asyncio.run(watch(found.group(1), 8.0))
+        # the scene starts once the campaign has registered the CMM, seconds after the pose: wait for both
+        received = asyncio.run(watch(found.group(1), 120.0, enough=20))
         _, err = process.communicate(timeout=180)
     finally:
         if process.poll() is None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import inspect
 import os
+import site
 import subprocess
 import sys
 import venv
@@ -31,9 +32,15 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
                 root)
     assert built.returncode == 0, built.stdout + built.stderr
     wheel = next((root / "dist").glob("stewart_hil-*.whl"))
-    venv.EnvBuilder(system_site_packages=True, with_pip=False).create(root / "venv")
+    venv.EnvBuilder(with_pip=False).create(root / "venv")
     python = root / "venv" / "bin" / "python"
-    # the venv sees this interpreter's packages (numpy, scipy, ...) but gets its own copy of ours
+    # The venv sees the packages of the interpreter that runs the tests (numpy, scipy, ...: a virtual
+    # environment's, not its base interpreter's) through a .pth file, and gets its own copy of ours. Lines of a
+    # .pth are plain path entries: the editable install's finder in those folders is not loaded.
+    seen = run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], root)
+    assert seen.returncode == 0, seen.stderr
+    folders = dict.fromkeys([*site.getsitepackages(), site.getusersitepackages()])
+    (Path(seen.stdout.strip()) / "tests-dependencies.pth").write_text("".join(f"{f}\n" for f in folders))
     installed_ = run([sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps",
                       "--ignore-installed", "-q", str(wheel)], root)
     assert installed_.returncode == 0, installed_.stdout + installed_.stderr

@@ -1,7 +1,7 @@
 """Reliability, faults on the CAN side: every fault ends in a latched controlled stop, measured from the log.
 
 Each case runs the real controller on a rig (virtual bus in this process, slcan over a pty to a separate sim
-process; socketcan where the kernel has vcan), injects one fault and reads the figures back from the MCAP log:
+process; SocketCAN's own tests are tests/socketcan/), injects one fault and reads the figures back from the MCAP log:
 the controller logs every received and sent frame (/can/rx, /can/tx, `time.monotonic_ns()` at the host), so
 "last good frame -> HOLD command" and "HOLD command -> all six drives report HOLD" are measured on the host's
 own clock. `run_fault` is reused by benchmarks/bench_reliability.py for the medians quoted in
@@ -330,7 +330,7 @@ def test_a_dead_receive_thread_is_reported_not_silent(caplog: pytest.LogCaptureF
     try:
         legs = LegNetwork(bus, use_canopen_nodes=False, poll_s=0.01).start()
         legs.check_health(math.inf)
-        with caplog.at_level(logging.ERROR, logger="drivers.canopen.legs"):
+        with caplog.at_level(logging.ERROR, logger="drivers.can.bus_network"):
             bus.die = True
             assert wait_for(lambda: not legs.health().receiver_alive)
         assert "receive thread died" in caplog.text and "SystemExit" in caplog.text

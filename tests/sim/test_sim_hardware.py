@@ -1,5 +1,5 @@
 """Hardware tests, written once and run on every transport: virtual bus, slcan over a pty to a separate sim
-process, socketcan/vcan (skipped without vcan). The drivers talk to the simulated legs and CMM exactly as
+process (SocketCAN's own tests are tests/socketcan/). The drivers talk to the simulated legs and CMM exactly as
 they would to the real ones."""
 
 from __future__ import annotations
