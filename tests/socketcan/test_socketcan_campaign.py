@@ -2,7 +2,7 @@
 
 `stewart sim --transport socketcan` and `stewart run --can-interface socketcan --can-channel vcan0` run as
 separate processes, as on a rig with real legs on can0; `candump -L vcan0` records the bus meanwhile. Then:
-- `stewart calibrate` on the log fits with chi2/dof in (0.3, 3), as over the other transports;
+- the readings that came over AF_CAN give, by FK, the pose the CMM measured (to within the nominal geometry);
 - every frame of /can/rx and /can/tx in the log is in candump's record (same id, data and order), and nothing
   that candump saw on the bus while the controller ran is missing from the log;
 - `cansend` injects an EMCY from outside: a controlled stop, in the log;
@@ -14,7 +14,6 @@ down by the measured timing factor (the guest runs Python many times slower than
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import signal
@@ -25,18 +24,21 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from hil.log import format as fmt
 from hil.loop.states import ControllerConfig
 from hil.view.viewer import SCENE_RATE_HZ
+from kinematics import default_geometry_path, forward_kinematics, load_geometry
 from tests.guest_timing import guest_speed, inside_guest, scaled_config, timing_factor
-from tests.helpers import REPO_ROOT, checkout_pythonpath, stewart
+from tests.helpers import REPO_ROOT, checkout_pythonpath
 from tests.transports import call_sim_process, sim_stderr_so_far, start_sim_process, stop_sim_process
 
 pytestmark = pytest.mark.socketcan
 CHANNEL = "vcan0"
-POSES = 12
+POSES = 12  # the flood's plan: its campaign is stopped by the EMCY after a few poses
+CAMPAIGN_POSES = 5
 FLOOD_ID = 0x7E5  # foreign and low-priority: above every id of the leg protocol (heartbeats end at 0x716)
 FLOOD_GAP_MS = 1  # cangen -g: one 8-byte frame per ms = 1000 frames/s
 FLOOD_BITS = 47 + 8 * 8  # classic 11-bit frame, 8 bytes, no stuffing (docs/can-protocol.md)
@@ -177,22 +179,27 @@ def show(capsys: pytest.CaptureFixture[str], text: str) -> None:
         print(f"\n  [socketcan] {text}")
 
 
-def test_campaign_over_socketcan_calibrates_and_candump_saw_every_logged_frame(
+def test_campaign_over_socketcan_measures_every_pose_and_candump_saw_every_logged_frame(
         can_utils: None, sim: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    plan, log, rate = write_plan(tmp_path / "poses.csv", POSES), tmp_path / "run.mcap", rate_hz()
+    """A short campaign on the kernel's bus. That a campaign's log calibrates is proven on the other transports
+    (tests/hil/test_hil_campaign.py, tests/hil/test_hil_cli.py); here, that its readings are the legs'."""
+    plan, log, rate = write_plan(tmp_path / "poses.csv", CAMPAIGN_POSES), tmp_path / "run.mcap", rate_hz()
     start = time.monotonic()
     with Candump(tmp_path / "candump.log") as dump:
         run = start_run(sim, plan, log, rate)
         out, err = run.communicate(timeout=1200)
     campaign_s = time.monotonic() - start
     assert run.returncode == 0, f"{err[-3000:]}\nthe sim's stderr: {sim_stderr_so_far(sim['proc'])[-2000:]}"
-    assert f"{POSES} samples (0 carried over), 0 skipped" in out, out
+    assert f"{CAMPAIGN_POSES} samples (0 carried over), 0 skipped" in out, out
 
-    report = tmp_path / "cal.json"
-    calibrate = stewart("calibrate", str(log), "-o", str(tmp_path / "cal.toml"), "--json", str(report), timeout=600)
-    assert calibrate.returncode == 0, calibrate.stderr[-3000:]
-    chi2 = json.loads(report.read_text())["calibration"]["reduced_chi2"]
-    assert 0.3 < chi2 < 3.0, chi2  # 12 poses leave ~24 dof: the band of the other 12-pose campaigns
+    # the averaged readings that came over AF_CAN give, by FK on the nominal geometry, the pose the CMM measured,
+    # within what the nominal geometry is off the simulator's truth (mm and tenths of a degree)
+    samples = fmt.read_samples(log)
+    geometry = load_geometry(default_geometry_path())
+    off = np.array([forward_kinematics(geometry, r, p) - p for r, p in zip(samples.readings, samples.poses,
+                                                                             strict=True)])
+    position_mm, angle_deg = np.abs(off[:, :3]).max(), np.degrees(np.abs(off[:, 3:]).max())
+    assert position_mm < 10.0 and angle_deg < 0.5, (position_mm, angle_deg)
 
     contents = fmt.read_log(log, [fmt.TOPIC_CAN_RX, fmt.TOPIC_CAN_TX])
     rx, tx = logged_frames(contents, fmt.TOPIC_CAN_RX), logged_frames(contents, fmt.TOPIC_CAN_TX)
@@ -220,8 +227,9 @@ def test_campaign_over_socketcan_calibrates_and_candump_saw_every_logged_frame(
     # frames on the bus while the controller logged that are of neither direction (nobody else is on this bus)
     others = [(i, d) for i, d in bus[first:] if i not in rx_ids | tx_ids]
     assert not others, f"frames on the bus that the log lacks: {others[:5]}"
-    show(capsys, f"campaign {POSES} poses at {rate} Hz (timing factor {timing_factor():.1f}) in {campaign_s:.0f} s; "
-                 f"chi2/dof {chi2:.3f}; candump {len(bus)} frames, log {matched} frames, all {matched} in "
+    show(capsys, f"campaign {CAMPAIGN_POSES} poses at {rate} Hz (timing factor {timing_factor():.1f}) in "
+                 f"{campaign_s:.0f} s; FK of the readings within {position_mm:.2f} mm, {angle_deg:.3f} deg of the CMM's "
+                 f"pose; candump {len(bus)} frames, log {matched} frames, all {matched} in "
                  f"candump's record, each id in order (100 %), none on the bus missing from the log")
 
 
