@@ -4,7 +4,7 @@ Tiers (markers, set here so every module gets them the same way):
 - `unit`: pure functions and in-process objects; the default;
 - `rig`: a simulator behind a real transport (the `rig` fixture, a sim process, a pty);
 - `slow`: whole campaigns, the demo, lint and type checks, subprocess CLI runs, the reliability suites: the
-  tests over ~1.5 s on two cores; and the socketcan tests, which run in a guest under emulation where the
+  tests over ~1 s on two cores; and the socketcan tests, which run in a guest under emulation where the
   host has no vcan0.
 `python3 -m pytest -m "not slow"` is the fast tier; plain `python3 -m pytest` runs everything (CI).
 """
@@ -53,6 +53,22 @@ SLOW_TESTS = (
     "tests/reliability/test_reliability_logs.py::",
     "tests/reliability/test_reliability_cmm.py::test_faults_of_the_simulated_cmm_are_rejected_counted_and_retried",
     "tests/hil/test_hil_controller.py::test_a_simulator_process_stopped_mid_move",
+    # over a second each in the fast tier (docs/testing.md), where the same property has no cheaper proof
+    "tests/calibration/test_calibration_identify.py::test_validation_position_error_reaches_the_cramer_rao_floor",
+    "tests/calibration/test_calibration_identify.py::test_noise_without_covariances_is_estimated_and_sigma_follows_it",
+    "tests/calibration/test_calibration_identify.py::test_prior_keeps_poorly_observable_parameters_near_nominal",
+    "tests/calibration/test_calibration_noise.py::test_recovery_reaches_the_floor_whatever_noise_is_stated",
+    "tests/calibration/test_calibration_noise.py::test_calibrate_prints_the_estimated_ball_noise_within_20_percent",
+    "tests/calibration/test_calibration_cli.py::test_malformed_samples_fail_cleanly_and_write_nothing",
+    "tests/calibration/test_calibration_cli.py::test_too_few_samples_and_custom_models_in_process",
+    "tests/calibration/test_calibration_study.py::test_small_study_beats_the_paper_and_tracks_the_floor",
+    "tests/hil/test_hil_logwriter.py::test_the_log_survives_a_sigkill_of_the_control_process_with_its_footer",
+    "tests/hil/test_hil_logwriter.py::test_the_recorder_ends_each_cycle_on_the_writer_and_a_paced_drain_falls_back",
+    "tests/hil/test_hil_logwriter.py::test_the_loop_paces_the_hand_over_at_its_cycle_ends_once_per_drain_interval",
+    "tests/project/test_user_files.py::test_a_bad_input_in_a_subprocess_prints_no_traceback",
+    "tests/project/test_user_files.py::test_every_bad_input_gets_one_error_line_and_no_traceback",
+    "tests/reliability/test_reliability_files.py::test_a_poses_plan_in_the_wrong_units_is_refused_before_anything",
+    "tests/reliability/test_reliability_limits.py::test_a_new_target_while_moving_is_refused_and_nothing_jumps",
 )
 RIG_MODULES = ("tests/sim/test_sim_hardware.py", "tests/hil/test_hil_cycle.py", "tests/drivers/test_devices_campaign.py", "tests/hil/test_hil_controller.py",
                "tests/reliability/test_reliability_faults.py", "tests/sim/test_sim_cli.py", "tests/reliability/test_reliability_resume.py",

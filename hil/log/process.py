@@ -5,7 +5,7 @@ In one process, the writer thread's JSON encoding and MCAP records (about 190 µ
 the queue (`QueuedLog`: `log()` appends, never blocks) and a sender thread that pickles everything queued
 every 10 ms, in pieces of a cycle's messages, into one pipe write (about 15 µs per cycle), woken by the loop
 as it ends a cycle, so that the pickling falls in the loop's idle time;
-`python -m hil.log.process` unpickles it into a `LogWriter` (JSON, zstd, fsync every `flush_interval_s`).
+`python -m hil.log` (hil/log/__main__.py) unpickles it into a `LogWriter` (JSON, zstd, fsync every `flush_interval_s`).
 
 The log survives its writer's parent: when the control process dies, even by SIGKILL, the writer process reads the
 end of its pipe and closes the file with its footer. It ignores SIGINT (the operator's Ctrl-C is the controller's to
@@ -59,7 +59,7 @@ class ProcessLogWriter(QueuedLog):
                  drain_interval_s: float = 0.01) -> None:
         super().__init__(queue_size, drain_interval_s)
         # its own interpreter, not a fork of a process with threads and an open bus, nor a re-run of __main__
-        self._process = _start_at_normal_priority([sys.executable, "-m", "hil.log.process"])
+        self._process = _start_at_normal_priority([sys.executable, "-m", "hil.log"])  # hil/log/__main__.py
         assert self._process.stdin is not None and self._process.stdout is not None
         self._pipe, self._replies = self._process.stdin, self._process.stdout
         options = {"path": os.path.abspath(output), "flush_interval_s": flush_interval_s, "chunk_size": chunk_size,
@@ -256,6 +256,3 @@ def main() -> int:
                 error=f"{type(error).__name__}: {error}" if error is not None else "")
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())
