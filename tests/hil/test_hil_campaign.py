@@ -103,10 +103,14 @@ def test_the_log_opens_in_mcap_and_its_poses_follow_the_foxglove_schema(tmp_path
         schemas = {s.name: json.loads(s.data) for s in summary.schemas.values()}
         assert {s.encoding for s in summary.schemas.values()} == {"jsonschema"}
         counts: dict[str, int] = {}
+        validators: dict[str, Any] = {}
         for schema, channel, message in reader.iter_messages():
             assert schema is not None and channel.message_encoding == "json"
             if schema.name.startswith("foxglove."):
-                jsonschema.validate(json.loads(message.data), schemas[schema.name])
+                if schema.name not in validators:  # one validator per schema (jsonschema.validate builds one a call)
+                    validators[schema.name] = jsonschema.validators.validator_for(schemas[schema.name])(
+                        schemas[schema.name])
+                validators[schema.name].validate(json.loads(message.data))
                 counts[channel.topic] = counts.get(channel.topic, 0) + 1
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
     assert schemas["foxglove.PoseInFrame"]["required"] == ["timestamp", "frame_id", "pose"]

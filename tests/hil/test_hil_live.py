@@ -90,8 +90,8 @@ def test_a_viewer_receives_the_pose_and_the_scene_while_the_campaign_runs(tmp_pa
     checked = 0
     for topic, messages in contents.messages.items():
         schema = fmt.TOPIC_SCHEMAS.get(topic, "")
-        if schema.startswith("foxglove."):  # the first, the last and evenly between: one encoder makes them all
-            for message in messages[::max(1, len(messages) // 40)] + messages[-1:]:
+        if schema.startswith("foxglove."):
+            for message in messages:
                 validate_foxglove(schema, message.payload)
                 checked += 1
     assert checked > 100

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 from typing import Any
@@ -28,8 +29,17 @@ def official_schema(name: str) -> dict[str, Any]:
     return loaded
 
 
+@functools.cache
+def official_validator(name: str) -> Any:
+    """A checked validator of Foxglove's schema `name`, built once (jsonschema.validate builds one per call)."""
+    schema = official_schema(name)
+    validator = jsonschema.validators.validator_for(schema)
+    validator.check_schema(schema)
+    return validator(schema)
+
+
 def validate_foxglove(schema_name: str, payload: dict[str, Any]) -> None:
-    jsonschema.validate(payload, official_schema(schema_name))
+    official_validator(schema_name).validate(payload)
 
 
 def entity(update: dict[str, Any], entity_id: str) -> dict[str, Any]:
