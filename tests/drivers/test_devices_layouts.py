@@ -122,16 +122,19 @@ def test_asynchronous_readings_are_fresh_for_their_event_timer_and_speed_must_ag
     codec = unit_net.rig.codecs[0]
     for leg in range(cp.LEGS):
         unit_net.notify(0x181 + leg, codec.encode(600.0, 0, 0.0), 0.0)
-    t = time.monotonic_ns()
-    unit_net.wait_fresh(t, 0.0)  # 2 ms event timer: a reading just before the SYNC is still fresh
-    time.sleep(0.003)
+    # times from the readings' own reception stamps, so that a pause of this process cannot move them
+    received = unit_net.latest_readings().timestamps_ns
+    unit_net.wait_fresh(int(received.max()) + 1_000_000, 0.0)  # 2 ms event timer: 1 ms before the SYNC is fresh
     with pytest.raises(StaleReadingError):
-        unit_net.wait_fresh(time.monotonic_ns(), 0.0)
+        unit_net.wait_fresh(int(received.min()) + 3_000_000, 0.0)  # 3 ms before it is not
+    while time.monotonic_ns() < received.max() + 3_000_000:  # until those readings are past their timer
+        time.sleep(0.001)
     unit_net.notify(0x183, codec.encode(600.0, 0, 40.0), 0.0)  # same position, speed 40 mm/s: implausible
     for leg in (0, 1, 3, 4, 5):
         unit_net.notify(0x181 + leg, codec.encode(600.001, 0, 0.0), 0.0)
+    others = unit_net.latest_readings().timestamps_ns[[0, 1, 3, 4, 5]]
     with pytest.raises(StaleReadingError, match="its speed says the leg moves") as err:
-        unit_net.wait_fresh(time.monotonic_ns() - 1_000_000, 0.0)
+        unit_net.wait_fresh(int(others.min()), 0.0)
     assert err.value.legs == (3,)
 
 
