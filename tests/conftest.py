@@ -70,9 +70,9 @@ SLOW_TESTS = (
     "tests/reliability/test_reliability_files.py::test_a_poses_plan_in_the_wrong_units_is_refused_before_anything",
     "tests/reliability/test_reliability_limits.py::test_a_new_target_while_moving_is_refused_and_nothing_jumps",
 )
-RIG_MODULES = ("tests/sim/test_sim_hardware.py", "tests/hil/test_hil_cycle.py", "tests/drivers/test_devices_campaign.py", "tests/hil/test_hil_controller.py",
-               "tests/reliability/test_reliability_faults.py", "tests/sim/test_sim_cli.py", "tests/reliability/test_reliability_resume.py",
-               "tests/hil/test_hil_campaign.py")
+RIG_MODULES = ("tests/sim/test_sim_hardware.py", "tests/hil/test_hil_cycle.py", "tests/hil/test_hil_controller.py",
+               "tests/hil/test_hil_campaign.py", "tests/drivers/test_devices_campaign.py", "tests/sim/test_sim_cli.py",
+               "tests/reliability/test_reliability_faults.py", "tests/reliability/test_reliability_resume.py")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
@@ -82,7 +82,10 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         callspec = getattr(item, "callspec", None)
         socketcan = item.get_closest_marker("socketcan") is not None or (
             callspec is not None and callspec.params.get("rig") == "socketcan")
-        if node.startswith(SLOW_TESTS) or socketcan:
+        # the fast tier proves a rig test on the in-process simulator; the run against a separate sim process
+        # over slcan on a pty (a second interpreter to start, real-time waits) is the slow tier's
+        separate_process = callspec is not None and callspec.params.get("rig") == "slcan-process"
+        if node.startswith(SLOW_TESTS) or socketcan or separate_process:
             item.add_marker(pytest.mark.slow)
         if "rig" in getattr(item, "fixturenames", ()) or node.startswith(RIG_MODULES):
             item.add_marker(pytest.mark.rig)
