@@ -73,3 +73,22 @@ class CMMError(DriverError):
 
 class CMMTimeout(CMMError):
     """The CMM did not finish a measurement in time."""
+
+
+class CMMServerError(CMMError):
+    """An I++ server answered `!`: its severity (0 info .. 9 fatal), error number, method and text."""
+
+    def __init__(self, severity: int, number: str, method: str, text: str, command: str = "") -> None:
+        self.severity = severity
+        self.number = number
+        self.method = method
+        self.text = text
+        self.command = command
+        fix = {0: "none needed", 1: "none needed", 2: "the client clears it (ClearAllErrors) and retries"}.get(
+            severity, "clear the cause at the machine (see its error), then run again")
+        super().__init__(f"I++ server error {number} (severity {severity}) in {method}: {text}"
+                         f"{' (command ' + command + ')' if command else ''}. Fix: {fix}")
+
+
+class CMMProtocolError(CMMError):
+    """An I++ server sent a line that is malformed or out of order; the message quotes it."""

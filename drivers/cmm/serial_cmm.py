@@ -16,46 +16,15 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
-from dataclasses import dataclass, field
 
 import numpy as np
 import serial
-from numpy.typing import NDArray
 
 from drivers.cmm import serial_protocol as proto
+from drivers.cmm.measurement import CMMMeasurement, Point
 from drivers.errors import CMMError, CMMTimeout
 
 logger = logging.getLogger(__name__)
-
-Point = NDArray[np.float64]  # (3,) mm
-
-
-@dataclass(frozen=True)
-class CMMMeasurement:
-    """One measurement: balls by id (3,) mm CMM frame, their status, missing ids, monotonic ns start/end."""
-
-    seq: int
-    balls: dict[str, Point]
-    status: dict[str, str]
-    missing: tuple[str, ...]
-    started_ns: int
-    finished_ns: int
-    rejected_lines: int = 0
-    extra: dict[str, str] = field(default_factory=dict)
-
-    def platform_balls(self) -> dict[str, Point]:
-        """The measured platform balls (ids P1..), mm, CMM frame."""
-        return {k: v for k, v in self.balls.items() if k.startswith("P")}
-
-    def base_balls(self) -> dict[str, Point]:
-        """The measured base balls (ids B1..), mm, CMM frame."""
-        return {k: v for k, v in self.balls.items() if k.startswith("B")}
-
-    @property
-    def duration_s(self) -> float:
-        """Time from trigger to END line, s."""
-        return (self.finished_ns - self.started_ns) / 1e9
-
 
 class CMM:
     """Driver of the coordinate measuring machine on a serial line; see the module docstring."""

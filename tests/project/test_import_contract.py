@@ -20,7 +20,8 @@ ALLOWED: dict[str, set[str]] = {
 }
 # sim_backend speaks the protocols drivers defines: frame codecs and the network shim, never the driver classes.
 SIM_MAY_USE_FROM_DRIVERS = {"drivers.canopen.protocol", "drivers.canopen.pdo_layout", "drivers.canopen.rig",
-                            "drivers.can.network", "drivers.cmm.serial_protocol", "drivers.errors"}
+                            "drivers.can.network", "drivers.cmm.serial_protocol", "drivers.cmm.ipp_protocol",
+                            "drivers.errors"}
 # Modules that other rooms import by name, besides a room's package: the codecs above, the log format, the errors.
 PUBLIC_MODULES = SIM_MAY_USE_FROM_DRIVERS | {"hil.log.format", "calibration.errors", "kinematics.errors"}
 # Root packages whose own modules are imported one by one: their __init__ imports none of their rooms.
