@@ -108,6 +108,7 @@ class IppServer:
             except OSError:
                 return
             self.connections += 1
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             with conn:
                 _Connection(self, conn).run()
 

@@ -52,7 +52,8 @@ class ScriptedPeer:
         self.early: list[str] = []  # lines that came while an answer was still being written
         self.closed = threading.Event()
         self._listener = socket.create_server(("127.0.0.1", 0))
-        self._listener.settimeout(5.0)
+        self._listener.settimeout(0.05)
+        self._stopping = threading.Event()
         self._thread = threading.Thread(target=self._run, name="scripted-ipp-peer", daemon=True)
         self._thread.start()
 
@@ -62,11 +63,18 @@ class ScriptedPeer:
         return f"ipp://127.0.0.1:{self._listener.getsockname()[1]}"
 
     def _run(self) -> None:
-        try:
-            conn, _ = self._listener.accept()
-        except OSError:
-            self.closed.set()
-            return
+        while True:
+            try:
+                conn, _ = self._listener.accept()
+                break
+            except TimeoutError:
+                if self._stopping.is_set():
+                    self.closed.set()
+                    return
+            except OSError:
+                self.closed.set()
+                return
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         conn.settimeout(5.0)
         buf = bytearray()
         try:
@@ -99,9 +107,10 @@ class ScriptedPeer:
             self.closed.set()
 
     def stop(self) -> None:
-        """Close the listener and wait for the peer's thread."""
-        self._listener.close()
+        """Wait for the peer's thread (it ends when the client hangs up), then close the listener."""
+        self._stopping.set()
         self._thread.join(timeout=10.0)
+        self._listener.close()
 
     def __enter__(self) -> ScriptedPeer:
         return self
