@@ -60,7 +60,7 @@ class Session:
             raise MethodError("0514")
         if name not in _METHODS:
             raise MethodError("0501")
-        if (name == "StartSession") == self.session:
+        if (name == "StartSession") == self.session and name != "ClearAllErrors":
             raise MethodError("0508")  # StartSession twice, or anything before it
         return _METHODS[name](self, args)
 
