@@ -8,7 +8,9 @@ and the probing distances (SetProp Tool.PtMeasPar.Approach/Search/Retract).
 It measures where it is aimed: `aim({ball id: nominal centre})` (CMM frame, mm; `wide=True` for a first,
 rough guess) and then `measure()`, as the campaign calls the serial CMM, or `measure_balls(targets)` at once.
 Each ball gets `settings.points` PtMeas (the pole facing `settings.approach`, the others around it), each along
-the sphere's normal, with a GoTo to a clearance point above the ball before each. The reported point is taken
+the sphere's normal, with a GoTo to a clearance point above the ball before each. Between balls the probe goes
+straight up (along `settings.approach`) to a travel height above every ball of the measurement, across, and
+down to the next ball's clearance point; the first move of a session goes from wherever the probe is. The reported point is taken
 to be the tip centre (ER() is the tip radius), so the fitted radius must be ball + tip radius.
 
 Errors: severity 0-1 retries the point; severity 2 gets ClearAllErrors and one retry of the point; a point that
@@ -86,6 +88,7 @@ class IppCMM:
         self._targets: dict[str, BallTarget] = {}
         self._wide = False
         self._params: dict[str, float] = {}
+        self._last: Point | None = None  # where the last GoTo left the tip (None: not known)
         self._seq = 0
         self.session = self._connect()
 
@@ -95,6 +98,7 @@ class IppCMM:
         session = IppSession.open_url(self.url, self.settings.timeout_s)
         self.session = session
         self._params = {}
+        self._last = None
         try:
             self._start()
         except BaseException:
@@ -192,7 +196,9 @@ class IppCMM:
         reasons: dict[str, str] = {}
         try:
             self._set_params(wide)
+            travel = max(float(np.dot(self._clear(t, wide), self._up)) for t in targets.values())
             for ball_id, target in targets.items():
+                self._travel_to(self._clear(target, wide), travel)
                 fit, why = self._measure_ball(ball_id, target, wide, probes)
                 if fit is None:
                     status[ball_id] = "NOTFOUND"
@@ -221,23 +227,45 @@ class IppCMM:
         except CMMError as error:
             raise self._unavailable(error) from None
 
+    @property
+    def _up(self) -> Point:
+        return np.asarray(self.settings.approach, dtype=np.float64) / np.linalg.norm(self.settings.approach)
+
+    def _clear(self, target: BallTarget, wide: bool) -> Point:
+        """The point above a ball from which it is probed (mm, CMM frame)."""
+        s = self.settings
+        reach = target.radius_mm + s.approach_mm * (s.wide_factor if wide else 1.0) + s.clearance_mm
+        return np.asarray(target.centre, dtype=np.float64) + self._up * reach
+
+    def _go(self, point: Point) -> None:
+        self.session.call(proto.go_to(point))
+        self._last = point
+
+    def _travel_to(self, clear: Point, travel: float) -> None:
+        """Straight up from the last point to the travel height above every ball, across, and down."""
+        up = self._up
+        if self._last is not None:
+            travel = max(travel, float(self._last @ up))
+            self._go(self._last + up * (travel - float(self._last @ up)))
+        self._go(clear + up * (travel - float(clear @ up)))
+        self._go(clear)
+
     def _measure_ball(self, ball_id: str, target: BallTarget, wide: bool,
                       probes: list[ProbeRecord]) -> tuple[SphereFit | None, str]:
         s = self.settings
-        factor = s.wide_factor if wide else 1.0
-        up = np.asarray(s.approach, dtype=np.float64) / np.linalg.norm(s.approach)
+        up = self._up
         centre = np.asarray(target.centre, dtype=np.float64)
-        clear = centre + up * (target.radius_mm + s.approach_mm * factor + s.clearance_mm)
+        clear = self._clear(target, wide)
         why = ""
         for _ in range(2):  # a poor fit is probed once more
             points = []
             for surface, normal in probe_plan(centre, target.radius_mm, s.points, up):
                 point = self._probe(ball_id, clear, surface, normal, probes)
                 if point is None:
-                    self.session.call(proto.go_to(clear))
+                    self._go(clear)
                     return None, f"a point failed twice ({probes[-1].outcome})"
                 points.append(point)
-            self.session.call(proto.go_to(clear))  # off the ball before the move to the next one
+            self._go(clear)  # off the ball before the move to the next one
             fit = _fit(points, s.point_sigma_mm)
             expected = target.radius_mm + self.tip_radius_mm
             if fit.rms <= s.max_rms_mm and abs(fit.radius - expected) <= s.radius_tolerance_mm:
@@ -252,7 +280,8 @@ class IppCMM:
         """One PtMeas (after a GoTo to the clearance point), retried once after a repairable error."""
         for attempt in (1, 2):
             try:
-                self.session.call(proto.go_to(clear))
+                self._go(clear)
+                self._last = None  # the tip will be where the PtMeas leaves it, near the ball
                 bodies = self.session.call(proto.pt_meas(surface, normal))
             except CMMServerError as error:
                 probes.append(ProbeRecord(ball_id, surface, normal, None, self.tip_radius_mm, time.monotonic_ns(),
