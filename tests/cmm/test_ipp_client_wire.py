@@ -140,7 +140,7 @@ def test_the_transcript_is_the_wire(tmp_path: Path) -> None:
     sent = [x.split(" ", 2)[2] for x in lines if x.split(" ")[1] == ">"]
     assert sent == peer.received
     assert any(x.endswith('< 00004 # "Probe1"') for x in lines)
-    with ScriptedPeer(session_answers()) as peer, pytest.raises(CMMError, match="already exists.*Fix:"):
+    with ScriptedPeer(session_answers()) as peer, pytest.raises(CMMError, match=r"already exists.*Fix:"):
         IppCMM(f"{peer.url}?log={log}")
 
 
@@ -153,14 +153,14 @@ def test_the_session_exchange_and_endsession() -> None:
 
 
 def test_homing_only_when_allowed_and_a_named_tool() -> None:
-    with ScriptedPeer(session_answers(homed=False)) as peer, pytest.raises(CMMError, match="not homed.*--cmm-home"):
+    with ScriptedPeer(session_answers(homed=False)) as peer, pytest.raises(CMMError, match=r"not homed.*--cmm-home"):
         IppCMM(peer.url)
     assert commands(peer)[-1] == "EndSession()"
     with ScriptedPeer(session_answers(homed=False)) as peer:
         IppCMM(peer.url, IppSettings(home=True, tool="RefTool")).close()
     assert commands(peer)[:5] == ["StartSession()", "ClearAllErrors()", "IsHomed()", "Home()", "EnumTools()"]
     assert 'ChangeTool("RefTool")' in commands(peer)
-    with ScriptedPeer(session_answers()) as peer, pytest.raises(CMMError, match="Probe9.*RefTool, NoTool, Probe1"):
+    with ScriptedPeer(session_answers()) as peer, pytest.raises(CMMError, match=r"Probe9.*RefTool, NoTool, Probe1"):
         IppCMM(peer.url, IppSettings(tool="Probe9"))
 
 
@@ -185,9 +185,8 @@ def sphere_answers(centre: np.ndarray, reach: float, failures: dict[int, str]) -
 
 def test_a_repairable_error_is_cleared_and_the_point_retried() -> None:
     centre = np.array([100.0, 200.0, 300.0])
-    with ScriptedPeer(sphere_answers(centre, 11.5, {2: 'Error(2, 1006, "PtMeas", "Surface not found")'})) as peer:
-        with IppCMM(peer.url) as cmm:
-            m = cmm.measure_balls({"B1": BallTarget((101.0, 199.0, 300.5), 10.0)})
+    with ScriptedPeer(sphere_answers(centre, 11.5, {2: 'Error(2, 1006, "PtMeas", "Surface not found")'})) as peer, IppCMM(peer.url) as cmm:
+        m = cmm.measure_balls({"B1": BallTarget((101.0, 199.0, 300.5), 10.0)})
     np.testing.assert_allclose(m.balls["B1"], centre, atol=1e-5)
     assert m.fits["B1"].points == 5 and abs(m.fits["B1"].radius - 11.5) < 1e-5
     sent = commands(peer)
@@ -199,30 +198,28 @@ def test_a_repairable_error_is_cleared_and_the_point_retried() -> None:
 
 def test_a_point_that_fails_twice_makes_the_ball_missing() -> None:
     error = 'Error(2, 1006, "PtMeas", "Surface not found")'
-    with ScriptedPeer(sphere_answers(np.zeros(3), 11.5, {1: error, 2: error})) as peer:
-        with IppCMM(peer.url) as cmm:
-            m = cmm.measure_balls({"P1": BallTarget((0.0, 0.0, 0.0), 10.0)})
+    with ScriptedPeer(sphere_answers(np.zeros(3), 11.5, {1: error, 2: error})) as peer, IppCMM(peer.url) as cmm:
+        m = cmm.measure_balls({"P1": BallTarget((0.0, 0.0, 0.0), 10.0)})
     assert m.missing == ("P1",) and "failed twice" in m.extra["missing.P1"]
     assert commands(peer)[-1] == "EndSession()"
 
 
 def test_severity_3_stops_the_measurement_and_names_number_method_text() -> None:
     failures = {3: 'Error(3, 2504, "PtMeas", "Collision")'}
-    with ScriptedPeer(sphere_answers(np.zeros(3), 11.5, failures)) as peer:
-        with IppCMM(peer.url) as cmm:
-            with pytest.raises(CMMServerError, match="2504.*PtMeas: Collision"):
-                cmm.measure_balls({"P1": BallTarget((0.0, 0.0, 0.0), 10.0)})
-            assert not cmm.available and "2504" in cmm.unavailable_reason
-            with pytest.raises(CMMError, match="2504"):  # the machine needs its user: no retry, no reconnect
-                cmm.measure_balls({"P1": BallTarget((0.0, 0.0, 0.0), 10.0)})
+    with ScriptedPeer(sphere_answers(np.zeros(3), 11.5, failures)) as peer, IppCMM(peer.url) as cmm:
+        with pytest.raises(CMMServerError, match=r"2504.*PtMeas: Collision"):
+            cmm.measure_balls({"P1": BallTarget((0.0, 0.0, 0.0), 10.0)})
+        assert not cmm.available and "2504" in cmm.unavailable_reason
+        with pytest.raises(CMMError, match="2504"):  # the machine needs its user: no retry, no reconnect
+            cmm.measure_balls({"P1": BallTarget((0.0, 0.0, 0.0), 10.0)})
     sent = commands(peer)
     assert sum(c.startswith("PtMeas") for c in sent) == 3
     assert sent[-2:] == ["ClearAllErrors()", "EndSession()"]
 
 
 def test_a_poor_fit_is_probed_once_more_then_missing() -> None:
-    with ScriptedPeer(sphere_answers(np.zeros(3), 12.5, {})) as peer:  # the radius does not fit ball + tip
-        with IppCMM(peer.url) as cmm:
-            m = cmm.measure_balls({"P1": BallTarget((0.0, 0.0, 0.0), 10.0)})
+    poor = sphere_answers(np.zeros(3), 12.5, {})  # the radius does not fit ball + tip
+    with ScriptedPeer(poor) as peer, IppCMM(peer.url) as cmm:
+        m = cmm.measure_balls({"P1": BallTarget((0.0, 0.0, 0.0), 10.0)})
     assert m.missing == ("P1",) and "poor fit" in m.extra["missing.P1"]
     assert sum(c.startswith("PtMeas") for c in commands(peer)) == 10

@@ -54,7 +54,7 @@ def test_one_surface_not_found_is_cleared_and_the_point_retried(server: IppServe
 
 def test_a_collision_stops_and_the_session_still_ends(server: IppServer) -> None:
     server.inject(collision=1)
-    with IppCMM(server.url) as cmm, pytest.raises(CMMServerError, match="2504.*Collision"):
+    with IppCMM(server.url) as cmm, pytest.raises(CMMServerError, match=r"2504.*Collision"):
         cmm.measure_balls(rough(), wide=True)
     assert server.violations == {} and server.stats.sessions_ended == 1
     assert server.stats.methods["PtMeas"] == 1

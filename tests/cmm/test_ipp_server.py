@@ -159,8 +159,8 @@ def test_the_reported_point_is_the_tip_centre_on_the_true_ball(wire: Wire) -> No
     wire.ask("00014 GoTo(X(100), Y(80), Z(80))", 2)
     normal = np.array([0.0, 0.6, 0.8])
     nominal = BALL + 10.0 * normal + np.array([0.0, 0.0, 2.0])  # the ball sits 2 mm lower than nominal
-    ack, data, done = wire.ask(f"00020 PtMeas(X({nominal[0]}), Y({nominal[1]}), Z({nominal[2]}), "
-                               f"IJK({normal[0]}, {normal[1]}, {normal[2]}))", 3)
+    _, data, _ = wire.ask(f"00020 PtMeas(X({nominal[0]}), Y({nominal[1]}), Z({nominal[2]}), "
+                          f"IJK({normal[0]}, {normal[1]}, {normal[2]}))", 3)
     values = [float(v.split("(")[1].rstrip(")")) for v in data[8:].split(", ")]
     assert np.linalg.norm(np.array(values[:3]) - BALL) == pytest.approx(11.5, abs=1e-6)
     assert values[3] == 1.5
