@@ -12,7 +12,7 @@ import pytest
 
 from drivers.cmm import BallTarget, IppCMM, IppSession, IppSettings, parse_ipp_url
 from drivers.errors import CMMError, CMMProtocolError, CMMServerError, CMMTimeout
-from tests.cmm.wire import ScriptedPeer, session_answers
+from tests.cmm.wire import Responder, ScriptedPeer, session_answers
 
 SESSION = ["StartSession()", "ClearAllErrors()", "IsHomed()", "EnumTools()", 'ChangeTool("Probe1")',
            "SetCoordSystem(MachineCsy)", "OnPtMeasReport(X(), Y(), Z(), IJK(), ER())"]
@@ -164,7 +164,7 @@ def test_homing_only_when_allowed_and_a_named_tool() -> None:
         IppCMM(peer.url, IppSettings(tool="Probe9"))
 
 
-def sphere_answers(centre: np.ndarray, reach: float, failures: dict[int, str]) -> session_answers:
+def sphere_answers(centre: np.ndarray, reach: float, failures: dict[int, str]) -> Responder:
     """PtMeas answered with the tip centre on a sphere of radius `reach` (ball + tip), ER(1.5);
     `failures`: PtMeas number -> the literal error line that it gets instead."""
     count = [0]
