@@ -24,7 +24,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -181,8 +181,10 @@ class IppCMM:
                            "from --cmm-frame and the registration)")
         return self.measure_balls(self._targets, self._wide)
 
-    def measure_balls(self, targets: Mapping[str, BallTarget], wide: bool = False) -> CMMMeasurement:
-        """Probe and fit every ball of `targets` (CMM frame, mm); missing balls are listed, not raised."""
+    def measure_balls(self, targets: Mapping[str, BallTarget], wide: bool = False,
+                      on_ball: Callable[[str], None] | None = None) -> CMMMeasurement:
+        """Probe and fit every ball of `targets` (CMM frame, mm); missing balls are listed, not raised.
+        `on_ball(id)` is called after each ball (a progress bar)."""
         if self.needs_user:
             raise CMMError(self.needs_user)
         if self.session.broken:
@@ -206,6 +208,8 @@ class IppCMM:
                     logger.warning("I++ CMM: ball %s missing: %s", ball_id, why)
                 else:
                     balls[ball_id], fits[ball_id], status[ball_id] = fit.centre, fit, "OK"
+                if on_ball is not None:
+                    on_ball(ball_id)
         except CMMServerError as error:
             if error.severity >= 3:
                 self.needs_user = str(error)

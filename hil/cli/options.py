@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.cmm import IppSettings
 from kinematics import default_geometry_path
 
 _NEGATIVE_VALUE = re.compile(r"^-(\d|\.\d)")
@@ -90,3 +91,29 @@ def join_negative_values(argv: Sequence[str], options: set[str]) -> list[str]:
             out.append(items[i])
             i += 1
     return out
+
+
+def add_ipp(parser: argparse.ArgumentParser) -> None:
+    """The options of an I++ DME CMM (--cmm ipp://HOST:PORT): tool, homing, ball radius, points per ball."""
+    group = parser.add_argument_group("I++ DME CMM (--cmm ipp://HOST:PORT)")
+    group.add_argument("--cmm-tool", default=None, metavar="NAME",
+                       help="the probe to use, as the CMM's EnumTools names it (default: the first that is not "
+                            "NoTool or RefTool)")
+    group.add_argument("--cmm-home", action="store_true",
+                       help="let stewart home the CMM when it is not homed (the machine then moves on its own; "
+                            "default: stop and ask)")
+    group.add_argument("--cmm-points", type=int, default=IppSettings.points, metavar="N",
+                       help=f"points probed per ball: the pole and N-1 around it (default {IppSettings.points}, "
+                            "at least 4)")
+    group.add_argument("--cmm-ball-radius", type=float, default=IppSettings.ball_radius_mm, metavar="MM",
+                       help=f"tooling ball radius in mm (default {IppSettings.ball_radius_mm:g})")
+
+
+def ipp_settings(args: argparse.Namespace, parser_error: Any) -> IppSettings:
+    """IppSettings from the options of add_ipp; a usage error for values out of range."""
+    if args.cmm_points < 4:
+        parser_error("--cmm-points must be 4 or more: a sphere has four unknowns")
+    if not (np.isfinite(args.cmm_ball_radius) and args.cmm_ball_radius > 0):
+        parser_error("--cmm-ball-radius must be a positive number of mm")
+    return IppSettings(tool=args.cmm_tool, home=args.cmm_home, points=args.cmm_points,
+                       ball_radius_mm=args.cmm_ball_radius)
