@@ -1,6 +1,8 @@
 """The calibration campaign: register the CMM, then move, settle, average, measure and record at every pose.
 
-`run_campaign` drives a running `Controller` and a `drivers.cmm.serial_cmm.CMM`; every sample goes to the MCAP log as a
+`run_campaign` drives a running `Controller` and a CMM (`drivers.cmm.AnyCMM`: the serial CMM reports centres; the
+I++ CMM is aimed at the balls predicted from `--cmm-frame`, then from the registration and the commanded pose,
+and probes and fits them itself); every sample goes to the MCAP log as a
 `stewart.CalibrationSample` (see hil.log.format) the moment it is taken, so a killed run keeps it. A failed CMM
 measurement is retried, then the pose is skipped with the reason logged; an unreachable pose is refused and
 skipped. A host stall of the loop during a pose's settle or measurement does not end the campaign: the
@@ -23,12 +25,12 @@ from numpy.typing import NDArray
 
 from calibration import FrameFit, cmm_to_base, fit_pose
 from calibration.errors import CalibrationError
-from drivers.cmm import CMM, CMMMeasurement
+from drivers.cmm import AnyCMM, CMMMeasurement
 from drivers.errors import CMMError, DriverError
 from hil.log import QueuedLog
 from hil.log import format as fmt
 from hil.loop import Controller, ControllerError, Logger, State
-from kinematics import Geometry, LimitError, Pose, Poses, pose_to_display
+from kinematics import Geometry, LimitError, Pose, Poses, pose_to_display, transform_points
 
 Progress = Callable[[int, str], None]  # (poses done so far, status text)
 
@@ -53,6 +55,10 @@ class CampaignConfig:
     reset_pause_s: float = 0.5
     fault_resets: int = 0  # device faults the campaign may reset on its own, retrying the pose; 0 on a real rig
     max_pose_repeats: int = 10  # a pose whose measurement host stalls spoil more often than this is skipped
+    # A probing (I++) CMM must be told where the balls are: a rough pose of the base frame in the CMM frame
+    # (mm, rad), or rough CMM-frame centres of the base balls by id; from the registration on, it is predicted.
+    cmm_frame_guess: tuple[float, ...] | None = None
+    cmm_base_guess: tuple[tuple[str, tuple[float, float, float]], ...] = ()
 
     def slowed(self, factor: float) -> CampaignConfig:
         """The timeouts `factor` times longer, for a slow machine (ControllerConfig.slowed)."""
@@ -84,24 +90,77 @@ def ball_array(measured: dict[str, NDArray[np.float64]], prefix: str, count: int
     return points, found
 
 
-def register_cmm(cmm: CMM, geometry: Geometry, config: CampaignConfig, log: Logger | None = None) -> FrameFit:
-    """The base frame in the CMM frame, from the base tooling balls averaged over a few measurements."""
+def _ids(prefix: str, points: NDArray[np.float64]) -> dict[str, NDArray[np.float64]]:
+    return {f"{prefix}{k + 1}": p for k, p in enumerate(points)}
+
+
+def base_guess(geometry: Geometry, config: CampaignConfig) -> dict[str, NDArray[np.float64]]:
+    """Rough CMM-frame centres of the base balls (mm), from --cmm-frame: for a probing CMM's first look."""
+    if config.cmm_base_guess:
+        return {k: np.array(v, dtype=np.float64) for k, v in config.cmm_base_guess}
+    if config.cmm_frame_guess is None:
+        raise CampaignError("an I++ CMM probes points, so it must know roughly where the base balls are. Fix: give "
+                            "--cmm-frame x,y,z,roll,pitch,yaw (the base frame in the CMM frame, mm and degrees, "
+                            "good to a few mm) or --cmm-frame BASE_BALLS.toml (their rough centres)")
+    return _ids("B", transform_points(np.array(config.cmm_frame_guess), geometry.balls_base))
+
+
+def _ball_sigma(measurement: CMMMeasurement, ids: list[str], config: CampaignConfig) -> float:
+    """The 1-sigma per coordinate of these balls: the sphere fits' when the CMM probed them, else the config's."""
+    sigma = measurement.centre_sigma_mm(ids)
+    return config.ball_sigma_mm if sigma is None else sigma
+
+
+def log_measurement(log: Logger | None, measurement: CMMMeasurement, pose_id: int) -> None:
+    """/cmm/balls (centres, and the sphere fits of a probing CMM) and /cmm/points (its every PtMeas)."""
+    if log is None:
+        return
+    now = time.time_ns()
+    balls: dict[str, object] = {"t_ns": time.monotonic_ns(), "pose_id": pose_id, "frame": "cmm",
+                                "balls_mm": {k: v.tolist() for k, v in measurement.balls.items()}}
+    if measurement.fits:
+        balls["fits"] = {k: {"radius_mm": f.radius, "rms_mm": f.rms, "sigma_mm": f.sigma.tolist(), "points": f.points}
+                         for k, f in measurement.fits.items()}
+    log.log(fmt.TOPIC_CMM_BALLS, balls, now)
+    if measurement.probes:
+        points = [{"ball": p.ball, "t_ns": p.t_ns, "nominal_mm": p.nominal.tolist(), "normal": p.normal.tolist(),
+                   "point_mm": None if p.point is None else p.point.tolist(), "tip_radius_mm": p.tip_radius_mm,
+                   "outcome": p.outcome} for p in measurement.probes]
+        log.log(fmt.TOPIC_CMM_POINTS, {"t_ns": time.monotonic_ns(), "pose_id": pose_id, "frame": "cmm",
+                                       "points": points}, now)
+
+
+def register_cmm(cmm: AnyCMM, geometry: Geometry, config: CampaignConfig, log: Logger | None = None) -> FrameFit:
+    """The base frame in the CMM frame, from the base tooling balls averaged over a few measurements.
+
+    A probing (I++) CMM is aimed at the rough guess first (with a wide search), then at the balls predicted
+    from that first registration."""
     count = len(geometry.balls_base)
+    aim = getattr(cmm, "aim", None)
+    if aim is not None:
+        aim(base_guess(geometry, config), wide=True)
     samples = []
-    for _ in range(config.registration_measurements):
+    sigmas = []
+    for k in range(config.registration_measurements):
         try:
             measurement = cmm.measure()
         except CMMError as error:
             raise CampaignError(f"the CMM could not register its frame: {error}. Fix: check that the CMM is on, "
                                 "connected and sees the base tooling balls") from error
+        log_measurement(log, measurement, -1)
         points, found = ball_array(measurement.base_balls(), "B", count)
         if found.sum() < 3:
             raise CampaignError(f"the CMM saw only {int(found.sum())} of {count} base tooling balls; at least 3 are "
-                                "needed to register the CMM frame. Fix: clear the line of sight to the base balls")
+                                "needed to register the CMM frame. Fix: clear the line of sight to the base balls"
+                                f"{' (and check --cmm-frame)' if aim is not None else ''}")
         samples.append(np.where(found[:, None], points, np.nan))
+        sigmas.append(_ball_sigma(measurement, list(measurement.base_balls()), config))
+        if aim is not None and k == 0:
+            first = fit_pose(geometry.balls_base[found], points[found], sigmas[0])
+            aim(_ids("B", transform_points(first.pose, geometry.balls_base)))
     mean = np.nanmean(np.array(samples), axis=0)
     seen = ~np.isnan(mean[:, 0])
-    sigma = config.ball_sigma_mm / np.sqrt(config.registration_measurements)
+    sigma = float(np.sqrt(np.mean(np.square(sigmas)))) / np.sqrt(config.registration_measurements)
     fit = fit_pose(geometry.balls_base[seen], mean[seen], sigma)
     if log is not None:
         log.event(f"CMM registered from {int(seen.sum())} base balls: base frame in CMM frame "
@@ -111,23 +170,31 @@ def register_cmm(cmm: CMM, geometry: Geometry, config: CampaignConfig, log: Logg
 
 def fit_platform(geometry: Geometry, measurement: CMMMeasurement, registration: FrameFit,
                  sigma_mm: float) -> tuple[FrameFit, NDArray[np.float64]]:
-    """Platform pose in the base frame from the measured platform balls; also the balls in the base frame."""
+    """Platform pose in the base frame from the measured platform balls; also the balls in the base frame.
+    `sigma_mm` is the balls' 1-sigma per coordinate, unless the CMM's sphere fits give their own."""
     count = len(geometry.balls_platform)
     points, found = ball_array(measurement.platform_balls(), "P", count)
     if found.sum() < 3:
         raise CMMError(f"only {int(found.sum())} of {count} platform balls measured; 3 or more are needed")
     in_base = np.full_like(points, np.nan)
     in_base[found] = cmm_to_base(registration, points[found])
-    return fit_pose(geometry.balls_platform[found], in_base[found], sigma_mm), in_base
+    sigma = measurement.centre_sigma_mm(list(measurement.platform_balls()))
+    return fit_pose(geometry.balls_platform[found], in_base[found], sigma_mm if sigma is None else sigma), in_base
 
 
-def measure_pose(controller: Controller, cmm: CMM, registration: FrameFit, config: CampaignConfig,
-                 log: Logger | None, pose_id: int) -> tuple[FrameFit, NDArray[np.float64], CMMMeasurement]:
-    """One CMM measurement of the platform, retried up to `cmm_tries`; logs balls and the fitted pose."""
+def measure_pose(controller: Controller, cmm: AnyCMM, registration: FrameFit, config: CampaignConfig,
+                 log: Logger | None, pose_id: int, target: Pose | None = None
+                 ) -> tuple[FrameFit, NDArray[np.float64], CMMMeasurement]:
+    """One CMM measurement of the platform, retried up to `cmm_tries`; logs balls and the fitted pose.
+    A probing CMM is aimed at the platform balls predicted from the commanded `target` and the registration."""
+    aim = getattr(cmm, "aim", None)
+    if aim is not None and target is not None:
+        aim(_ids("P", transform_points(registration.pose, transform_points(target, controller.geometry.balls_platform))))
     error: Exception | None = None
     for attempt in range(1, config.cmm_tries + 1):
         try:
             measurement = cmm.measure()
+            log_measurement(log, measurement, pose_id)
             fit, balls = fit_platform(controller.geometry, measurement, registration, config.ball_sigma_mm)
         except CMMError as exc:
             error = exc
@@ -137,14 +204,12 @@ def measure_pose(controller: Controller, cmm: CMM, registration: FrameFit, confi
             continue
         if log is not None:
             now = time.time_ns()
-            log.log(fmt.TOPIC_CMM_BALLS, {"t_ns": time.monotonic_ns(), "pose_id": pose_id, "frame": "cmm",
-                                          "balls_mm": {k: v.tolist() for k, v in measurement.balls.items()}}, now)
             log.log(fmt.TOPIC_CMM_POSE, fmt.pose_in_frame(fit.pose, now), now)
         return fit, balls, measurement
     raise CMMError(f"pose {pose_id}: {config.cmm_tries} CMM measurements failed; last: {error}")
 
 
-def run_campaign(controller: Controller, cmm: CMM, registration: FrameFit, poses: Poses, pose_ids: Sequence[int],
+def run_campaign(controller: Controller, cmm: AnyCMM, registration: FrameFit, poses: Poses, pose_ids: Sequence[int],
                  log: Logger | None, config: CampaignConfig | None = None, progress: Progress | None = None,
                  stop: threading.Event | None = None) -> CampaignResult:
     """Visit every pose in order and record a calibration sample at each; the controller must be ENABLED."""
@@ -204,7 +269,7 @@ def run_campaign(controller: Controller, cmm: CMM, registration: FrameFit, poses
     return result
 
 
-def _visit(controller: Controller, cmm: CMM, registration: FrameFit, target: Pose, pose_id: int,
+def _visit(controller: Controller, cmm: AnyCMM, registration: FrameFit, target: Pose, pose_id: int,
            log: Logger | None, config: CampaignConfig, result: CampaignResult
            ) -> tuple[FrameFit, NDArray[np.float64], NDArray[np.float64]] | str:
     """Move, settle, measure one pose: (fit, mean readings, balls), or the reason it was skipped.
@@ -219,7 +284,7 @@ def _visit(controller: Controller, cmm: CMM, registration: FrameFit, target: Pos
         stalls = controller.wait_settled(config.settle_timeout_s)  # a settle window after the last stall
         controller.begin_average()  # the readings are averaged over the CMM's own measuring time
         try:
-            fit, balls, _ = measure_pose(controller, cmm, registration, config, log, pose_id)
+            fit, balls, _ = measure_pose(controller, cmm, registration, config, log, pose_id, target)
         except (CMMError, CalibrationError) as exc:  # no or unusable balls: the pose is skipped
             controller.end_average(0)
             return str(exc)

@@ -29,7 +29,7 @@ from drivers.can.network import enlarge_receive_buffer
 from drivers.canopen import LegNetwork
 from drivers.canopen import protocol as cp
 from drivers.canopen.rig import load_rig
-from drivers.cmm import CMM
+from drivers.cmm import AnyCMM, IppSettings, open_cmm
 
 logger = logging.getLogger(__name__)
 PR_SET_PDEATHSIG = 1
@@ -57,6 +57,7 @@ class Endpoints:
     cmm_port: str
     bus_options: tuple[tuple[str, Any], ...] = ()  # extra python-can Bus keyword arguments
     rig: str | None = None  # the rig file (node ids, device files); None: our own legs (drivers/canopen/eds/)
+    ipp: IppSettings | None = None  # how to measure when cmm_port is an I++ server (ipp://HOST:PORT)
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> Endpoints:
@@ -68,7 +69,7 @@ class Endpoints:
 
 @contextlib.contextmanager
 def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0,
-                  time_scale: float = 1.0) -> Iterator[tuple[can.BusABC, LegNetwork, CMM]]:
+                  time_scale: float = 1.0) -> Iterator[tuple[can.BusABC, LegNetwork, AnyCMM]]:
     """Open the bus, start the leg network (nodes OPERATIONAL) and open the CMM; closes all on exit.
 
     `time_scale`: the start-up waits (NMT states, SDO answers) and the drives' watchdog that many times
@@ -90,7 +91,7 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0,
     enlarge_receive_buffer(bus)  # SocketCAN: frames wait through a host pause instead of being dropped
     try:
         # retries=0: the campaign retries a failed measurement itself (CampaignConfig.cmm_tries)
-        with LegNetwork(bus, rig=rig) as legs, CMM(endpoints.cmm_port, timeout_s=cmm_timeout_s, retries=0) as cmm:
+        with LegNetwork(bus, rig=rig) as legs, open_cmm(endpoints.cmm_port, cmm_timeout_s, 0, endpoints.ipp) as cmm:
             # PDO layouts are configured and checked by SDO before any PDO flows (docs/can-protocol.md,
             # "Bringing your own devices"): a mismatch stops here with one line per object.
             legs.set_sdo_timeout(SDO_TIMEOUT_S * time_scale)

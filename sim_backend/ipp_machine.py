@@ -25,7 +25,7 @@ class ProbeConfig:
 
     ball_radius_mm: float = 10.0
     tip_radius_mm: float = 1.5
-    noise_mm: float = 0.0003  # sub-micrometre, as a good bridge CMM probes
+    noise_mm: float = 0.0008  # sub-micrometre, as a good bridge CMM probes
     probe_time_s: float = 0.0
     tools: tuple[str, ...] = ("RefTool", "Probe1")
     homed: bool = True

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import threading
 import time
@@ -33,11 +34,16 @@ from drivers.canopen import protocol as cp
 from drivers.canopen.pdo_layout import DeviceFileError
 from drivers.canopen.rig import RigFileError, default_rig, load_rig
 from sim_backend.cmm_server import CMMServer
+from sim_backend.ipp_machine import ProbeConfig
+from sim_backend.ipp_server import IppServer
 from sim_backend.nodes import Frame, LegNodes
 from sim_backend.plant import Plant, PlantConfig
 from sim_backend.transports import BusLink, CallbackStation, Hub, SlcanPtyLink
 
 TRANSPORTS = ("virtual", "slcan", "socketcan")
+CMM_KINDS = ("serial", "ipp")  # the serial CMM on a pty, or an I++ DME server on a loopback TCP port
+GUESS_SHIFT_MM = 2.0  # how far off the sim's rough CMM frame (the "tape measure" guess) is, at most, per axis
+GUESS_TILT_RAD = math.radians(0.05)
 
 
 class SimError(RuntimeError):
@@ -59,6 +65,8 @@ class SimConfig:
     tick_s: float = 0.005
     rig_path: str | None = None  # the rig file whose devices the sim impersonates (default: ours)
     encoder_device: str | None = None  # or: one device file for all six encoders (node ids 1..6)
+    cmm: str = "serial"  # one of CMM_KINDS
+    probe: ProbeConfig = field(default_factory=ProbeConfig)  # the I++ CMM's ball, tip, noise, probing time
 
 
 class Simulator:
@@ -79,7 +87,12 @@ class Simulator:
         self.nodes = LegNodes(self.plant, self._from_nodes, rig=rig)
         self._node_station = CallbackStation("nodes", self.nodes.deliver)
         self.hub.attach(self._node_station)
+        if self.config.cmm not in CMM_KINDS:
+            raise SimError(f"unknown CMM kind {self.config.cmm!r}; choose one of {', '.join(CMM_KINDS)}")
         self.cmm = CMMServer(self._measure_balls, self.config.plant.cmm_time_s, f"SIMCMM,{self.config.seed}")
+        self.ipp: IppServer | None = None
+        if self.config.cmm == "ipp":
+            self.ipp = IppServer(self.true_balls, self.config.probe, self.config.seed)
         self.bus: can.BusABC | None = None
         self.links: list[BusLink | SlcanPtyLink] = []
         self._stop = threading.Event()
@@ -116,6 +129,8 @@ class Simulator:
             self.hub.attach(link)
             link.start()
         self.cmm.start()
+        if self.ipp is not None:
+            self.ipp.start()
         self.nodes.boot()
         self._stop.clear()
         self._timer = threading.Thread(target=self._run_timer, name="sim-timer", daemon=True)
@@ -134,6 +149,8 @@ class Simulator:
             link.stop()
         self.links = []
         self.cmm.stop()
+        if self.ipp is not None:
+            self.ipp.stop()
         if self.bus is not None:
             self.bus.shutdown()
             self.bus = None
@@ -177,11 +194,22 @@ class Simulator:
             ports, channel = [], self.config.channel
         return {
             "can_interface": self.config.transport, "can_channel": channel, "can_bitrate": self.config.bitrate,
-            "cmm_port": self.cmm.port, "can_channels": ports or [channel], "transport": self.config.transport,
+            "cmm_port": self.ipp.url if self.ipp is not None else self.cmm.port,
+            "cmm_frame_guess": self.cmm_frame_guess(), "can_channels": ports or [channel],
+            "transport": self.config.transport,
             "seed": self.config.seed, "pid": os.getpid(), "truth": self.config.truth_path,
             "ball_ids": [f"P{k + 1}" for k in range(len(self.nominal.balls_platform))]
             + [f"B{k + 1}" for k in range(len(self.nominal.balls_base))],
         }
+
+    def cmm_frame_guess(self) -> list[float]:
+        """A rough pose of the base frame in the CMM frame (mm, degrees), as a user would measure it with a tape:
+        the hidden one off by up to GUESS_SHIFT_MM and GUESS_TILT_RAD per axis (seeded)."""
+        rng = np.random.default_rng(self.config.seed + 1)
+        rpy = kinematics.euler_from_matrices(self.plant.cmm_rotation[None])[0]
+        shift = self.plant.cmm_translation + rng.uniform(-GUESS_SHIFT_MM, GUESS_SHIFT_MM, 3)
+        turn = rpy + rng.uniform(-GUESS_TILT_RAD, GUESS_TILT_RAD, 3)
+        return [float(v) for v in shift] + [math.degrees(float(v)) for v in turn]
 
     def write_endpoints(self, path: str | os.PathLike[str]) -> None:
         """Write `endpoints()` as JSON, atomically."""
@@ -247,6 +275,22 @@ class Simulator:
         for node_id in self.nodes.nodes:
             self.nodes.set_heartbeat_silent(node_id, False)
         self.cmm.inject(corrupt=0, truncate=0, garbage=0, overlong=0, notfound=0, delay_s=0.0)
+        if self.ipp is not None:
+            self.ipp.inject(surface_not_found=0, collision=0, drop=0)
+
+    def ipp_fault(self, **faults: int) -> None:
+        """The I++ CMM's next PtMeas fail: surface_not_found=N (1006), collision=N (2504), drop=N (connection)."""
+        if self.ipp is None:
+            raise ValueError("the simulator runs the serial CMM; start it with --cmm ipp for I++ faults")
+        self.ipp.inject(**faults)
+
+    def ipp_stats(self) -> dict[str, Any]:
+        """What the I++ server saw: violations and errors by number, points, sessions ended, connections."""
+        if self.ipp is None:
+            raise ValueError("the simulator runs the serial CMM, not I++")
+        return {"violations": dict(self.ipp.violations), "errors": dict(self.ipp.errors),
+                "points": self.ipp.stats.points, "sessions_ended": self.ipp.stats.sessions_ended,
+                "connections": self.ipp.connections}
 
     def cmm_fault(self, **faults: float) -> None:
         """Spoil the next CMM answers: corrupt=N, truncate=N, garbage=N, overlong=N, notfound=N, delay_s=S."""
@@ -259,7 +303,8 @@ class Simulator:
 
 CONTROL_CALLS = frozenset({
     "drop_encoder", "freeze_encoder", "encoder_alarm", "stop_heartbeat", "send_emcy", "stick_leg", "cmm_fault",
-    "clear_faults", "true_pose", "true_readings", "true_balls", "endpoints", "cmm_measurements",
+    "clear_faults", "true_pose", "true_readings", "true_balls", "endpoints", "cmm_measurements", "ipp_fault",
+    "ipp_stats",
 })
 
 

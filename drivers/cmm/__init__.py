@@ -12,6 +12,8 @@ from drivers.cmm.measurement import CMMMeasurement, ProbeRecord
 from drivers.cmm.serial_cmm import CMM
 from drivers.cmm.sphere_fit import SphereFit, SphereFitError, fit_sphere, probe_plan
 
+AnyCMM = CMM | IppCMM  # what the campaign drives: both report ball centres by id from measure()
+
 
 def is_ipp(port: str) -> bool:
     """True when `port` is an I++ DME URL (ipp://HOST:PORT)."""
@@ -19,7 +21,7 @@ def is_ipp(port: str) -> bool:
 
 
 def open_cmm(port: str, timeout_s: float = 5.0, retries: int = 1,
-             ipp: IppSettings | None = None) -> CMM | IppCMM:
+             ipp: IppSettings | None = None) -> AnyCMM:
     """The CMM driver for `port`: IppCMM for ipp://HOST:PORT (with `ipp` settings), else the serial CMM."""
     if is_ipp(port):
         return IppCMM(port, ipp or IppSettings())
@@ -27,6 +29,6 @@ def open_cmm(port: str, timeout_s: float = 5.0, retries: int = 1,
 
 
 __all__ = [
-    "CMM", "BallTarget", "CMMMeasurement", "IppCMM", "IppSession", "IppSettings", "ProbeRecord", "SphereFit",
+    "CMM", "AnyCMM", "BallTarget", "CMMMeasurement", "IppCMM", "IppSession", "IppSettings", "ProbeRecord", "SphereFit",
     "SphereFitError", "fit_sphere", "is_ipp", "open_cmm", "parse_ipp_url", "probe_plan", "read_balls_file",
 ]

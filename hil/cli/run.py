@@ -2,6 +2,8 @@
 
     stewart run --poses POSES.csv [--geometry G] (--sim | --can-interface I --can-channel C --cmm PORT) -o RUN.mcap
     stewart run --resume RUN.mcap [...]          # continue an interrupted campaign
+    stewart run --cmm ipp://HOST:PORT --cmm-frame x,y,z,roll,pitch,yaw [--cmm-tool NAME] [--cmm-home] ...
+    stewart run --sim --sim-cmm ipp ...          # the simulator's CMM as an I++ DME server
 
 The log is never replaced unasked: an existing -o file needs --resume (continue it) or --force (replace it).
 """
@@ -17,9 +19,20 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from drivers.canopen import protocol as cp
+from drivers.cmm import read_balls_file
 from hil.campaign import CampaignConfig
-from hil.cli.options import add_force, add_geometry, add_live, add_progress
+from hil.cli.options import (
+    add_force,
+    add_geometry,
+    add_ipp,
+    add_live,
+    add_progress,
+    ipp_settings,
+    six_numbers,
+)
 from hil.cli.outputs import OutputPlan
 from hil.log import format as fmt
 from hil.loop import ControllerConfig
@@ -28,6 +41,7 @@ from hil.run import DEFAULT_POSES, check_plan, load_plan, plan_from_log, run_ses
 from hil.session import Endpoints, SimProcess
 from hil.view import SCENE_RATE_HZ, open_live_view
 from kinematics import load_geometry
+from sim_backend import CMM_KINDS
 
 
 def add_subparser(subparsers: Any) -> None:
@@ -46,7 +60,14 @@ def add_subparser(subparsers: Any) -> None:
     target.add_argument("--can-interface", help="python-can interface (slcan, socketcan, pcan, kvaser, ...)")
     target.add_argument("--can-channel", help="python-can channel (/dev/ttyACM0, can0, ...)")
     target.add_argument("--can-bitrate", type=int, default=cp.BITRATE, help="CAN bit rate (default 1000000)")
-    target.add_argument("--cmm", help="CMM port or pyserial URL (/dev/ttyUSB0, socket://host:port, spy://...)")
+    target.add_argument("--cmm", help="CMM port or pyserial URL (/dev/ttyUSB0, socket://host:port, spy://...), or "
+                                      "an I++ DME server: ipp://HOST:PORT (?log=WIRE.txt writes the wire transcript)")
+    target.add_argument("--sim-cmm", choices=CMM_KINDS, default="serial",
+                        help="with --sim: the simulator's CMM, serial (default) or ipp (an I++ DME server)")
+    target.add_argument("--cmm-frame", metavar="x,y,z,roll,pitch,yaw|BALLS.toml",
+                        help="I++ CMM: where the base is, roughly (a few mm): the base frame in the CMM frame in mm "
+                             "and degrees, or a balls file of the base balls' rough CMM-frame centres (ids B1..); "
+                             "with --sim the simulator's own rough guess is the default")
     target.add_argument("--rig", help="rig file: each leg's encoder and drive node id and device file (EDS/DCF), "
                                       "checked at start-up; with --sim the simulator impersonates those devices "
                                       "(default: our own legs)")
@@ -81,10 +102,25 @@ def add_subparser(subparsers: Any) -> None:
                              "they are ridden through")
     parser.add_argument("--scene-rate", type=float, default=SCENE_RATE_HZ,
                         help=f"rate of the 3D scene on /scene in Hz (default {SCENE_RATE_HZ:g}; 0 = none)")
+    add_ipp(parser)
     add_live(parser)
     add_force(parser)
     add_progress(parser)
     parser.set_defaults(run=run_command, error=parser.error)
+
+
+def cmm_guess(text: str | None, parser_error: Any) -> dict[str, Any]:
+    """CampaignConfig fields from --cmm-frame: six numbers (mm, degrees) or a balls file of the base balls."""
+    if text is None:
+        return {}
+    if text.endswith(".toml"):
+        balls = read_balls_file(text)
+        return {"cmm_base_guess": tuple((k, b.centre) for k, b in balls.items())}
+    try:
+        values = six_numbers(text)
+    except argparse.ArgumentTypeError as exc:
+        parser_error(f"--cmm-frame: {exc} (x,y,z in mm, roll,pitch,yaw in degrees), or a BALLS.toml")
+    return {"cmm_frame_guess": (*values[:3], *np.radians(values[3:]).tolist())}
 
 
 def run_command(args: argparse.Namespace) -> int:
@@ -104,6 +140,8 @@ def run_command(args: argparse.Namespace) -> int:
     if not 0.0 < args.max_stalled_fraction <= 1.0:
         parser_error("--max-stalled-fraction must be within (0, 1]")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    ipp = ipp_settings(args, parser_error)
+    guess = cmm_guess(args.cmm_frame, parser_error)
     plan = OutputPlan().read(args.geometry, args.poses, args.rig).write(args.sim_truth, "simulator's true geometry")
     if args.output and (args.resume is None or Path(args.output).resolve() != Path(args.resume).resolve()):
         plan.read(args.resume).write(args.output, "campaign log")
@@ -121,17 +159,20 @@ def run_command(args: argparse.Namespace) -> int:
     with contextlib.ExitStack() as stack:
         live = stack.enter_context(open_live_view(args.live_host, args.live))
         if args.sim:
-            endpoints = stack.enter_context(SimProcess(seed=args.sim_seed, truth=args.sim_truth,
-                                                       geometry=args.geometry,
-                                                       extra_args=("--realtime", str(args.realtime),
-                                                                   *(("--rig", args.rig) if args.rig else ()))))
-            endpoints = dataclasses.replace(endpoints, rig=args.rig)
+            sim = SimProcess(seed=args.sim_seed, truth=args.sim_truth, geometry=args.geometry,
+                             extra_args=("--realtime", str(args.realtime), "--cmm", args.sim_cmm,
+                                         *(("--rig", args.rig) if args.rig else ())))
+            endpoints = dataclasses.replace(stack.enter_context(sim), rig=args.rig, ipp=ipp)
+            if args.sim_cmm == "ipp" and not guess:  # the simulator's "tape measure": its frame, a few mm off
+                guess = {"cmm_frame_guess": (*sim.info["cmm_frame_guess"][:3],
+                                             *np.radians(sim.info["cmm_frame_guess"][3:]).tolist())}
         else:
-            endpoints = Endpoints(args.can_interface, args.can_channel, args.can_bitrate, args.cmm, rig=args.rig)
+            endpoints = Endpoints(args.can_interface, args.can_channel, args.can_bitrate, args.cmm, rig=args.rig,
+                                  ipp=ipp)
         start = time.monotonic()
         report = run_session(endpoints, geometry, poses, pose_ids, Path(output), resume,
-                             CampaignConfig(ball_sigma_mm=args.ball_sigma,
-                                            fault_resets=args.fault_resets).slowed(args.time_scale),
+                             CampaignConfig(ball_sigma_mm=args.ball_sigma, fault_resets=args.fault_resets,
+                                            **guess).slowed(args.time_scale),
                              ControllerConfig(rate_hz=args.rate, stale_cycles=args.stale_cycles,
                                               max_stalled_fraction=args.max_stalled_fraction,
                                               max_stalls_per_min=args.max_stalls_per_min,

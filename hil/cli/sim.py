@@ -19,7 +19,16 @@ from typing import Any
 from drivers.canopen import protocol as cp
 from hil.cli.options import add_force, add_geometry
 from hil.cli.outputs import OutputPlan
-from sim_backend import TRANSPORTS, PlantConfig, SimConfig, SimError, Simulator, control_call
+from sim_backend import (
+    CMM_KINDS,
+    TRANSPORTS,
+    PlantConfig,
+    ProbeConfig,
+    SimConfig,
+    SimError,
+    Simulator,
+    control_call,
+)
 
 
 def _serve_control(sim: Simulator, done: threading.Event) -> None:
@@ -37,7 +46,7 @@ def _serve_control(sim: Simulator, done: threading.Event) -> None:
 def add_subparser(subparsers: Any) -> None:
     """Register `sim`."""
     parser = subparsers.add_parser(
-        "sim", help="simulated hexapod (CAN legs, CMM on a pty) as its own process",
+        "sim", help="simulated hexapod (CAN legs, CMM on a pty or as an I++ server) as its own process",
         description="Simulated hexapod (legs, encoders, drives on CAN; CMM on a pty) for the controller to drive.",
         epilog="The controller connects with the endpoints file: e.g. "
                "can.Bus(interface=ep['can_interface'], channel=ep['can_channel'], bitrate=ep['can_bitrate']).")
@@ -59,8 +68,20 @@ def add_subparser(subparsers: Any) -> None:
     devices.add_argument("--devices", default=None, metavar="ENCODER.eds",
                          help="impersonate six encoders of this device file (node ids 1..6), with our drives")
     parser.add_argument("--slcan-ports", type=int, default=1, help="number of slcan adapters on the bus")
+    parser.add_argument("--cmm", choices=CMM_KINDS, default="serial",
+                        help="serial: the line-protocol CMM on a pty (default); ipp: an I++ DME server on a loopback "
+                             "TCP port that probes points (its ipp:// URL is the endpoints' cmm_port)")
     parser.add_argument("--cmm-time", type=float, default=0.3, help="CMM measuring time in s (default 0.3)")
     parser.add_argument("--cmm-noise", type=float, default=0.005, help="CMM noise per coordinate, mm (1 sigma)")
+    probe = ProbeConfig()
+    parser.add_argument("--cmm-probe-noise", type=float, default=probe.noise_mm, metavar="MM",
+                        help=f"I++ CMM: probing noise per axis, mm 1 sigma (default {probe.noise_mm:g})")
+    parser.add_argument("--cmm-probe-time", type=float, default=probe.probe_time_s, metavar="S",
+                        help=f"I++ CMM: time per PtMeas in s (default {probe.probe_time_s:g})")
+    parser.add_argument("--cmm-tip-radius", type=float, default=probe.tip_radius_mm, metavar="MM",
+                        help=f"I++ CMM: probe tip radius, mm (default {probe.tip_radius_mm:g})")
+    parser.add_argument("--cmm-ball-radius", type=float, default=probe.ball_radius_mm, metavar="MM",
+                        help=f"I++ CMM: tooling ball radius, mm (default {probe.ball_radius_mm:g})")
     parser.add_argument("--encoder-noise", type=float, default=0.0005, help="encoder noise, mm (1 sigma)")
     parser.add_argument("--bandwidth", type=float, default=15.0, help="leg servo bandwidth in Hz")
     parser.add_argument("--control-stdin", action="store_true",
@@ -77,9 +98,12 @@ def run_sim(args: argparse.Namespace) -> int:
     channel = args.channel or ("vcan0" if args.transport == "socketcan" else "stewart-sim")
     plant = PlantConfig(bandwidth_hz=args.bandwidth, encoder_noise_mm=args.encoder_noise,
                         cmm_noise_mm=args.cmm_noise, cmm_time_s=args.cmm_time)
+    probe = ProbeConfig(ball_radius_mm=args.cmm_ball_radius, tip_radius_mm=args.cmm_tip_radius,
+                        noise_mm=args.cmm_probe_noise, probe_time_s=args.cmm_probe_time)
     config = SimConfig(transport=args.transport, channel=channel, bitrate=args.bitrate, seed=args.seed,
                        geometry_path=args.geometry, truth_path=args.truth, plant=plant,
-                       slcan_ports=args.slcan_ports, rig_path=args.rig, encoder_device=args.devices)
+                       slcan_ports=args.slcan_ports, rig_path=args.rig, encoder_device=args.devices,
+                       cmm=args.cmm, probe=probe)
     done = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:

@@ -38,6 +38,7 @@ TOPIC_POSE_SETPOINT = "/platform/setpoint"
 TOPIC_TF = "/tf"
 TOPIC_TIMING = "/loop/timing"
 TOPIC_CMM_BALLS = "/cmm/balls"
+TOPIC_CMM_POINTS = "/cmm/points"
 TOPIC_CMM_POSE = "/cmm/pose"
 TOPIC_SAMPLES = "/calibration/sample"
 TOPIC_EVENTS = "/events"
@@ -108,7 +109,24 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "stewart.CmmMeasurement": _object("stewart.CmmMeasurement", {
         "t_ns": {"type": "integer"}, "pose_id": {"type": "integer"},
         "balls_mm": {"type": "object", "additionalProperties": {"type": "array", "items": {"type": "number"}}},
-        "frame": {"type": "string"}}),
+        "frame": {"type": "string"},
+        "fits": {"type": "object", "description": "probing CMMs: the sphere fit of each ball",
+                 "additionalProperties": _object("stewart.SphereFit", {
+                     "radius_mm": {"type": "number", "description": "of the tip-centre sphere: ball + tip"},
+                     "rms_mm": {"type": "number"}, "sigma_mm": {"type": "array", "items": {"type": "number"}},
+                     "points": {"type": "integer"}})}}, ["t_ns", "pose_id", "balls_mm", "frame"]),
+    "stewart.CmmPoints": _object("stewart.CmmPoints", {
+        "t_ns": {"type": "integer"}, "pose_id": {"type": "integer", "description": "-1: the registration"},
+        "frame": {"type": "string"},
+        "points": {"type": "array", "items": _object("stewart.CmmPoint", {
+            "ball": {"type": "string"}, "t_ns": {"type": "integer", "description": "when it was answered"},
+            "nominal_mm": {"type": "array", "items": {"type": "number"}},
+            "normal": {"type": "array", "items": {"type": "number"}, "description": "outward; the probe came "
+                                                                                    "along -normal"},
+            "point_mm": {"type": ["array", "null"], "items": {"type": "number"},
+                         "description": "the reported tip centre; null when the PtMeas failed"},
+            "tip_radius_mm": {"type": "number"},
+            "outcome": {"type": "string", "description": "ok, or the I++ error number"}})}}),
     "stewart.CalibrationSample": _object("stewart.CalibrationSample", {
         "t_ns": {"type": "integer"}, "pose_id": {"type": "integer"}, "readings_mm": _NUMBERS6,
         "pose_mm_deg": _NUMBERS6, "covariance": {"type": "array", "items": {"type": "number"},
@@ -122,7 +140,8 @@ TOPIC_SCHEMAS: dict[str, str] = {
     TOPIC_READINGS: "stewart.LegReadings", TOPIC_SETPOINTS: "stewart.LegSetpoints",
     TOPIC_POSE: "foxglove.PoseInFrame", TOPIC_POSE_SETPOINT: "foxglove.PoseInFrame",
     TOPIC_TF: "foxglove.FrameTransform", TOPIC_TIMING: "stewart.LoopTiming",
-    TOPIC_CMM_BALLS: "stewart.CmmMeasurement", TOPIC_CMM_POSE: "foxglove.PoseInFrame",
+    TOPIC_CMM_BALLS: "stewart.CmmMeasurement", TOPIC_CMM_POINTS: "stewart.CmmPoints",
+    TOPIC_CMM_POSE: "foxglove.PoseInFrame",
     TOPIC_SAMPLES: "stewart.CalibrationSample", TOPIC_EVENTS: "foxglove.Log",
     TOPIC_STATE: "stewart.ControllerState", TOPIC_SCENE: "foxglove.SceneUpdate",
 }
