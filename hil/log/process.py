@@ -175,8 +175,9 @@ def _start_at_normal_priority(args: list[str]) -> subprocess.Popen[bytes]:
     def start() -> None:
         drop_realtime_for_this_thread()
         try:
-            started.append(subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+            # from the folder that holds this checkout's `hil`, so that `-m hil.log.process` runs this code
+            root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+            started.append(subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, cwd=root))
         except BaseException as exc:  # raised again on the caller's thread
             started.append(exc)
 

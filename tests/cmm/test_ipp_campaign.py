@@ -1,0 +1,92 @@
+"""Campaigns through the I++ CMM: the simulator's I++ server holds the balls at the hidden truth, the client
+probes and fits them, and the log calibrates; the server counts no violation and the session ends."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+from mcap.reader import make_reader
+
+from calibration.identify import identify
+from drivers.cmm import IppSettings
+from hil.campaign import CampaignConfig
+from hil.demo import calibration_poses
+from hil.log import format as fmt
+from hil.run import run_session, write_default_poses
+from hil.session import Endpoints
+from kinematics import Geometry, forward_kinematics_batch, load_geometry, readings_from_poses
+from sim_backend import PlantConfig, SimConfig, Simulator
+from tests.helpers import DEFAULT_GEOMETRY, stewart
+
+NOMINAL = load_geometry(DEFAULT_GEOMETRY)
+POSES = calibration_poses(NOMINAL, 12, seed=4)
+
+
+def pose_error_rms(model: Geometry, truth: Geometry) -> float:
+    """RMS position error (mm) of FK with `model` over random workspace poses the truth reaches."""
+    rng = np.random.default_rng(0)
+    poses = rng.uniform(truth.workspace_min, truth.workspace_max, (300, 6))
+    fk = forward_kinematics_batch(model, readings_from_poses(truth, poses), poses)
+    assert fk.ok.all()
+    return float(np.sqrt(np.mean((fk.poses[:, :3] - poses[:, :3]) ** 2)))
+
+
+def test_an_ipp_campaign_with_faults_completes_and_calibrates(tmp_path: Path) -> None:
+    config = SimConfig(transport="virtual", channel="ipp-campaign", seed=11, cmm="ipp",
+                       plant=PlantConfig(cmm_time_s=0.05))
+    log = tmp_path / "run.mcap"
+    with Simulator(config) as sim:
+        info = sim.endpoints()
+        assert info["cmm_port"].startswith("ipp://127.0.0.1:")
+        endpoints = dataclasses.replace(Endpoints.from_json(info), ipp=IppSettings())
+        guess = info["cmm_frame_guess"]
+        campaign = CampaignConfig(cmm_frame_guess=(*guess[:3], *np.radians(guess[3:])))
+        sim.ipp_fault(surface_not_found=1)  # in the registration: cleared, the point retried
+
+        def after_sample(done: int, text: str) -> None:
+            if done == 4:
+                sim.ipp_fault(drop=1)  # the next pose: the connection goes, the retry reconnects
+            if done == 8:
+                sim.ipp_fault(surface_not_found=1)  # in a pose's measurement: cleared, the point retried
+
+        report = run_session(endpoints, NOMINAL, POSES, list(range(12)), log, campaign=campaign, progress=False,
+                             on_sample=after_sample)
+        stats = sim.ipp_stats()
+        truth = sim.true_geometry
+    assert report.result.taken == list(range(12)) and not report.result.interrupted
+    assert stats["violations"] == {} and stats["sessions_ended"] == 1 and stats["connections"] == 2
+    assert stats["errors"] == {"1006": 2}
+    result = identify(NOMINAL, fmt.read_samples(log), "48")
+    before, after = pose_error_rms(NOMINAL, truth), pose_error_rms(result.geometry, truth)
+    assert before > 0.5 and after < 0.01 * before
+    with open(log, "rb") as f:
+        reader = make_reader(f)
+        schemas = {s.name: json.loads(s.data) for s in reader.get_summary().schemas.values()}
+        messages = {fmt.TOPIC_CMM_POINTS: [], fmt.TOPIC_CMM_BALLS: []}
+        for _, channel, message in reader.iter_messages(topics=list(messages)):
+            payload = json.loads(message.data)
+            jsonschema.validate(payload, schemas[fmt.TOPIC_SCHEMAS[channel.topic]])
+            messages[channel.topic].append(payload)
+    registration = [m for m in messages[fmt.TOPIC_CMM_POINTS] if m["pose_id"] == -1]
+    assert len(registration) == 3 and {p["ball"] for p in registration[0]["points"]} == {"B1", "B2", "B3", "B4"}
+    for balls in messages[fmt.TOPIC_CMM_BALLS]:
+        for fit in balls["fits"].values():
+            assert abs(fit["radius_mm"] - 11.5) < 0.005 and fit["points"] == 5
+    outcomes = [p["outcome"] for m in messages[fmt.TOPIC_CMM_POINTS] for p in m["points"]]
+    assert outcomes.count("1006") == 2
+
+
+def test_stewart_run_sim_cmm_ipp_completes_and_calibrates(tmp_path: Path) -> None:
+    poses, log, truth = tmp_path / "poses.csv", tmp_path / "run.mcap", tmp_path / "truth.toml"
+    write_default_poses(poses, POSES)
+    done = stewart("run", "--sim", "--sim-cmm", "ipp", "--poses", str(poses), "-o", str(log), "--sim-truth",
+                   str(truth), "--realtime", "0", "--no-progress", "--cmm-tool", "Probe1")
+    assert done.returncode == 0, done.stderr
+    assert "12 samples (0 carried over), 0 skipped" in done.stdout
+    result = identify(NOMINAL, fmt.read_samples(log), "48")
+    true_geometry = load_geometry(truth)
+    assert pose_error_rms(result.geometry, true_geometry) < 0.01 * pose_error_rms(NOMINAL, true_geometry)
