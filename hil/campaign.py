@@ -111,8 +111,10 @@ def _ball_sigma(measurement: CMMMeasurement, ids: list[str], config: CampaignCon
     return config.ball_sigma_mm if sigma is None else sigma
 
 
-def log_measurement(log: Logger | None, measurement: CMMMeasurement, pose_id: int) -> None:
-    """/cmm/balls (centres, and the sphere fits of a probing CMM) and /cmm/points (its every PtMeas)."""
+def log_measurement(log: Logger | None, measurement: CMMMeasurement, pose_id: int,
+                    registration: FrameFit | None = None) -> None:
+    """/cmm/balls (centres, and the sphere fits of a probing CMM) and /cmm/points (its every PtMeas; with the
+    `registration`, also in the base frame, for the scene)."""
     if log is None:
         return
     now = time.time_ns()
@@ -123,9 +125,14 @@ def log_measurement(log: Logger | None, measurement: CMMMeasurement, pose_id: in
                          for k, f in measurement.fits.items()}
     log.log(fmt.TOPIC_CMM_BALLS, balls, now)
     if measurement.probes:
-        points = [{"ball": p.ball, "t_ns": p.t_ns, "nominal_mm": p.nominal.tolist(), "normal": p.normal.tolist(),
-                   "point_mm": None if p.point is None else p.point.tolist(), "tip_radius_mm": p.tip_radius_mm,
-                   "outcome": p.outcome} for p in measurement.probes]
+        points: list[dict[str, object]] = [
+            {"ball": p.ball, "t_ns": p.t_ns, "nominal_mm": p.nominal.tolist(), "normal": p.normal.tolist(),
+             "point_mm": None if p.point is None else p.point.tolist(), "tip_radius_mm": p.tip_radius_mm,
+             "outcome": p.outcome} for p in measurement.probes]
+        if registration is not None:
+            for point, probe in zip(points, measurement.probes, strict=True):
+                point["point_base_mm"] = (None if probe.point is None
+                                          else cmm_to_base(registration, probe.point[None])[0].tolist())
         log.log(fmt.TOPIC_CMM_POINTS, {"t_ns": time.monotonic_ns(), "pose_id": pose_id, "frame": "cmm",
                                        "points": points}, now)
 
@@ -194,7 +201,7 @@ def measure_pose(controller: Controller, cmm: AnyCMM, registration: FrameFit, co
     for attempt in range(1, config.cmm_tries + 1):
         try:
             measurement = cmm.measure()
-            log_measurement(log, measurement, pose_id)
+            log_measurement(log, measurement, pose_id, registration)
             fit, balls = fit_platform(controller.geometry, measurement, registration, config.ball_sigma_mm)
         except CMMError as exc:
             error = exc

@@ -125,8 +125,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                                                                                     "along -normal"},
             "point_mm": {"type": ["array", "null"], "items": {"type": "number"},
                          "description": "the reported tip centre; null when the PtMeas failed"},
+            "point_base_mm": {"type": ["array", "null"], "items": {"type": "number"},
+                              "description": "the same in the base frame (not in the registration's own)"},
             "tip_radius_mm": {"type": "number"},
-            "outcome": {"type": "string", "description": "ok, or the I++ error number"}})}}),
+            "outcome": {"type": "string", "description": "ok, or the I++ error number"}},
+            ["ball", "t_ns", "nominal_mm", "normal", "point_mm", "tip_radius_mm", "outcome"])}}),
     "stewart.CalibrationSample": _object("stewart.CalibrationSample", {
         "t_ns": {"type": "integer"}, "pose_id": {"type": "integer"}, "readings_mm": _NUMBERS6,
         "pose_mm_deg": _NUMBERS6, "covariance": {"type": "array", "items": {"type": "number"},

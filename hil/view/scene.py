@@ -27,10 +27,10 @@ COLOURS: dict[str, tuple[float, float, float, float]] = {
     "active": (0.20, 0.75, 0.30, 1.0), "hold": (0.95, 0.65, 0.10, 1.0), "fault": (0.90, 0.15, 0.15, 1.0),
     "limit": (0.85, 0.20, 0.85, 1.0), "unknown": (0.55, 0.55, 0.55, 1.0),
     "base": (0.35, 0.40, 0.50, 1.0), "platform": (0.25, 0.55, 0.85, 1.0), "ghost": (0.60, 0.80, 1.00, 0.35),
-    "measured": (0.10, 0.35, 0.95, 1.0), "predicted": (1.00, 0.55, 0.00, 0.6),
+    "measured": (0.10, 0.35, 0.95, 1.0), "predicted": (1.00, 0.55, 0.00, 0.6), "probe": (0.95, 0.95, 0.20, 1.0),
 }
 LIMIT_FRACTION = 0.01  # a reading within 1 % of the stroke from either end is "at limit"
-JOINT_MM, BALL_MM, LINE_MM = 40.0, 25.0, 15.0
+JOINT_MM, BALL_MM, LINE_MM, PROBE_MM = 40.0, 25.0, 15.0, 8.0
 
 
 @dataclass(frozen=True)
@@ -43,6 +43,7 @@ class RigSnapshot:
     drive_states: Sequence[str | None]  # per leg: a DriveState name ("ENABLED", "HOLD", "FAULT", ...) or None
     balls_measured: Points | None = None  # last CMM sample's balls, base frame, mm
     sample_readings: NDArray[np.float64] | None = None  # the leg readings of that sample, mm
+    probe_points: Points | None = None  # a probing CMM's last reported points (tip centres), base frame, mm
 
 
 def leg_states(geometry: Geometry, pose: NDArray[np.float64] | None, drive_states: Sequence[str | None]) -> list[str]:
@@ -136,6 +137,8 @@ class SceneEncoder:
             predicted = self._predicted_balls(snapshot)
             if predicted is not None:
                 entities.append(_entity("balls/predicted", stamp, spheres=_spheres(predicted, BALL_MM, "predicted")))
+        if snapshot.probe_points is not None and len(snapshot.probe_points):
+            entities.append(_entity("cmm/points", stamp, spheres=_spheres(snapshot.probe_points, PROBE_MM, "probe")))
         if snapshot.commanded is not None:
             ghost = platform_points(geometry.platform, snapshot.commanded)
             ends = np.empty((12, 3))

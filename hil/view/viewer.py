@@ -145,6 +145,7 @@ class LogFanout:
         self.live = live
         self.balls_base_mm: np.ndarray | None = None
         self.sample_readings_mm: np.ndarray | None = None
+        self.probe_points_mm: np.ndarray | None = None  # the last /cmm/points in the base frame
 
     def log(self, topic: str, payload: Mapping[str, Any] | bytes, log_time_ns: int | None = None,
             wait_s: float = 0.0) -> bool:
@@ -154,6 +155,9 @@ class LogFanout:
         if topic == fmt.TOPIC_SAMPLES and isinstance(payload, Mapping) and payload.get("balls_base_mm"):
             self.balls_base_mm = np.asarray(payload["balls_base_mm"], dtype=np.float64)
             self.sample_readings_mm = np.asarray(payload["readings_mm"], dtype=np.float64)
+        if topic == fmt.TOPIC_CMM_POINTS and isinstance(payload, Mapping):
+            base = [p["point_base_mm"] for p in payload.get("points", ()) if p.get("point_base_mm") is not None]
+            self.probe_points_mm = np.asarray(base, dtype=np.float64).reshape(-1, 3)
         if self.live is not None:
             self.live.offer(topic, payload, t)
         return accepted
@@ -204,7 +208,7 @@ class ScenePublisher:
         commanded = self.controller.commanded_pose
         return RigSnapshot(time.time_ns(), self.controller.measured_pose,
                            None if commanded is None else np.asarray(commanded), states, self.log.balls_base_mm,
-                           self.log.sample_readings_mm)
+                           self.log.sample_readings_mm, self.log.probe_points_mm)
 
     def _run(self) -> None:
         next_t = time.monotonic()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import jsonschema
 import numpy as np
@@ -65,8 +66,11 @@ def test_an_ipp_campaign_with_faults_completes_and_calibrates(tmp_path: Path) ->
     assert before > 0.5 and after < 0.01 * before
     with open(log, "rb") as f:
         reader = make_reader(f)
-        schemas = {s.name: json.loads(s.data) for s in reader.get_summary().schemas.values()}
-        messages = {fmt.TOPIC_CMM_POINTS: [], fmt.TOPIC_CMM_BALLS: []}
+        summary = reader.get_summary()
+        assert summary is not None
+        schemas = {s.name: json.loads(s.data) for s in summary.schemas.values()}
+        messages: dict[str, list[dict[str, Any]]] = {fmt.TOPIC_CMM_POINTS: [], fmt.TOPIC_CMM_BALLS: [],
+                                                     fmt.TOPIC_SCENE: []}
         for _, channel, message in reader.iter_messages(topics=list(messages)):
             payload = json.loads(message.data)
             jsonschema.validate(payload, schemas[fmt.TOPIC_SCHEMAS[channel.topic]])
@@ -78,6 +82,13 @@ def test_an_ipp_campaign_with_faults_completes_and_calibrates(tmp_path: Path) ->
             assert abs(fit["radius_mm"] - 11.5) < 0.005 and fit["points"] == 5
     outcomes = [p["outcome"] for m in messages[fmt.TOPIC_CMM_POINTS] for p in m["points"]]
     assert outcomes.count("1006") == 2
+    last = messages[fmt.TOPIC_CMM_POINTS][-1]["points"]
+    for point in last:  # the scene's probed points: each on its ball's tip-centre sphere, base frame
+        if point["point_base_mm"] is not None:
+            assert abs(np.linalg.norm(np.array(point["point_mm"]) - np.array(
+                messages[fmt.TOPIC_CMM_BALLS][-1]["balls_mm"][point["ball"]])) - 11.5) < 0.005
+    shown = [e for e in messages[fmt.TOPIC_SCENE][-1]["entities"] if e["id"] == "cmm/points"]
+    assert len(shown) == 1 and len(shown[0]["spheres"]) == len(last)
 
 
 def test_stewart_run_sim_cmm_ipp_completes_and_calibrates(tmp_path: Path) -> None:
