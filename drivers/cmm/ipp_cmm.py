@@ -49,6 +49,7 @@ class IppSettings:
     home: bool = False  # Home() when IsHomed says 0; otherwise that is an error for the user
     ball_radius_mm: float = 10.0
     points: int = 5
+    polar_deg: float = 90.0  # the points around the pole: on the equator (the pole then fixes the height well)
     approach_mm: float = 10.0  # PtMeas starts this far off the nominal surface...
     search_mm: float = 10.0  # ... and searches this far past it
     wide_factor: float = 2.0  # approach and search this many times longer for a rough first guess
@@ -263,13 +264,16 @@ class IppCMM:
         why = ""
         for _ in range(2):  # a poor fit is probed once more
             points = []
-            for surface, normal in probe_plan(centre, target.radius_mm, s.points, up):
-                point = self._probe(ball_id, clear, surface, normal, probes)
+            back = s.approach_mm * (s.wide_factor if wide else 1.0)
+            for surface, normal in probe_plan(centre, target.radius_mm, s.points, up, s.polar_deg):
+                point = self._probe(ball_id, clear, surface, normal, back, probes)
                 if point is None:
+                    if self._last is None:
+                        self._go(surface + normal * back)
                     self._go(clear)
                     return None, f"a point failed twice ({probes[-1].outcome})"
                 points.append(point)
-            self._go(clear)  # off the ball before the move to the next one
+            self._go(clear)  # above the ball before the move to the next one
             fit = _fit(points, s.point_sigma_mm)
             expected = target.radius_mm + self.tip_radius_mm
             if fit.rms <= s.max_rms_mm and abs(fit.radius - expected) <= s.radius_tolerance_mm:
@@ -279,11 +283,15 @@ class IppCMM:
             logger.warning("I++ CMM: ball %s: %s; probing it once more", ball_id, why)
         return None, why
 
-    def _probe(self, ball_id: str, clear: Point, surface: Point, normal: Point,
+    def _probe(self, ball_id: str, clear: Point, surface: Point, normal: Point, back_mm: float,
                probes: list[ProbeRecord]) -> Point | None:
-        """One PtMeas (after a GoTo to the clearance point), retried once after a repairable error."""
+        """One PtMeas from the clearance point, then back out along its own line by `back_mm` (so the move to the
+        next point cannot cut through the ball); retried once after a repairable error."""
+        retreat = surface + normal * back_mm
         for attempt in (1, 2):
             try:
+                if self._last is None:  # a failed PtMeas left the tip near the ball: out along its line first
+                    self._go(retreat)
                 self._go(clear)
                 self._last = None  # the tip will be where the PtMeas leaves it, near the ball
                 bodies = self.session.call(proto.pt_meas(surface, normal))
@@ -299,6 +307,7 @@ class IppCMM:
             point, tip = self._point(bodies)
             self.tip_radius_mm = tip
             probes.append(ProbeRecord(ball_id, surface, normal, point, tip, time.monotonic_ns()))
+            self._go(retreat)
             return point
         return None
 

@@ -192,7 +192,8 @@ def test_a_repairable_error_is_cleared_and_the_point_retried() -> None:
     sent = commands(peer)
     failed = [k for k, c in enumerate(sent) if c.startswith("PtMeas")][1]
     assert sent[failed + 1] == "ClearAllErrors()"
-    assert sent[failed + 2].startswith("GoTo") and sent[failed + 3] == sent[failed]  # the same point again
+    assert sent[failed + 2].startswith("GoTo") and sent[failed + 3].startswith("GoTo")  # out along its line, up
+    assert sent[failed + 4] == sent[failed]  # the same point again
     assert [o.outcome for o in m.probes] == ["ok", "1006", "ok", "ok", "ok", "ok"]
 
 
