@@ -54,6 +54,7 @@ SLOW_TESTS = (
     "tests/reliability/test_reliability_cmm.py::test_faults_of_the_simulated_cmm_are_rejected_counted_and_retried",
     "tests/hil/test_hil_controller.py::test_a_simulator_process_stopped_mid_move",
     "tests/cmm/test_cmm_cli.py::test_sigterm_mid_measurement_still_ends_the_session",
+    "tests/cmm/test_cmm_cli.py::test_stewart_sim_cmm_ipp_serves_the_hidden_truth_to_stewart_cmm_measure",
     "tests/cmm/test_ipp_campaign.py::",
 )
 RIG_MODULES = ("tests/sim/test_sim_hardware.py", "tests/hil/test_hil_cycle.py", "tests/drivers/test_devices_campaign.py", "tests/hil/test_hil_controller.py",

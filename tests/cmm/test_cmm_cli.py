@@ -3,6 +3,7 @@ error line (nothing written) for every kind of bad input."""
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import sys
@@ -13,9 +14,10 @@ import numpy as np
 import pytest
 
 from hil.cli import main
+from kinematics import load_geometry, transform_points
 from sim_backend.ipp_machine import ProbeConfig
 from sim_backend.ipp_server import IppServer
-from tests.helpers import REPO_ROOT, checkout_pythonpath, wait_for
+from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, checkout_pythonpath, stewart, wait_for
 
 RNG = np.random.default_rng(7)
 TRUTH = {f"B{k + 1}": RNG.uniform(-1500, 1500, 3) for k in range(4)}
@@ -128,3 +130,38 @@ def test_sigterm_mid_measurement_still_ends_the_session(tmp_path: Path) -> None:
     assert child.returncode == 3 and "interrupted" in err
     assert not out.exists() and slow.violations == {}
     assert "AbortE()" in [line[6:] for line in slow.received]
+
+
+def test_stewart_sim_cmm_ipp_serves_the_hidden_truth_to_stewart_cmm_measure(tmp_path: Path) -> None:
+    endpoints = tmp_path / "endpoints.json"
+    sim = subprocess.Popen([sys.executable, "-m", "hil.cli", "sim", "--transport", "virtual", "--cmm", "ipp",
+                            "--seed", "4", "--endpoints", str(endpoints), "--control-stdin"], cwd=REPO_ROOT,
+                           env={"PYTHONPATH": checkout_pythonpath(), "PATH": "/usr/bin:/bin"},
+                           stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert sim.stdout is not None and sim.stdin is not None
+        info = json.loads(sim.stdout.readline())
+        guess = np.array(info["cmm_frame_guess"])
+        rough = transform_points(np.r_[guess[:3], np.radians(guess[3:])], load_geometry(DEFAULT_GEOMETRY).balls_base)
+        balls = tmp_path / "balls.toml"
+        balls.write_text("".join(f'[[ball]]\nid = "B{k + 1}"\ncentre_mm = [{p[0]}, {p[1]}, {p[2]}]\nradius_mm = 10\n'
+                                 for k, p in enumerate(rough.tolist())))
+        out = tmp_path / "centres.csv"
+        done = stewart("cmm", "measure", "--cmm", info["cmm_port"], "--balls", str(balls), "-o", str(out),
+                       "--wide", "--no-progress", timeout=120)
+        assert done.returncode == 0, done.stderr
+        replies = []
+        for call in ("true_balls", "ipp_stats"):
+            sim.stdin.write(json.dumps({"call": call}) + "\n")
+            sim.stdin.flush()
+            replies.append(json.loads(sim.stdout.readline())["result"])
+    finally:
+        if sim.stdin is not None:
+            sim.stdin.close()
+        sim.wait(timeout=30)
+    truth, stats = replies
+    rows = [line.split(",") for line in out.read_text().splitlines()[1:]]
+    assert len(rows) == 4
+    for row in rows:
+        assert np.linalg.norm(np.array([float(v) for v in row[1:4]]) - np.array(truth[row[0]])) < 0.005
+    assert stats["violations"] == {} and stats["sessions_ended"] == 1
