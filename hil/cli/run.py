@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from drivers.canopen import protocol as cp
-from drivers.cmm import read_balls_file
+from drivers.cmm import is_ipp, read_balls_file
 from hil.campaign import CampaignConfig
 from hil.cli.options import (
     add_force,
@@ -142,6 +142,9 @@ def run_command(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     ipp = ipp_settings(args, parser_error)
     guess = cmm_guess(args.cmm_frame, parser_error)
+    if not args.sim and is_ipp(args.cmm) and not guess:
+        parser_error("an I++ CMM must know roughly where the base is: give --cmm-frame x,y,z,roll,pitch,yaw (mm, "
+                     "degrees: the base frame in the CMM frame, good to a few mm) or --cmm-frame BASE_BALLS.toml")
     plan = OutputPlan().read(args.geometry, args.poses, args.rig).write(args.sim_truth, "simulator's true geometry")
     if args.output and (args.resume is None or Path(args.output).resolve() != Path(args.resume).resolve()):
         plan.read(args.resume).write(args.output, "campaign log")

@@ -97,7 +97,7 @@ def test_stewart_run_sim_cmm_ipp_completes_and_calibrates(tmp_path: Path) -> Non
     done = stewart("run", "--sim", "--sim-cmm", "ipp", "--poses", str(poses), "-o", str(log), "--sim-truth",
                    str(truth), "--realtime", "0", "--no-progress", "--cmm-tool", "Probe1")
     assert done.returncode == 0, done.stderr
-    assert "12 samples (0 carried over), 0 skipped" in done.stdout
+    assert "12 samples (0 carried over), 0 skipped" in done.stdout, done.stdout + done.stderr
     result = identify(NOMINAL, fmt.read_samples(log), "48")
     true_geometry = load_geometry(truth)
     assert pose_error_rms(result.geometry, true_geometry) < 0.01 * pose_error_rms(NOMINAL, true_geometry)
