@@ -69,6 +69,9 @@ SLOW_TESTS = (
     "tests/project/test_user_files.py::test_every_bad_input_gets_one_error_line_and_no_traceback",
     "tests/reliability/test_reliability_files.py::test_a_poses_plan_in_the_wrong_units_is_refused_before_anything",
     "tests/reliability/test_reliability_limits.py::test_a_new_target_while_moving_is_refused_and_nothing_jumps",
+    "tests/cmm/test_cmm_cli.py::test_sigterm_mid_measurement_still_ends_the_session",
+    "tests/cmm/test_cmm_cli.py::test_stewart_sim_cmm_ipp_serves_the_hidden_truth_to_stewart_cmm_measure",
+    "tests/cmm/test_ipp_campaign.py::",
 )
 RIG_MODULES = ("tests/sim/test_sim_hardware.py", "tests/hil/test_hil_cycle.py", "tests/hil/test_hil_controller.py",
                "tests/hil/test_hil_campaign.py", "tests/drivers/test_devices_campaign.py", "tests/sim/test_sim_cli.py",
