@@ -55,10 +55,10 @@ def _sync_run(interface: str, seconds: float, realtime: bool, hz: float = 500.0)
             for can_id in ids:
                 legs.subscribe(can_id, count)
             legs.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, 2.0)
+            legs.check_devices()  # the drives' status TPDOs are silent until configured (CiA 408)
             legs.start_nodes()
             legs.wait_nmt_state(cp.NMTState.OPERATIONAL, 2.0)
-            legs.enable()
-            legs.wait_drive_state(cp.DriveState.ACTIVE, 2.0)
+            legs.enable()  # steps to ACTIVE, each step's status word read back
             home = legs.sync_and_wait(0.05).readings_mm
             latencies: list[int] = []
             stale = 0

@@ -128,10 +128,12 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
                 resume: Path | None = None, campaign: CampaignConfig | None = None,
                 controller_config: ControllerConfig | None = None, progress: bool = True,
                 geometry_source: str = "", on_sample: Callable[[int, str], None] | None = None,
-                live: LiveView | None = None, scene_hz: float = SCENE_RATE_HZ, time_scale: float = 1.0) -> RunReport:
+                live: LiveView | None = None, scene_hz: float = SCENE_RATE_HZ, time_scale: float = 1.0,
+                end_drives: str = "hold") -> RunReport:
     """Run (or resume) a campaign over `poses` and log it to `output` (and to `live` viewers); returns what was
     done. `scene_hz` 0 logs no /scene; `time_scale`: start-up waits and the drives' watchdog that many times
-    longer (the configurations carry their own, ControllerConfig.slowed and CampaignConfig.slowed)."""
+    longer (the configurations carry their own, ControllerConfig.slowed and CampaignConfig.slowed); `end_drives`:
+    "hold" leaves the drives in HOLD at the end, "disabled" in DISABLED."""
     campaign = campaign or CampaignConfig()
     controller_config = controller_config or ControllerConfig()
     carried: set[int] = set()
@@ -153,7 +155,8 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
         if previous is not None:
             carried = carry_over(previous, writer)
         todo = [i for i, pid in enumerate(pose_ids) if pid not in carried]
-        with open_hardware(endpoints, campaign.cmm_timeout_s, time_scale) as (_bus, legs, cmm):
+        strokes = [(float(lo), float(hi)) for lo, hi in geometry.stroke]
+        with open_hardware(endpoints, campaign.cmm_timeout_s, time_scale, strokes) as (_bus, legs, cmm):
             controller = Controller(legs, geometry, log, controller_config)
             bar = tqdm(total=len(pose_ids), initial=len(pose_ids) - len(todo), desc="campaign", unit="pose",
                        disable=not progress, file=sys.stderr, dynamic_ncols=True)
@@ -180,7 +183,8 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
                         "poses_repeated": result.repeated}
                 controller.stop("campaign over", fault=False)  # no-op unless it is still under control
                 controller.wait_stopped(2.0 * time_scale)
-                controller.disable()
+                if end_drives == "disabled":
+                    controller.disable()
             log.event(f"campaign {'interrupted: ' + result.interrupted if result.interrupted else 'complete'}: "
                       f"{len(result.taken) + len(carried)} samples, {len(result.skipped)} skipped")
     return RunReport(result, output, len(carried), loop)

@@ -18,7 +18,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -67,12 +67,13 @@ class Endpoints:
 
 
 @contextlib.contextmanager
-def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0,
-                  time_scale: float = 1.0) -> Iterator[tuple[can.BusABC, LegNetwork, CMM]]:
+def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0, time_scale: float = 1.0,
+                  strokes_mm: Sequence[tuple[float, float]] | None = None,
+                  ) -> Iterator[tuple[can.BusABC, LegNetwork, CMM]]:
     """Open the bus, start the leg network (nodes OPERATIONAL) and open the CMM; closes all on exit.
 
     `time_scale`: the start-up waits (NMT states, SDO answers) and the drives' watchdog that many times
-    longer (a slow machine).
+    longer (a slow machine). `strokes_mm`: per leg (lowest, highest) reading, the drives' position limits.
     """
     rig = load_rig(endpoints.rig) if endpoints.rig else None  # a bad rig or device file: before the bus opens
     # Same wire protocol and arguments; python-can's own slcan reader costs ~0.3 ms of CPU per SYNC.
@@ -96,7 +97,7 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0,
             legs.set_sdo_timeout(SDO_TIMEOUT_S * time_scale)
             legs.preoperational_nodes()
             legs.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, NMT_WAIT_S * time_scale)
-            legs.check_devices()
+            legs.check_devices(strokes_mm)
             legs.start_nodes()
             legs.wait_nmt_state(cp.NMTState.OPERATIONAL, NMT_WAIT_S * time_scale)
             # The drives hold on their own if this process falls silent (docs/can-protocol.md, "Drive

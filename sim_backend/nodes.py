@@ -3,8 +3,8 @@
 Each node is a canopen `LocalNode` built from the shipped EDS (drivers/canopen/eds/), so NMT (state machine, boot-up,
 heartbeat producer with 0x1017) and the SDO server are canopen's own, on a `SimNetwork` (the project's one
 network shim). The cyclic traffic (SYNC -> encoder TPDOs, set-point and control-word RPDOs, drive status
-TPDOs) is subscribed on the same network and handled by `SimEncoder` and `Drives` with the codecs of
-`drivers.canopen.protocol`, answering a SYNC with one batch of frames.
+TPDOs) is subscribed on the same network and handled by `SimEncoder` and `Drives` (sim_backend.drives: CiA 408,
+from the drive's own device file), answering a SYNC with one batch of frames.
 
 `LegNodes.deliver(frames)` takes frames from the bus hub; everything the nodes send goes to `send(frames)`.
 `tick()` (called every few ms by the simulator's timer) advances the plant, runs the drives' following-error
@@ -20,8 +20,9 @@ from typing import Any
 
 import canopen
 
+from drivers.canopen import cia408 as c408
 from drivers.canopen import protocol as cp
-from drivers.canopen.pdo_layout import load_device
+from drivers.canopen.pdo_layout import SIGNED_TYPES, UNSIGNED_TYPES, DeviceFile, load_device, variable
 from drivers.canopen.rig import Rig, default_rig
 from sim_backend.drives import Drives, SimDrive
 from sim_backend.encoders import SimEncoder
@@ -36,7 +37,7 @@ class LegNodes:
     """Six encoder and six drive nodes on one plant; see the module docstring."""
 
     def __init__(self, plant: Plant, send: SendFn, clock: Callable[[], int] = time.monotonic_ns,
-                 drive_status_every: int = cp.DRIVE_STATUS_EVERY, rig: Rig | None = None) -> None:
+                 rig: Rig | None = None) -> None:
         self.rig = rig or default_rig()
         self.plant = plant
         self._send = send
@@ -45,7 +46,6 @@ class LegNodes:
         self._outbox: list[Frame] = []
         self.network = SimNetwork(lambda i, d: self._outbox.append((i, d)), clock)
         self.drive_logic = Drives(plant, self.network, self._outbox.append, clock)
-        self.drive_status_every = drive_status_every
         self.sync_count = 0
         self.frames_in = 0
         self.frames_out = 0
@@ -54,23 +54,26 @@ class LegNodes:
         self.drives: list[SimDrive] = self.drive_logic.drives
         self.nodes: dict[int, canopen.LocalNode] = {}
         self.network.subscribe(cp.SYNC_ID, self._on_sync)
-        self._drive_of: dict[int, SimDrive] = {}  # RPDO1 and RPDO2 COB-IDs -> drive
+        self._drive_of: dict[int, SimDrive] = {}  # RPDO COB-IDs -> drive
         self._encoder_at: dict[int, SimEncoder] = {}  # node id -> encoder
         self._drive_at: dict[int, SimDrive] = {}  # node id -> drive
+        self._fixed: dict[int, set[int]] = {}  # node id -> PDO objects its device file marks read-only
         for leg in range(cp.LEGS):
             enc_spec, drv_spec = self.rig.encoders[leg], self.rig.drives[leg]
             enc_id, drv_id = enc_spec.node_id, drv_spec.node_id
             device = load_device(enc_spec.device.path, enc_id)  # the sim's own object dictionary
-            assert enc_spec.codec is not None
+            assert enc_spec.codec is not None and drv_spec.drive is not None
             enc = SimEncoder(leg, self._make_node(enc_id, device.od), device, enc_spec.codec)
             self.encoders.append(enc)
             self._encoder_at[enc_id] = enc
-            drv = self.drive_logic.add(leg, drv_id, self._make_node(drv_id, load_device(drv_spec.device.path,
-                                                                                       drv_id).od))
+            drive_file = load_device(drv_spec.device.path, drv_id)
+            self._fixed[drv_id] = _open_fixed_mappings(drive_file)
+            drv = SimDrive(leg, self._make_node(drv_id, drive_file.od), drive_file, drv_spec.drive)
+            self.drive_logic.add(drv)
             self._drive_at[drv_id] = drv
-            self._drive_of[cp.RPDO1_BASE + drv_id] = self._drive_of[cp.RPDO2_BASE + drv_id] = drv
-            self.network.subscribe(cp.RPDO1_BASE + drv_id, self._on_setpoint)
-            self.network.subscribe(cp.RPDO2_BASE + drv_id, self._on_control)
+            for rpdo in drive_file.rpdos:
+                self._drive_of[rpdo.cob_id] = drv
+                self.network.subscribe(rpdo.cob_id, self._on_rpdo)
         self.network.subscribe(cp.NMT_ID, self._after_nmt)
 
     def _make_node(self, node_id: int, od: Any) -> canopen.LocalNode:
@@ -112,6 +115,7 @@ class LegNodes:
             now = self._clock()
             self._advance(now)
             self.drive_logic.check_watchdog(now)
+            self._outbox.extend(self.drive_logic.on_timer(now))
             for task in self.network.due(now):
                 if task.can_id - cp.HEARTBEAT_BASE not in self.silent_heartbeats:
                     self._outbox.append((task.can_id, task.data))
@@ -160,26 +164,17 @@ class LegNodes:
             frame = enc.on_sync(self.plant)
             if frame is not None:
                 out.append(frame)
-        if self.sync_count % self.drive_status_every == 0:
-            for drv in self.drives:
-                if Drives.operational(drv):
-                    out.append(self.drive_logic.status_frame(drv))
+        for drv in self.drives:
+            frame = self.drive_logic.on_sync(drv, self.sync_count)
+            if frame is not None:
+                out.append(frame)
 
-    def _on_setpoint(self, can_id: int, data: bytearray, timestamp: float) -> None:
+    def _on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
         drv = self._drive_of[can_id]
         if drv.node.nmt.state != "OPERATIONAL":  # six per cycle: the check inline
             return
-        value = cp.decode_setpoint(data)
         self._advance(self._clock())
-        self.drive_logic.on_setpoint(drv, value)
-
-    def _on_control(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        drv = self._drive_of[can_id]
-        if drv.node.nmt.state != "OPERATIONAL":
-            return
-        word = cp.decode_control(data)
-        self._advance(self._clock())
-        self.drive_logic.apply_control(drv, word)
+        self.drive_logic.on_rpdo(drv, can_id, data)
 
     # --- NMT and SDO --------------------------------------------------------------------------------------
 
@@ -205,10 +200,10 @@ class LegNodes:
                 self._reboot(node)
             elif command == cp.NMTCommand.START and node_id in self._encoder_at:
                 self._encoder_at[node_id].configure()  # the TPDO as the host left it over SDO
-            elif node.nmt.state != "OPERATIONAL":
-                drv = self.drive_logic.of_node(node)
-                if drv is not None and drv.state == cp.DriveState.ACTIVE:
-                    self.drive_logic.set_state(drv, cp.DriveState.HOLD)  # PDOs stopped: hold position
+            elif command == cp.NMTCommand.START and node_id in self._drive_at:
+                self.drive_logic.configure(self._drive_at[node_id])  # the PDOs as the host left them
+            elif node.nmt.state != "OPERATIONAL" and node_id in self._drive_at:
+                self.drive_logic.make_safe(self._drive_at[node_id])  # PDOs stopped
 
     def _sdo_read(self, node_id: int, index: int, subindex: int) -> int | None:
         """Live values for SDO uploads (canopen read callback); None means "use the stored value"."""
@@ -217,27 +212,37 @@ class LegNodes:
             return enc.counts(self.plant)
         drv = self._drive_at.get(node_id)
         if drv is not None:
-            leg = drv.leg
-            if index == cp.OD_STATUS_WORD:
-                return self.drive_logic.status_word(drv)
-            if index == cp.OD_ACTUAL_VALUE:
-                return cp.mm_to_counts(self.plant.encoder_reading(leg))
-            if index == cp.OD_FOLLOWING_LIMIT:
-                return cp.mm_to_counts(drv.following_limit_mm)
             if index == cp.OD_CONSUMER_HEARTBEAT and subindex == 1:
                 return (drv.heartbeat_node << 16) | drv.heartbeat_ms
+            if index in (c408.OD_STATUS_WORD, c408.OD_ERROR_CODE, c408.OD_CONTROL_WORD) or \
+                    (index, subindex) == drv.codec.actual_object:
+                return self.drive_logic.live(drv, index, subindex)
+            if (index, subindex) == drv.codec.setpoint_object and drv.setpoint_counts is not None:
+                return drv.setpoint_counts
         return None
 
     def _sdo_write(self, node_id: int, index: int, subindex: int, data: bytes) -> None:
-        """Apply SDO downloads that change behaviour (canopen write callback)."""
+        """Apply SDO downloads that change behaviour (canopen write callback); abort what the file forbids."""
         drv = self._drive_at.get(node_id)
         if drv is None:
             return
-        if index == cp.OD_FOLLOWING_LIMIT:
-            drv.following_limit_mm = cp.counts_to_mm(int.from_bytes(bytes(data[:4]), "little", signed=True))
-        elif index == cp.OD_CONSUMER_HEARTBEAT and subindex == 1:
-            value = int.from_bytes(bytes(data[:4]), "little")
+        if index in self._fixed[node_id]:
+            raise canopen.sdo.SdoAbortedError(c408.ABORT_FIXED_MAPPING)
+        var = variable(drv.node.object_dictionary, index, subindex)
+        value = int(var.decode_raw(bytes(data))) if var.data_type in SIGNED_TYPES | UNSIGNED_TYPES else None
+        if value is not None and var.max is not None and value > var.max:
+            raise canopen.sdo.SdoAbortedError(0x06090031)
+        if value is not None and var.min is not None and value < var.min:
+            raise canopen.sdo.SdoAbortedError(0x06090032)
+        if index == cp.OD_CONSUMER_HEARTBEAT and subindex == 1 and value is not None:
             self.drive_logic.consume(drv, value)
+        elif index == c408.OD_CONTROL_WORD and value is not None:
+            self.drive_logic.apply_control(drv, value)
+        elif (index, subindex) == drv.codec.setpoint_object and value is not None:
+            self.drive_logic.on_setpoint(drv, value)
+        elif index in (c408.OD_AXIS_HOLD, c408.OD_AXIS_UPPER_LIMIT, c408.OD_AXIS_LOWER_LIMIT) and subindex == 1:
+            drv.node.data_store.setdefault(index, {})[subindex] = bytes(data)  # stored before it is acted on
+            self.drive_logic.on_hold_setpoint()
 
     # --- fault injection ----------------------------------------------------------------------------------
 
@@ -273,8 +278,9 @@ class LegNodes:
             node = self.nodes[node_id]
             drv = self.drive_logic.of_node(node)
             if drv is not None and fault and code != cp.EMCY_RESET:
-                self.drive_logic.set_state(drv, cp.DriveState.FAULT)
-            node.emcy.send(code, register, data)
+                self.drive_logic.fault(drv, code, register)  # sends the EMCY
+            else:
+                node.emcy.send(code, register, data)
             self._flush()
 
     def set_leg_stuck(self, leg: int, stuck: bool = True) -> None:
@@ -282,3 +288,19 @@ class LegNodes:
         with self.lock:
             self._advance(self._clock())
             self.plant.stuck[leg] = stuck
+
+
+def _open_fixed_mappings(device: DeviceFile) -> set[int]:
+    """The PDO mapping objects the file marks read-only (fixed by the vendor), made writable in the sim's own
+    object dictionary so that a write reaches the device and gets the vendor's answer, 0x06040047."""
+    fixed = set()
+    for base in (0x1600, 0x1A00):
+        for pdo in device.rpdos if base == 0x1600 else device.tpdos:
+            index = base + pdo.number - 1
+            entry = device.od[index]
+            subs = list(entry.values()) if hasattr(entry, "values") else [entry]
+            if not any(var.writable for var in subs):
+                fixed.add(index)
+                for var in subs:
+                    var.access_type = "rw"
+    return fixed

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 from drivers.can.network import Network
 from drivers.canopen import protocol as cp
+from drivers.canopen.cia408 import DeviceState
 from drivers.errors import BusError, HeartbeatLost, NodeFault, ProtocolError
 
 logger = logging.getLogger(__name__)
@@ -27,7 +28,7 @@ class NodeHealth:
     emcy_active: bool
     last_emcy: cp.Emcy | None
     emcy_count: int
-    drive_state: cp.DriveState | None
+    drive_state: DeviceState | None
     status_word: int | None
 
     @property
@@ -59,8 +60,9 @@ class NetworkHealth:
             if n.emcy_active and n.last_emcy is not None:
                 out.append(NodeFault(n.node_id, f"{n.name}: EMCY 0x{n.last_emcy.code:04X} register "
                                      f"0x{n.last_emcy.register:02X}; fix the cause, then reset_faults()"))
-            if n.drive_state == cp.DriveState.FAULT:
-                out.append(NodeFault(n.node_id, f"{n.name} is in FAULT; fix the cause, then reset_faults()"))
+            if n.drive_state is not None and n.drive_state.fault:
+                out.append(NodeFault(n.node_id, f"{n.name} is in {n.drive_state.name} (status word "
+                                     f"0x{n.status_word or 0:04X}); fix the cause, then reset_faults()"))
         return out
 
     def problems(self, max_heartbeat_age_s: float) -> list[str]:

@@ -14,16 +14,17 @@ over five rooms, each with its own lock:
 Typical loop (the HIL controller)::
 
     with can.Bus(interface="slcan", channel=port, bitrate=1_000_000) as bus, LegNetwork(bus) as legs:
+        legs.preoperational_nodes(); legs.check_devices()   # start-up configuration by SDO, read back
         legs.start_nodes(); legs.wait_nmt_state(NMTState.OPERATIONAL, 1.0)
-        legs.configure_drive_watchdog(300); legs.start_heartbeat(0.1)   # drives HOLD if the host falls silent
-        legs.enable(); legs.wait_drive_state(DriveState.ACTIVE, 1.0)
+        legs.configure_drive_watchdog(300); legs.start_heartbeat(0.1)   # drives fault if the host falls silent
+        legs.enable()                                    # CiA 408: INIT -> DISABLED -> HOLD -> ACTIVE, checked
         while running:
             t = legs.send_sync()                         # time.monotonic_ns() of the SYNC
             r = legs.wait_fresh(t, timeout_s=0.0015)     # all six readings sampled on that SYNC, or StaleReadingError
             legs.send_setpoints(next_readings_mm)        # set-points in sensor-reading mm
             legs.check_health(max_heartbeat_age_s=0.35)  # HeartbeatLost / NodeFault
 
-The cyclic PDOs use the thin codecs of `drivers.canopen.protocol` straight over python-can: ~1.3 µs per received
+The cyclic PDOs use the thin codecs of `drivers.canopen.protocol` and `.drive_layout` straight over python-can: ~1.3 µs per received
 TPDO including the freshness bookkeeping, against ~8.5 µs through canopen's PDO maps (benchmarks/bench_can.py,
 `pdo_decode`); the cost that matters is the serial adapter (see drivers/can/slcan.py). Errors in callbacks are
 logged with `logger.exception` and counted; `check_health()` raises BusError for any new error frame, receive
@@ -33,6 +34,7 @@ failure or handler failure since the previous check, and when the receive thread
 from __future__ import annotations
 
 import dataclasses
+import logging
 import struct
 import time
 from collections.abc import Sequence
@@ -42,14 +44,20 @@ import canopen
 from numpy.typing import ArrayLike
 
 from drivers.can import BusNetwork
+from drivers.canopen import cia408 as c408
 from drivers.canopen import protocol as cp
+from drivers.canopen.drive_layout import DriveCodec
 from drivers.canopen.drives import DriveBank
 from drivers.canopen.encoders import NEVER, EncoderBank, LegReadings, Readings
 from drivers.canopen.health import Counts, EmcyMonitor, NetworkHealth, NodeHealth, raise_for
 from drivers.canopen.nmt import NodeManager
-from drivers.canopen.pdo_layout import ASYNC_TYPES
+from drivers.canopen.pdo_layout import ASYNC_TYPES, Tpdo
 from drivers.canopen.rig import Rig, default_rig
 from drivers.canopen.startup import check_devices
+
+logger = logging.getLogger(__name__)
+DRIVE_STEP_S = 1.0  # how long one step of the drive state machine may take
+HOLD_SDO_S = 0.1  # how long a controlled stop waits for the drives to take their hold set-points
 
 __all__ = ["LegNetwork", "LegReadings", "NetworkHealth", "NodeHealth", "Readings"]
 
@@ -75,12 +83,17 @@ class LegNetwork(BusNetwork):
             codecs = tuple(dataclasses.replace(c, tpdo=dataclasses.replace(c.tpdo, cob_id=cp.TPDO1_BASE + nid))
                            for c, nid in zip(codecs, self.encoder_ids, strict=True))
         self.encoders = EncoderBank(self, self.encoder_ids, codecs, _graces(self.rig))
-        self.drives = DriveBank(self, self.drive_ids)
         self.emcy = EmcyMonitor(self, self._roles)
         devices = {n.node_id: n.device.od for n in (*self.rig.encoders, *self.rig.drives)}
         self.management = NodeManager(self, {nid: role for nid, (role, _) in self._roles.items()},
                                       use_canopen_nodes=use_canopen_nodes, on_bootup=self.emcy.clear,
                                       devices=devices)
+        drive_codecs = self.rig.drive_codecs
+        if self.drive_ids != self.rig.drive_ids:  # other node ids, same layout: the pre-defined PDO COB-IDs
+            drive_codecs = tuple(_renumbered(c, old, new) for c, old, new in
+                                 zip(drive_codecs, self.rig.drive_ids, self.drive_ids, strict=True))
+        self.drives = DriveBank(self, self.drive_ids, drive_codecs,
+                                self.management.sdo_read if use_canopen_nodes else None)
         self._checked: Counts = (0, 0, 0)  # error frames, receive errors, callback errors at the last check
 
     @property
@@ -134,47 +147,74 @@ class LegNetwork(BusNetwork):
 
     def send_setpoints(self, readings_mm: ArrayLike) -> None:
         """Send six position set-points in sensor-reading mm (drives follow them only when ACTIVE)."""
-        self.drives.send_setpoints(readings_mm)
+        self.drives.send_setpoints(readings_mm)  # type: ignore[arg-type]  # a (6,) array or sequence
         self.encoders.note_setpoints(readings_mm)
 
     # --- drive states -----------------------------------------------------------------------------------
 
+    def _readings_now(self) -> list[float]:
+        """The latest encoder readings (mm; nan where none yet): the set-point a state change carries."""
+        return [float(v) for v in self.encoders.latest().readings_mm]
+
     def send_control(self, control_word: int, legs: Sequence[int] | None = None) -> None:
-        """Send a control word to the drives of `legs` (1-based; default all six)."""
+        """Send a control word (0x6040) to the drives of `legs` (1-based; default all six) in their RPDOs, with
+        the last set-point sent (else the drive's actual position)."""
         self.drives.send_control(control_word, legs)
 
+    def set_drive_state(self, state: c408.DeviceState, timeout_s: float = DRIVE_STEP_S,
+                        legs: Sequence[int] | None = None) -> None:
+        """Step the drives to `state` (INIT, DISABLED, HOLD or ACTIVE), checking the status word at each step
+        (drivers.canopen.drives.DriveBank.set_state); NodeFault, or NodeStateError naming the leg."""
+        self.drives.set_state(state, timeout_s, legs, self._readings_now())
+
     def enable(self) -> None:
-        """Drives to ACTIVE: hydraulics on, follow the set-points (they hold position until the first one)."""
-        self.drives.send_control(cp.CONTROL_ACTIVE)
+        """Drives to ACTIVE step by step (through HOLD: the hold set-point first), the set-points at the measured
+        readings (bumpless)."""
+        readings = self._readings_now()
+        self._write_hold_setpoints(readings)
+        self.drives.set_state(c408.DeviceState.ACTIVE, DRIVE_STEP_S, None, readings)
+
+    def _write_hold_setpoints(self, readings: Sequence[float]) -> None:
+        """0x6614:1 of every drive at `readings` (mm; nan: left as it is), by SDO to all drives at once."""
+        writes = [(nid, c408.OD_AXIS_HOLD, 1, struct.pack("<i", codec.counts(r)))
+                  for nid, codec, r in zip(self.drive_ids, self.drives.codecs, readings, strict=True) if r == r]
+        for line in self.management.download_many(writes, HOLD_SDO_S):
+            logger.error("hold set-point not written: %s; that drive holds its previous hold set-point", line)
 
     def hold(self) -> None:
-        """Drives to HOLD: hydraulics on, hold the actual position, ignore set-points."""
-        self.drives.send_control(cp.CONTROL_HOLD)
+        """A controlled stop: the hold set-point 0x6614:1 at the last set-point sent (the target the drive was
+        following: bumpless, and never a reading that may be the fault; else its actual position), by SDO to all
+        drives at once, then HOLD: the drives hold it, hydraulics on, and ignore the bus set-points."""
+        targets = self.drives.current_setpoints()
+        self._write_hold_setpoints(targets)
+        self.drives.send_control(c408.CONTROL_WORDS[c408.DeviceState.HOLD], None, targets)
 
     def disable(self) -> None:
-        """Drives to DISABLED: valves closed."""
-        self.drives.send_control(cp.CONTROL_DISABLE)
+        """Drives to DISABLED: valves in their fail-safe position."""
+        self.drives.send_control(c408.CONTROL_WORDS[c408.DeviceState.DISABLED])
 
     def reset_faults(self) -> None:
-        """Clear drive faults (FAULT -> DISABLED) with a rising edge of the reset bit."""
-        for word in (cp.CONTROL_DISABLE, cp.CONTROL_RESET, cp.CONTROL_DISABLE):
-            self.drives.send_control(word)
+        """Reset the drives' faults (the fault's pattern, then with R set), then DISABLED."""
+        self.drives.reset_faults()
+        self.drives.send_control(c408.CONTROL_WORDS[c408.DeviceState.DISABLED])
 
-    def drive_states(self) -> list[cp.DriveState | None]:
+    def drive_states(self) -> list[c408.DeviceState | None]:
         """The last reported state of each of the six drives (None before its first status TPDO)."""
         return self.drives.states()
 
-    def wait_drive_state(self, state: cp.DriveState, timeout_s: float, legs: Sequence[int] | None = None) -> None:
-        """Wait until the drives of `legs` (1-based, default all) report `state`.
+    def wait_drive_state(self, state: c408.DeviceState, timeout_s: float, legs: Sequence[int] | None = None) -> None:
+        """Wait until the status TPDOs of `legs` (1-based, default all) report `state`.
 
-        NodeFault if one of them is in FAULT (unless FAULT is awaited), NodeStateError on timeout.
+        NodeFault if one of them reports a fault state (unless one is awaited), NodeStateError on timeout.
         """
         self.drives.wait_state(state, timeout_s, legs)
 
     def watchdog_tripped(self) -> list[int]:
-        """Legs (1-based) whose drive reports SW_WATCHDOG: it went to HOLD because the controller fell silent."""
-        words = self.drives.status_words()
-        return [leg for leg, word in enumerate(words, 1) if word is not None and word & cp.SW_WATCHDOG]
+        """Legs (1-based) whose drive faulted because the controller's heartbeat stopped (EMCY 0x8130)."""
+        last, _, _ = self.emcy.snapshot()
+        states = self.drives.states()
+        return [leg for leg, (nid, state) in enumerate(zip(self.drive_ids, states, strict=True), 1)
+                if state is not None and state.fault and getattr(last[nid], "code", None) == cp.EMCY_HEARTBEAT_CONSUMER]
 
     # --- NMT, SDO, heartbeats, watchdog -------------------------------------------------------------------
 
@@ -227,11 +267,11 @@ class LegNetwork(BusNetwork):
         """Stop the controller heartbeat: drives with a watchdog go to HOLD after its timeout."""
         self.management.stop_heartbeat()
 
-    def check_devices(self) -> None:
+    def check_devices(self, strokes_mm: Sequence[tuple[float, float]] | None = None) -> None:
         """The start-up check (drivers.canopen.startup): configure each node's TPDO by SDO where allowed, read everything
         back and compare with the device files and the rig file; StartupCheckError with one line per mismatch.
         Nodes must be PRE-OPERATIONAL (PDO configuration is refused while OPERATIONAL)."""
-        check_devices(self.management, self.rig)
+        check_devices(self.management, self.rig, strokes_mm)
 
     def configure_drive_watchdog(self, timeout_ms: int) -> None:
         """Six drives consume the controller heartbeat with `timeout_ms` ms (0x1016:1; 0 = off), read back.
@@ -256,7 +296,7 @@ class LegNetwork(BusNetwork):
                 node_id=nid, role=role, leg=leg, nmt_state=_nmt_state(states[nid]),
                 heartbeat_age_s=float("inf") if beats[nid] == NEVER else (now - beats[nid]) / 1e9,
                 emcy_active=active[nid], last_emcy=last[nid], emcy_count=count[nid],
-                drive_state=None if word is None else cp.status_state(word), status_word=word))
+                drive_state=None if word is None else c408.state_of(word), status_word=word))
         return NetworkHealth(tuple(nodes), self._frames, self._receive_errors, self._callback_errors,
                              self._protocol_errors, self._last_error, self._error_frames, self.receiver_ok())
 
@@ -278,6 +318,14 @@ def _nmt_state(code: int | None) -> cp.NMTState | None:
         return cp.NMTState(code)
     except ValueError:
         return None
+
+
+def _renumbered(codec: DriveCodec, old: int, new: int) -> DriveCodec:
+    """A drive codec for another node id: PDO COB-IDs of the pre-defined set moved with it."""
+    def move(pdo: Tpdo) -> Tpdo:
+        return dataclasses.replace(pdo, cob_id=pdo.cob_id - old + new)
+    rx = tuple(dataclasses.replace(r, pdo=move(r.pdo)) for r in codec.rx)
+    return dataclasses.replace(codec, rx=rx, tpdo=move(codec.tpdo))
 
 
 def _graces(rig: Rig) -> list[int]:

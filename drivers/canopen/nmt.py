@@ -121,6 +121,43 @@ class NodeManager:
             raise NodeFault(node_id, f"SDO write 0x{index:04X}:{subindex} to node 0x{node_id:02X} failed: "
                             f"{exc}; is the node powered and not STOPPED?") from exc
 
+    def download_many(self, writes: Sequence[tuple[int, int, int, bytes]], timeout_s: float) -> list[str]:
+        """Expedited SDO downloads (CiA 301) to several nodes at once: all requests in one batch, then the
+        answers within one deadline (a controlled stop must not wait node after node). `writes`: (node id,
+        index, subindex, 1..4 data bytes). Returns one line per node that refused or did not answer."""
+        answers: dict[int, bytes] = {}
+        cond = threading.Condition()
+
+        def on_answer(can_id: int, data: bytearray, timestamp: float) -> None:
+            with cond:
+                answers[can_id - cp.SDO_TX_BASE] = bytes(data)
+                cond.notify_all()
+
+        ids = {nid for nid, *_ in writes}
+        for nid in ids:
+            self._network.subscribe(cp.SDO_TX_BASE + nid, on_answer)
+        try:
+            frames = [(cp.SDO_RX_BASE + nid, bytes([0x23 | ((4 - len(data)) << 2)]) + struct.pack("<HB", index, sub)
+                       + data.ljust(4, b"\x00")) for nid, index, sub, data in writes]
+            self._network.send_messages(frames)
+            deadline = time.monotonic() + timeout_s
+            with cond:
+                while len(answers) < len(ids) and (remaining := deadline - time.monotonic()) > 0:
+                    cond.wait(remaining)
+                got = dict(answers)
+        finally:
+            for nid in ids:
+                self._network.unsubscribe(cp.SDO_TX_BASE + nid, on_answer)
+        errors = []
+        for nid, index, sub, _ in writes:
+            answer = got.get(nid)
+            if answer is None:
+                errors.append(f"node 0x{nid:02X} 0x{index:04X}:{sub}: no SDO answer within {timeout_s} s")
+            elif answer[0] == 0x80:
+                code = int.from_bytes(answer[4:8], "little")
+                errors.append(f"node 0x{nid:02X} 0x{index:04X}:{sub}: refused, SDO abort 0x{code:08X}")
+        return errors
+
     def write_u32_checked(self, node_id: int, index: int, subindex: int, value: int, what: str) -> None:
         """SDO-write an UNSIGNED32 and read it back; ConfigMismatch if the node kept another value."""
         self.sdo_write(node_id, index, subindex, struct.pack("<I", value))

@@ -50,7 +50,8 @@ class MappedObject:
 
 @dataclass(frozen=True)
 class Tpdo:
-    """One TPDO of a device file: number (1-based), COB-ID, transmission type, event timer ms, mapped objects."""
+    """One PDO of a device file (a TPDO, or an RPDO in `DeviceFile.rpdos`): number (1-based), COB-ID,
+    transmission type, event timer ms, mapped objects."""
 
     number: int
     cob_id: int
@@ -76,6 +77,10 @@ class Tpdo:
                 return k
         return None
 
+    def values(self) -> list[MappedObject]:
+        """The mapped objects that carry a value (dummy entries left out), in frame order."""
+        return [o for o in self.objects if o.index > 0x0007]
+
     def struct_format(self) -> str:
         """Little-endian struct format of the frame (dummy entries become pad bytes)."""
         return "<" + "".join(f"{o.bits // 8}x" if o.index <= 0x0007 else _FORMAT[(o.bits, o.signed)]
@@ -91,6 +96,7 @@ class DeviceFile:
     identity: tuple[int, ...]
     tpdos: tuple[Tpdo, ...]
     od: Any  # canopen ObjectDictionary
+    rpdos: tuple[Tpdo, ...] = ()  # the receive PDOs (0x1400-/0x1600-), same shape as the TPDOs
 
     def value(self, index: int, subindex: int = 0) -> int | None:
         """The default value of an object (None if the file does not have it)."""
@@ -120,7 +126,8 @@ class DeviceFile:
                               "position object or the device file's mapping (0x1A00-)")
 
 
-def _variable(od: Any, index: int, subindex: int) -> Any:
+def variable(od: Any, index: int, subindex: int) -> Any:
+    """The canopen ODVariable of index:subindex (a plain variable for subindex 0); KeyError if absent."""
     entry = od[index]
     return entry if isinstance(entry, canopen.objectdictionary.ODVariable) else entry[subindex]
 
@@ -133,7 +140,7 @@ def _mapped(od: Any, path: Path, entry: int, offset_bits: int) -> MappedObject:
     if index <= 0x0007:  # a dummy entry: pad bytes
         return MappedObject(index, subindex, bits, False, offset_bits // 8)
     try:
-        var = _variable(od, index, subindex)
+        var = variable(od, index, subindex)
     except KeyError:
         raise DeviceFileError(f"{where}: the file has no such object; add it or fix the mapping") from None
     signed = var.data_type in SIGNED_TYPES
@@ -156,12 +163,12 @@ def build_tpdo(od: Any, path: Path, number: int, cob_id: int, transmission_type:
     return Tpdo(number, cob_id & 0x7FF, transmission_type, event_timer_ms, entries, tuple(objects))
 
 
-def _tpdos(od: Any, path: Path) -> tuple[Tpdo, ...]:
+def _tpdos(od: Any, path: Path, comm_base: int = 0x1800, map_base: int = 0x1A00) -> tuple[Tpdo, ...]:
     out = []
     for n in range(512):
-        if 0x1800 + n not in od or 0x1A00 + n not in od:
+        if comm_base + n not in od or map_base + n not in od:
             continue
-        comm, mapping = od[0x1800 + n], od[0x1A00 + n]
+        comm, mapping = od[comm_base + n], od[map_base + n]
         cob_id = int(comm[1].default)
         if cob_id & COB_ID_INVALID:
             continue
@@ -186,7 +193,7 @@ def load_device(path: str | Path, node_id: int) -> DeviceFile:
     except (KeyError, TypeError):
         raise DeviceFileError(f"{path.name}: needs 0x1000 device type and 0x1018 identity (CiA 301 mandatory "
                               "objects) with default values") from None
-    return DeviceFile(path, device_type, identity, _tpdos(od, path), od)
+    return DeviceFile(path, device_type, identity, _tpdos(od, path), od, _tpdos(od, path, 0x1400, 0x1600))
 
 
 @dataclass(frozen=True)

@@ -12,8 +12,13 @@ geometry TOML or beside it):
     # device_type = 0x00010196         # checked against 0x1000; default: the device file's
     # vendor_id / product_code / revision = ...   checked against 0x1018:1/2/3 when given
     # transmission_type = 254, event_timer_ms = 1 # written at start-up; default: the device file's
-    [rig.drive]
+    [rig.drive]                        # CiA 408 drives; a rig file without it gets the shipped leg_drive.eds
     device = "leg_drive.eds"
+    # setpoint = "0x6600:1", actual = "0x6601:1"  # the objects in the RPDO / TPDO (default: the axis position)
+    # control_mode = 9                 # written to 0x6043 (9: axis position closed loop)
+    # position_offset_mm = 0.0         # the drive's axis position at sensor reading 0
+    # mm_per_count = 0.001             # default: the set-point's SI unit and prefix (0x6600:2/3)
+    # transmission_type = 10           # of the status TPDO, written at start-up (1..240: every n-th SYNC)
     [[rig.leg]]                        # six of them, legs 1..6 in order
     encoder_node = 1
     drive_node = 0x11
@@ -29,7 +34,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drivers.canopen import cia408 as c408
 from drivers.canopen import protocol as cp
+from drivers.canopen.drive_layout import DriveCodec, drive_codec
 from drivers.canopen.pdo_layout import (
     DeviceFile,
     DeviceFileError,
@@ -43,7 +50,10 @@ SHIPPED = Path(__file__).resolve().parent / "eds"
 IDENTITY_KEYS = {"vendor_id": 1, "product_code": 2, "revision": 3}
 ENCODER_KEYS = {"device", "position", "mm_per_count", "mm_s_per_count", "device_type", "transmission_type",
                 "event_timer_ms", *IDENTITY_KEYS}
-DRIVE_KEYS = {"device", "device_type", *IDENTITY_KEYS}
+DRIVE_KEYS = {"device", "device_type", "setpoint", "actual", "control_mode", "position_offset_mm", "mm_per_count",
+              "transmission_type", "event_timer_ms", *IDENTITY_KEYS}
+DEFAULT_DEVICES = {"encoder": "leg_encoder.eds", "drive": "leg_drive.eds"}  # for a rig file that leaves one out
+STATUS_TRANSMISSION_TYPE = 10  # the drives' status TPDO on every 10th SYNC unless the rig file says otherwise
 
 
 class RigFileError(ValueError):
@@ -61,8 +71,10 @@ class NodeSpec:
     device_type: int
     identity: dict[int, int] = field(default_factory=dict)  # 0x1018 subindex -> value
     codec: EncoderCodec | None = None  # encoders only
-    transmission_type: int | None = None  # encoders only: what to write to 0x1800+n:2
-    event_timer_ms: int | None = None  # encoders only: 0x1800+n:5
+    transmission_type: int | None = None  # what to write to 0x1800+n:2 of the TPDO the host reads
+    event_timer_ms: int | None = None  # 0x1800+n:5
+    drive: DriveCodec | None = None  # drives only
+    control_mode: int = c408.CONTROL_MODE_AXIS_POSITION  # drives only: what to write to 0x6043
 
 
 @dataclass(frozen=True)
@@ -83,6 +95,11 @@ class Rig:
     def drive_ids(self) -> tuple[int, ...]:
         """Node ids of the drives of legs 1..6."""
         return tuple(n.node_id for n in self.drives)
+
+    @property
+    def drive_codecs(self) -> tuple[DriveCodec, ...]:
+        """The drive codecs of legs 1..6."""
+        return tuple(n.drive for n in self.drives if n.drive is not None)
 
     @property
     def codecs(self) -> tuple[EncoderCodec, ...]:
@@ -108,16 +125,13 @@ def _int(value: Any, what: str) -> int:
 def _node(settings: dict[str, Any], role: str, leg: int, node_id: int, folder: Path,
           cache: dict[tuple[Path, int], DeviceFile]) -> NodeSpec:
     where = f"rig file, leg {leg} {role}"
-    if "device" not in settings:
-        raise RigFileError(f"{where}: no device file; set rig.{role}.device")
-    path = _device_path(str(settings["device"]), folder)
+    path = _device_path(str(settings.get("device", DEFAULT_DEVICES[role])), folder)
     device = cache.get((path, node_id)) or load_device(path, node_id)
     cache[(path, node_id)] = device
     identity = {sub: _int(settings[k], f"{where}: {k}") for k, sub in IDENTITY_KEYS.items() if k in settings}
     device_type = _int(settings.get("device_type", device.device_type), f"{where}: device_type")
     if role == "drive":
-        _check_drive_layout(device, where)
-        return NodeSpec(node_id, role, leg, device, device_type, identity)
+        return _drive(settings, where, node_id, leg, device, device_type, identity)
     try:
         position = parse_object(settings.get("position", "0x6004:0"))
         scale = settings.get("mm_per_count")
@@ -133,18 +147,27 @@ def _node(settings: dict[str, Any], role: str, leg: int, node_id: int, folder: P
                     None if timer is None else _int(timer, f"{where}: event_timer_ms"))
 
 
-# the drive codecs are drivers.canopen.protocol's: status word + actual value out, set-point and control word in
-DRIVE_MAPPINGS = {(0x1A00, 1): (cp.OD_STATUS_WORD << 16) | 16, (0x1A00, 2): (cp.OD_ACTUAL_VALUE << 16) | 32,
-                  (0x1600, 1): (cp.OD_SETPOINT << 16) | 32, (0x1601, 1): (cp.OD_CONTROL_WORD << 16) | 16}
-
-
-def _check_drive_layout(device: DeviceFile, where: str) -> None:
-    for (index, sub), value in DRIVE_MAPPINGS.items():
-        found = device.value(index, sub)
-        if found != value:
-            raise RigFileError(f"{where}: {device.path.name} maps 0x{index:04X}:{sub} = "
-                               f"{'nothing' if found is None else f'0x{found:08X}'}, the drive codecs need "
-                               f"0x{value:08X}; drives with other PDO layouts are not supported yet")
+def _drive(settings: dict[str, Any], where: str, node_id: int, leg: int, device: DeviceFile, device_type: int,
+           identity: dict[int, int]) -> NodeSpec:
+    """A drive's spec: its codec from the device file, the set-point and actual objects, mode and offset."""
+    try:
+        setpoint = parse_object(settings.get("setpoint", "0x6600:1"))
+        actual = parse_object(settings.get("actual", "0x6601:1"))
+        scale = settings.get("mm_per_count")
+        codec = drive_codec(device, setpoint, actual, float(settings.get("position_offset_mm", 0.0)),
+                            None if scale is None else float(scale))
+    except (DeviceFileError, ValueError) as exc:
+        raise RigFileError(f"{where}: {exc}") from None
+    mode = _int(settings.get("control_mode", c408.CONTROL_MODE_AXIS_POSITION), f"{where}: control_mode")
+    if mode not in c408.CONTROL_MODES:
+        raise RigFileError(f"{where}: control_mode = {mode} is not a CiA 408 control mode; choose one of "
+                           f"{', '.join(f'{k} ({v})' for k, v in c408.CONTROL_MODES.items())}")
+    timer = settings.get("event_timer_ms")
+    return NodeSpec(node_id, "drive", leg, device, device_type, identity,
+                    transmission_type=_int(settings.get("transmission_type", STATUS_TRANSMISSION_TYPE),
+                                           f"{where}: transmission_type"),
+                    event_timer_ms=None if timer is None else _int(timer, f"{where}: event_timer_ms"),
+                    drive=codec, control_mode=mode)
 
 
 def build_rig(table: dict[str, Any], folder: Path, source: str = "") -> Rig:

@@ -75,6 +75,9 @@ def add_subparser(subparsers: Any) -> None:
                         help="every time bound (heartbeat timeout, host-stall budget, drive watchdog, start-up, "
                              "settle and CMM timeouts) F times longer, for a slow host or an emulator; bounds in "
                              "cycles follow --rate (default 1)")
+    parser.add_argument("--end-drives", choices=("hold", "disabled"), default="hold",
+                        help="the drives' state at the end of the campaign: hold (HOLD, hydraulics on, holding the "
+                             "last position; default) or disabled (DISABLED, valves fail-safe)")
     parser.add_argument("--fault-resets", type=int, default=0,
                         help="device faults the campaign may reset by itself, retrying the pose (default 0: a fault "
                              "stops the campaign; use --resume after fixing the cause). Host stalls need none: "
@@ -137,7 +140,7 @@ def run_command(args: argparse.Namespace) -> int:
                                               max_stalls_per_min=args.max_stalls_per_min,
                                               tracking_error_mm=args.tracking_error).slowed(args.time_scale).at_speed(args.speed),
                              progress=not args.no_progress, geometry_source=args.geometry, live=live,
-                             scene_hz=args.scene_rate, time_scale=args.time_scale)
+                             scene_hz=args.scene_rate, time_scale=args.time_scale, end_drives=args.end_drives)
     result = report.result
     print(f"scheduling: {scheduling}")
     print(f"{output}: {len(result.taken) + report.carried_over} samples "

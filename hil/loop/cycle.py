@@ -194,6 +194,8 @@ class CycleController(StateMachine):
                 self.supervisor.heartbeats_fresh()
         except DriverError as error:
             reason = str(error)
+            if self._resync_cycle is not None and self.legs.watchdog_tripped():
+                reason = None  # drives that their own watchdog stopped during the stall: the re-sync resets them
         if reason is not None and self._state != State.IDLE:
             self.stop(f"node fault: {reason}")
 
@@ -202,8 +204,8 @@ class CycleController(StateMachine):
         on, re-planned from rest at the measured pose (bumpless: the next set-point is where the legs are).
 
         A brake (a stall of the readings alone) is finished first: re-planned from rest mid-brake, the path rate
-        would jump to 0. Drives that their own watchdog put in HOLD (at their actual position) are enabled
-        again first.
+        would jump to 0. Drives that their own watchdog stopped (a fault with EMCY 0x8130: valves fail-safe,
+        legs locked where they were) are reset and enabled again first, at the measured readings.
         """
         with self.lock:
             move = self._move
@@ -216,8 +218,9 @@ class CycleController(StateMachine):
         if not converged and self._cycle - since < RESYNC_TIMEOUT_S * self.config.rate_hz:
             return
         if tripped:
-            self.recorder.event(f"the drives of legs {tripped} held on their watchdog during the stall; "
-                                "enabling them again at the measured pose", fmt.LOG_WARNING)
+            self.recorder.event(f"the drives of legs {tripped} stopped on their watchdog during the stall; "
+                                "resetting and enabling them again at the measured pose", fmt.LOG_WARNING)
+            self.legs.reset_faults()
             self.legs.enable()
         with self.lock:
             self._resync_cycle = None

@@ -25,7 +25,7 @@ Points = NDArray[np.float64]  # (M, 3) mm
 
 COLOURS: dict[str, tuple[float, float, float, float]] = {
     "active": (0.20, 0.75, 0.30, 1.0), "hold": (0.95, 0.65, 0.10, 1.0), "fault": (0.90, 0.15, 0.15, 1.0),
-    "limit": (0.85, 0.20, 0.85, 1.0), "unknown": (0.55, 0.55, 0.55, 1.0),
+    "limit": (0.85, 0.20, 0.85, 1.0), "unknown": (0.55, 0.55, 0.55, 1.0), "off": (0.30, 0.30, 0.30, 1.0),
     "base": (0.35, 0.40, 0.50, 1.0), "platform": (0.25, 0.55, 0.85, 1.0), "ghost": (0.60, 0.80, 1.00, 0.35),
     "measured": (0.10, 0.35, 0.95, 1.0), "predicted": (1.00, 0.55, 0.00, 0.6),
 }
@@ -40,13 +40,14 @@ class RigSnapshot:
     time_ns: int
     measured: NDArray[np.float64] | None  # FK pose, or None before the first reading
     commanded: NDArray[np.float64] | None
-    drive_states: Sequence[str | None]  # per leg: a DriveState name ("ENABLED", "HOLD", "FAULT", ...) or None
+    drive_states: Sequence[str | None]  # per leg: a CiA 408 state name ("ACTIVE", "HOLD", "FAULT_HOLD", ...) or None
     balls_measured: Points | None = None  # last CMM sample's balls, base frame, mm
     sample_readings: NDArray[np.float64] | None = None  # the leg readings of that sample, mm
 
 
 def leg_states(geometry: Geometry, pose: NDArray[np.float64] | None, drive_states: Sequence[str | None]) -> list[str]:
-    """Per leg: fault, limit (a reading at a stroke end), hold, active or unknown."""
+    """Per leg: fault (a FAULT_* state), limit (a reading at a stroke end), hold (HOLD), active (ACTIVE),
+    off (NOT_READY, INIT, DISABLED: valves fail-safe) or unknown (no status yet)."""
     readings = readings_from_poses(geometry, pose[None, :])[0] if pose is not None else None
     span = geometry.stroke[:, 1] - geometry.stroke[:, 0]
     out = []
@@ -55,8 +56,8 @@ def leg_states(geometry: Geometry, pose: NDArray[np.float64] | None, drive_state
         near_end = readings is not None and bool(
             min(readings[leg] - geometry.stroke[leg, 0], geometry.stroke[leg, 1] - readings[leg])
             <= LIMIT_FRACTION * span[leg])
-        out.append("fault" if "FAULT" in name else "limit" if near_end else "hold" if "HOLD" in name
-                   else "active" if name else "unknown")
+        out.append("fault" if name.startswith("FAULT") else "limit" if near_end else "hold" if name == "HOLD"
+                   else "active" if name == "ACTIVE" else "off" if name else "unknown")
     return out
 
 

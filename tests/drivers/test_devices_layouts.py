@@ -65,7 +65,7 @@ def test_unusable_device_and_rig_files_say_what_to_fix(tmp_path: Path) -> None:
     with pytest.raises(RigFileError, match=r"'nowhere\.eds' not found"):
         load_rig(bad)
     bad.write_text(LAYOUTS["ours"].read_text().replace('"leg_drive.eds"', '"leg_encoder.eds"'))
-    with pytest.raises(RigFileError, match="drives with other PDO layouts are not supported yet"):
+    with pytest.raises(RigFileError, match=r"leg_encoder\.eds: no control word 0x6040:0; a CiA 408 drive needs"):
         load_rig(bad)
     bad.write_text('[rig]\nname = "x"\n')
     with pytest.raises(RigFileError, match="needs 6"):

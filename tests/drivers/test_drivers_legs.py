@@ -20,6 +20,7 @@ from drivers.can.network import Network, enlarge_receive_buffer
 from drivers.can.slcan import FastSlcanBus
 from drivers.canopen import LegNetwork
 from drivers.canopen import protocol as cp
+from drivers.canopen.cia408 import DeviceState
 from drivers.errors import NodeFault, StaleReadingError
 from sim_backend.network import SimNetwork
 
@@ -80,12 +81,13 @@ def test_bad_frames_and_failing_callbacks_are_counted_not_raised(net: LegNetwork
 def test_heartbeat_and_emcy_make_the_health(net: LegNetwork) -> None:
     net.notify(cp.HEARTBEAT_BASE + 0x15, bytes([cp.NMTState.OPERATIONAL]), 0.0)
     net.notify(cp.EMCY_BASE + 0x15, cp.encode_emcy(cp.Emcy(0x8611, 0x21)), 0.0)
-    net.notify(cp.drive_status_id(4), cp.encode_drive_status(int(cp.DriveState.FAULT), 12.5), 0.0)
+    # status TPDO by hand: status word FAULT_DISABLED (bits 3..0 0001), actual 12 500 µm
+    net.notify(cp.drive_status_id(4), (0x0001).to_bytes(2, "little") + (12_500).to_bytes(4, "little"), 0.0)
     nodes = {n.node_id: n for n in net.health().nodes}
     n = nodes[0x15]
     assert n.nmt_state == cp.NMTState.OPERATIONAL and n.heartbeat_age_s < 1.0
     assert n.emcy_active and n.last_emcy == cp.Emcy(0x8611, 0x21, b"\x00" * 5) and n.emcy_count == 1
-    assert n.drive_state == cp.DriveState.FAULT and n.role == "drive" and n.leg == 5
+    assert n.drive_state == DeviceState.FAULT_DISABLED and n.role == "drive" and n.leg == 5
     assert nodes[0x01].heartbeat_age_s == float("inf")
     problems = net.health().problems(0.35)
     assert any("leg 5" in p and "0x8611" in p for p in problems)
@@ -95,7 +97,7 @@ def test_heartbeat_and_emcy_make_the_health(net: LegNetwork) -> None:
 
 def test_problems_list_exactly_what_check_health_raises(net: LegNetwork) -> None:
     net.notify(cp.EMCY_BASE + 0x15, cp.encode_emcy(cp.Emcy(0x8611, 0x21)), 0.0)
-    net.notify(cp.drive_status_id(1), cp.encode_drive_status(int(cp.DriveState.FAULT), 1.0), 0.0)
+    net.notify(cp.drive_status_id(1), (0x0003).to_bytes(2, "little") + (1000).to_bytes(4, "little"), 0.0)  # FAULT_HOLD
     problems = net.health().problems(math.inf)
     with pytest.raises(NodeFault) as err:
         net.check_health(math.inf)
@@ -126,7 +128,7 @@ def test_setpoints_and_control_words_on_the_wire() -> None:
             can.Bus(interface="virtual", channel="legs-wire") as device:
         net = LegNetwork(host, use_canopen_nodes=False)
         net.send_setpoints([1.0, 2.0, 3.0, 4.0, 5.0, 600.1234])
-        net.enable()
+        net.send_control(0x000F)  # R|M|H|D: ACTIVE
         got = [device.recv(1.0) for _ in range(12)]
         with pytest.raises(ValueError, match="six finite"):
             net.send_setpoints([1.0, float("nan"), 3.0, 4.0, 5.0, 6.0])
@@ -134,10 +136,12 @@ def test_setpoints_and_control_words_on_the_wire() -> None:
             net.send_setpoints([1.0, 2.0])
         assert device.recv(0.05) is None  # nothing half-sent
     assert all(m is not None for m in got)
-    setpoints = {m.arbitration_id: cp.decode_setpoint(m.data) for m in got[:6] if m is not None}
-    assert setpoints[cp.drive_setpoint_id(5)] == pytest.approx(600.1234, abs=1e-9)
-    controls = {m.arbitration_id: cp.decode_control(m.data) for m in got[6:] if m is not None}
-    assert controls == {cp.drive_control_id(i): cp.CONTROL_ACTIVE for i in range(6)}
+    # RPDO1 of the shipped CiA 408 drive, by hand: control word U16, then 0x6600:1 INT32 in µm
+    first = {m.arbitration_id: bytes(m.data) for m in got[:6] if m is not None}
+    assert first[0x216] == (0x0008).to_bytes(2, "little") + (600_123).to_bytes(4, "little")  # INIT, 600.123 mm
+    then = {m.arbitration_id: bytes(m.data) for m in got[6:] if m is not None}
+    assert then == {0x211 + i: b"\x0f\x00" + round(1000 * v).to_bytes(4, "little")
+                    for i, v in enumerate([1.0, 2.0, 3.0, 4.0, 5.0, 600.123])}  # the last set-points, now ACTIVE
 
 
 def test_receive_thread_survives_a_dead_serial_port_and_leaves_the_bus_to_its_owner() -> None:

@@ -1,5 +1,9 @@
 """The drives' own watchdog: the controller heartbeat (0x77F), the drives' consumer (0x1016) and its SDO setup.
 
+A CiA 408 drive that loses the master's heartbeat faults (EMCY 0x8130, life guard or heartbeat error) through
+FAULT_REACTION to FAULT_DISABLED: valves fail-safe, the legs locked where they were; a fault reset brings it
+back.
+
 First the emulated drive on an explicit clock (no threads, no wall-clock bound), then the driver API on every
 rig transport (virtual bus, slcan over a pty to a separate sim process, socketcan where there is vcan).
 """
@@ -17,6 +21,7 @@ import pytest
 import kinematics
 from drivers.canopen import LegNetwork
 from drivers.canopen import protocol as cp
+from drivers.canopen.cia408 import DeviceState
 from drivers.errors import ConfigMismatch
 from sim_backend.nodes import Frame, LegNodes
 from sim_backend.plant import Plant
@@ -64,44 +69,52 @@ def run(nodes: LegNodes, clock: Clock, ms: int, heartbeat_every_ms: int | None) 
         nodes.tick()
 
 
-def test_the_drive_holds_its_actual_position_when_the_heartbeat_stops(sim: tuple[LegNodes, Clock, list[Frame]]) -> None:
+def rpdo(leg: int, control_word: int, setpoint_mm: float) -> Frame:
+    """The shipped CiA 408 drive's RPDO1, by hand: 0x200 + id, control word U16, 0x6600:1 INT32 in µm."""
+    return (0x211 + leg, control_word.to_bytes(2, "little") + round(setpoint_mm * 1000).to_bytes(4, "little",
+                                                                                                 signed=True))
+
+
+ACTIVE_WORD, FAULT_DISABLED_WORD = 0x000F, 0x0001  # R|M|H|D; the status pattern of FAULT_DISABLED
+
+
+def test_the_drive_faults_fail_safe_when_the_heartbeat_stops(sim: tuple[LegNodes, Clock, list[Frame]]) -> None:
     nodes, clock, sent = sim
     plant = nodes.plant
     beat(nodes)
     start = list(plant.position)
-    nodes.deliver([(cp.drive_control_id(leg), cp.encode_control(cp.CONTROL_ACTIVE)) for leg in range(cp.LEGS)])
-    nodes.deliver([(cp.drive_setpoint_id(leg), cp.encode_setpoint(start[leg] + 300.0)) for leg in range(cp.LEGS)])
+    nodes.deliver([rpdo(leg, ACTIVE_WORD, start[leg] + 300.0) for leg in range(cp.LEGS)])
     run(nodes, clock, 300, heartbeat_every_ms=50)  # 3 consumer times: the heartbeat keeps it ACTIVE
-    assert all(d.state == cp.DriveState.ACTIVE and not d.watchdog for d in nodes.drives)
+    assert all(d.state == DeviceState.ACTIVE for d in nodes.drives)
     moving = [p - s for p, s in zip(plant.position, start, strict=True)]
     assert all(0 < m < 300.0 for m in moving), moving  # under way to a far set-point
     sent.clear()
     run(nodes, clock, 100, heartbeat_every_ms=None)  # the consumer time itself: not yet
-    assert all(d.state == cp.DriveState.ACTIVE for d in nodes.drives)
-    run(nodes, clock, 5, heartbeat_every_ms=None)  # just over it
-    assert all(d.state == cp.DriveState.HOLD and d.watchdog for d in nodes.drives)
+    assert all(d.state == DeviceState.ACTIVE for d in nodes.drives)
+    run(nodes, clock, 10, heartbeat_every_ms=None)  # just over it: fault reaction, then fail-safe
+    assert all(d.state == DeviceState.FAULT_DISABLED and d.error_code == 0x8130 for d in nodes.drives)
+    emcy = {can_id: data for can_id, data in sent if 0x80 < can_id < 0x100}
+    assert emcy == {0x80 + nid: b"\x30\x81" + emcy[0x80 + nid][2:] for nid in cp.DRIVE_NODE_IDS}  # 0x8130 LE
     held = list(plant.position)
-    assert plant.target == held  # the actual position when it fired, not the last set-point
-    status = {can_id: cp.decode_drive_status(data)[0] for can_id, data in sent if can_id in
-              {cp.drive_status_id(leg) for leg in range(cp.LEGS)}}
-    assert len(status) == 6 and all(cp.status_state(w) == cp.DriveState.HOLD and w & cp.SW_WATCHDOG
-                                    for w in status.values())  # said so at once
-    run(nodes, clock, 300, heartbeat_every_ms=50)  # the heartbeat is back: the drive stays in HOLD
-    np.testing.assert_allclose(plant.position, held, atol=0.2)  # settling of the last 5 ms of motion
-    assert all(d.state == cp.DriveState.HOLD and d.watchdog for d in nodes.drives)
-    nodes.deliver([(cp.drive_setpoint_id(0), cp.encode_setpoint(start[0]))])  # ignored in HOLD
-    assert plant.target[0] == held[0]
-    nodes.deliver([(cp.drive_control_id(leg), cp.encode_control(cp.CONTROL_ACTIVE)) for leg in range(cp.LEGS)])
-    assert all(d.state == cp.DriveState.ACTIVE and not d.watchdog for d in nodes.drives)  # commanded again
+    run(nodes, clock, 300, heartbeat_every_ms=50)  # the heartbeat is back: the fault stays
+    assert plant.position == held  # valves fail-safe: the legs are locked where they were
+    assert all(nodes.drive_logic.status_word(d) & 0x0F == FAULT_DISABLED_WORD for d in nodes.drives)
+    nodes.deliver([rpdo(0, ACTIVE_WORD, start[0])])  # no rising edge of R: still the fault
+    assert nodes.drives[0].state == DeviceState.FAULT_DISABLED
+    nodes.deliver([rpdo(leg, 0x0001, held[leg]) for leg in range(cp.LEGS)])  # the fault's pattern ...
+    nodes.deliver([rpdo(leg, 0x0009, held[leg]) for leg in range(cp.LEGS)])  # ... then with R: reset
+    assert all(d.state == DeviceState.DISABLED and d.error_code == 0 for d in nodes.drives)
+    nodes.deliver([rpdo(leg, ACTIVE_WORD, held[leg]) for leg in range(cp.LEGS)])
+    assert all(d.state == DeviceState.ACTIVE for d in nodes.drives)  # commanded again
 
 
 def test_no_watchdog_before_the_first_heartbeat_nor_after_a_reset(sim: tuple[LegNodes, Clock, list[Frame]]) -> None:
     nodes, clock, _ = sim
-    nodes.deliver([(cp.drive_control_id(leg), cp.encode_control(cp.CONTROL_ACTIVE)) for leg in range(cp.LEGS)])
+    nodes.deliver([rpdo(leg, ACTIVE_WORD, nodes.plant.position[leg]) for leg in range(cp.LEGS)])
     run(nodes, clock, 500, heartbeat_every_ms=None)  # CiA 301: monitoring starts with the first heartbeat
-    assert all(d.state == cp.DriveState.ACTIVE for d in nodes.drives)
+    assert all(d.state == DeviceState.ACTIVE for d in nodes.drives)
     nodes.deliver([(cp.NMT_ID, cp.encode_nmt(cp.NMTCommand.RESET_NODE))])  # 0x1016 back to its default: off
-    assert all(d.heartbeat_ms == 0 for d in nodes.drives)
+    assert all(d.heartbeat_ms == 0 and d.state == DeviceState.INIT for d in nodes.drives)
     value = nodes.nodes[0x11].sdo.upload(cp.OD_CONSUMER_HEARTBEAT, 1)
     assert struct.unpack("<I", value)[0] == 0
 
@@ -111,11 +124,12 @@ def test_no_watchdog_before_the_first_heartbeat_nor_after_a_reset(sim: tuple[Leg
 
 @pytest.fixture
 def legs(rig: Rig) -> Iterator[LegNetwork]:
-    """A LegNetwork on a fresh bus, nodes reset (watchdogs off), all OPERATIONAL."""
+    """A LegNetwork on a fresh bus, nodes reset (watchdogs off), configured by the start-up, all OPERATIONAL."""
     rig.call("clear_faults")
     with rig.open_bus() as bus, LegNetwork(bus) as net:
         net.reset_nodes()
         net.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, LIVE_S)
+        net.check_devices()
         net.start_nodes()
         net.wait_nmt_state(cp.NMTState.OPERATIONAL, LIVE_S)
         yield net
@@ -142,40 +156,38 @@ def test_configure_reads_back_and_refuses_a_mismatch(legs: LegNetwork, monkeypat
         legs.configure_drive_watchdog(70_000)
 
 
-def test_the_watchdog_holds_the_drives_when_the_controller_falls_silent(rig: Rig, legs: LegNetwork) -> None:
+def drive_states_after_syncs(legs: LegNetwork, wanted: DeviceState) -> list[DeviceState | None]:
+    """SYNCs (the status TPDO goes out on every 10th) until all six report `wanted`, or LIVE_S."""
+    deadline = time.monotonic() + LIVE_S
+    while time.monotonic() < deadline and legs.drive_states() != [wanted] * cp.LEGS:
+        legs.sync_and_wait(timeout_s=LIVE_S)
+    return legs.drive_states()
+
+
+def test_the_watchdog_stops_the_drives_when_the_controller_falls_silent(rig: Rig, legs: LegNetwork) -> None:
     legs.configure_drive_watchdog(400)
     legs.start_heartbeat(0.05)
     start = legs.sync_and_wait(timeout_s=LIVE_S).readings_mm
     legs.enable()
-    legs.wait_drive_state(cp.DriveState.ACTIVE, LIVE_S)
     time.sleep(1.0)  # 2.5 consumer times with the heartbeat running: nothing happens
-    assert legs.drive_states() == [cp.DriveState.ACTIVE] * 6 and legs.watchdog_tripped() == []
+    assert drive_states_after_syncs(legs, DeviceState.ACTIVE) == [DeviceState.ACTIVE] * 6
+    assert legs.watchdog_tripped() == []
     target = start + 450.0  # 0.75 s away at the legs' 600 mm/s: still under way when the watchdog fires
-    tripped: dict[int, float] = {}  # leg -> actual value in its first status with the watchdog bit
-
-    def on_status(can_id: int, data: bytearray, timestamp: float) -> None:
-        word, actual = cp.decode_drive_status(data)
-        if word & cp.SW_WATCHDOG:
-            tripped.setdefault(can_id - cp.TPDO1_BASE - 0x10, actual)
-
-    for leg in range(cp.LEGS):
-        legs.subscribe(cp.drive_status_id(leg), on_status)
     legs.send_setpoints(target)
     legs.stop_heartbeat()  # the controller falls silent (and sends nothing else)
-    legs.wait_drive_state(cp.DriveState.HOLD, LIVE_S)
-    assert legs.watchdog_tripped() == [1, 2, 3, 4, 5, 6] and sorted(tripped) == [1, 2, 3, 4, 5, 6]
-    time.sleep(0.3)  # the servo brakes the motion it had when the watchdog fired (~13 ms time constant)
+    time.sleep(0.6)  # the consumer time, 400 ms, and more
+    assert drive_states_after_syncs(legs, DeviceState.FAULT_DISABLED) == [DeviceState.FAULT_DISABLED] * 6
+    assert legs.watchdog_tripped() == [1, 2, 3, 4, 5, 6]  # EMCY 0x8130 from each
     held = legs.sync_and_wait(timeout_s=LIVE_S).readings_mm
     time.sleep(0.2)
-    np.testing.assert_allclose(legs.sync_and_wait(timeout_s=LIVE_S).readings_mm, held, atol=0.01)  # held
-    at_trip = np.array([tripped[leg] for leg in range(1, cp.LEGS + 1)])
-    np.testing.assert_allclose(held, at_trip, atol=0.05)  # the actual position when it fired ...
-    assert np.all(held > start + 10.0) and np.all(held < target - 50.0)  # ... not the set-point
+    np.testing.assert_allclose(legs.sync_and_wait(timeout_s=LIVE_S).readings_mm, held, atol=0.01)  # locked
+    assert np.all(held > start + 10.0) and np.all(held < target - 50.0)  # where they were, not the set-point
     legs.start_heartbeat(0.05)
-    time.sleep(0.2)  # the heartbeat is back: still HOLD until commanded
-    assert legs.drive_states() == [cp.DriveState.HOLD] * 6 and legs.watchdog_tripped() == [1, 2, 3, 4, 5, 6]
+    time.sleep(0.2)  # the heartbeat is back: the fault stays until reset
+    assert drive_states_after_syncs(legs, DeviceState.FAULT_DISABLED) == [DeviceState.FAULT_DISABLED] * 6
+    legs.reset_faults()
     legs.enable()
-    legs.wait_drive_state(cp.DriveState.ACTIVE, LIVE_S)
+    assert drive_states_after_syncs(legs, DeviceState.ACTIVE) == [DeviceState.ACTIVE] * 6
     assert legs.watchdog_tripped() == []
 
 

@@ -60,16 +60,16 @@ def test_the_scene_draws_six_legs_between_the_joints_in_metres() -> None:
 
 
 def test_legs_are_coloured_by_drive_state_and_stroke_limit() -> None:
-    states = ["ENABLED", "HOLD", "FAULT", None, "ENABLED", "ENABLED"]
+    states = ["ACTIVE", "HOLD", "FAULT_HOLD", None, "DISABLED", "FAULT_DISABLED"]  # CiA 408 state names
     at_limit = POSE.copy()
-    assert leg_states(GEOMETRY, POSE, states) == ["active", "hold", "fault", "unknown", "active", "active"]
+    assert leg_states(GEOMETRY, POSE, states) == ["active", "hold", "fault", "unknown", "off", "fault"]
     # a pose that drives every leg to its upper stroke end: all legs at limit, but a fault still shows as fault
     readings = readings_from_poses(GEOMETRY, at_limit[None])[0]
     stretched = dataclasses.replace(GEOMETRY, stroke=np.c_[GEOMETRY.stroke[:, 0], readings + 1.0])
-    assert leg_states(stretched, POSE, states) == ["limit", "limit", "fault", "limit", "limit", "limit"]
+    assert leg_states(stretched, POSE, states) == ["limit", "limit", "fault", "limit", "limit", "fault"]
     colours = entity(scene_update(GEOMETRY, RigSnapshot(0, POSE, None, states)), "legs")["lines"][0]["colors"]
     assert [tuple(c.values()) for c in colours[0::2]] == [COLOURS[s] for s in
-                                                          ("active", "hold", "fault", "unknown", "active", "active")]
+                                                          ("active", "hold", "fault", "unknown", "off", "fault")]
 
 
 def test_a_calibrated_geometry_draws_the_calibrated_rig() -> None:

@@ -30,6 +30,7 @@ from mcap.reader import make_reader
 
 from drivers.canopen import LegNetwork
 from drivers.canopen import protocol as cp
+from drivers.canopen.cia408 import DeviceState
 from drivers.errors import BusError
 from hil.log import format as fmt
 from hil.log.writer import LogWriter
@@ -42,9 +43,12 @@ from tests.transports import Rig, VirtualRig
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
 CONFIG = scaled_config(ControllerConfig())  # the guest's rate and bounds: its timing factor
-HOLD = cp.encode_control(cp.CONTROL_HOLD).hex()
+# CiA 408, written from the profile: the shipped drive's RPDO1 (0x200 + id) starts with the control word,
+# HOLD = R|H|D = 0x000B; its status TPDO1 (0x180 + id) starts with the status word, HOLD = bits 3..0 1011.
+HOLD = "0b00"
+HOLD_STATUS = 0b1011
 DRIVE_STATUS_IDS = {cp.drive_status_id(leg) for leg in range(cp.LEGS)}
-CONTROL_IDS = {cp.drive_control_id(leg) for leg in range(cp.LEGS)}
+CONTROL_IDS = {cp.RPDO1_BASE + nid for nid in cp.DRIVE_NODE_IDS}
 
 
 @dataclass
@@ -137,7 +141,7 @@ EXTRA_FAULTS: dict[str, tuple[Injector, Reference, str]] = {
 def _analyse(fault: str, buffer: io.BytesIO, inject_ns: int, reference: Reference, reason: str) -> FaultFigures:
     tx = [f for m in log_messages(buffer, fmt.TOPIC_CAN_TX) for f in m["frames"]]  # one message per cycle
     rx = [f for m in log_messages(buffer, fmt.TOPIC_CAN_RX) for f in m["frames"]]
-    holds = [m["t_ns"] for m in tx if m["id"] in CONTROL_IDS and m["data"] == HOLD and m["t_ns"] >= inject_ns]
+    holds = [m["t_ns"] for m in tx if m["id"] in CONTROL_IDS and m["data"][:4] == HOLD and m["t_ns"] >= inject_ns]
     assert holds, f"{fault}: no HOLD command was sent after the fault"
     hold_ns = holds[0]
     reference_ns = inject_ns
@@ -156,8 +160,8 @@ def _analyse(fault: str, buffer: io.BytesIO, inject_ns: int, reference: Referenc
     in_hold: dict[int, int] = {}
     for m in rx:
         if m["id"] in DRIVE_STATUS_IDS and m["t_ns"] >= hold_ns and m["id"] not in in_hold:
-            word, _ = cp.decode_drive_status(bytes.fromhex(m["data"]))
-            if cp.status_state(word) == cp.DriveState.HOLD:
+            word = int.from_bytes(bytes.fromhex(m["data"])[:2], "little")
+            if word & 0x000F == HOLD_STATUS:
                 in_hold[m["id"]] = m["t_ns"]
     stopped_ns = max(in_hold.values()) if len(in_hold) == cp.LEGS else 0
     setpoints = [m for m in log_messages(buffer, fmt.TOPIC_SETPOINTS) if reference_ns < m["t_ns"] < hold_ns]
@@ -191,7 +195,7 @@ def run_fault(rig: Rig, fault: str, config: ControllerConfig = CONFIG) -> FaultF
             forgiven = supervisor.host_stale_cycles - forgiven_before + supervisor.all_stale_in_a_row
             # the drives report HOLD on the SYNCs that follow (in the guest up to ~18 s later at factor 11)
             deadline = time.monotonic() + scaled_s(6.0)
-            while time.monotonic() < deadline and legs.drive_states() != [cp.DriveState.HOLD] * cp.LEGS:
+            while time.monotonic() < deadline and legs.drive_states() != [DeviceState.HOLD] * cp.LEGS:
                 time.sleep(0.005)
             drive_states = legs.drive_states()
             cycles, deadline = controller.stats.cycles, time.monotonic() + scaled_s(1.0)

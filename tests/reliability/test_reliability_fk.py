@@ -143,7 +143,10 @@ def test_near_a_singular_configuration_fk_fails_typed_or_stays_within_what_the_r
 # --- the control loop: a failing FK stops the platform -------------------------------------------------------
 
 
-SETPOINT_IDS = {cp.drive_setpoint_id(leg) for leg in range(cp.LEGS)}
+# the shipped CiA 408 drive, by hand from the profile: RPDO1 (0x200 + id) = control word (U16) + axis position
+# set-point 0x6600:1 (INT32, µm); status TPDO1 (0x180 + id) = status word + actual. A device answers control
+# words R|D (0x09), R|H|D (0x0B), R|M|H|D (0x0F) with the same status pattern (DISABLED, HOLD, ACTIVE).
+SETPOINT_IDS = {cp.RPDO1_BASE + nid for nid in cp.DRIVE_NODE_IDS}
 
 
 class ScriptedEncoders:
@@ -156,6 +159,7 @@ class ScriptedEncoders:
         self._thread = threading.Thread(target=self._run, name="sim-scripted-encoders", daemon=True)
         self._counter = 0
         self.setpoints: list[float] = []  # every set-point frame seen on the bus, mm
+        self.control = dict.fromkeys(cp.DRIVE_NODE_IDS, 0x08)  # INIT until told otherwise
 
     def __enter__(self) -> ScriptedEncoders:
         self._thread.start()
@@ -176,8 +180,16 @@ class ScriptedEncoders:
                 next_heartbeat = time.monotonic() + 0.1
             msg = self._bus.recv(0.01)
             if msg is not None and msg.arbitration_id in SETPOINT_IDS:
-                self.setpoints.append(cp.decode_setpoint(msg.data))
+                self.control[msg.arbitration_id - cp.RPDO1_BASE] = int.from_bytes(msg.data[:2], "little")
+                self.setpoints.append(int.from_bytes(msg.data[2:6], "little", signed=True) / 1000.0)
+            if msg is not None and cp.SDO_RX_BASE < msg.arbitration_id < cp.SDO_RX_BASE + 0x80 \
+                    and msg.data[0] & 0xE0 == 0x20:  # an expedited download (the hold set-point): confirmed
+                self._bus.send(can.Message(arbitration_id=msg.arbitration_id - cp.SDO_RX_BASE + cp.SDO_TX_BASE,
+                                           is_extended_id=False, data=bytes([0x60]) + bytes(msg.data[1:4]) + bytes(4)))
             if msg is not None and msg.arbitration_id == cp.SYNC_ID:
+                for nid, word in self.control.items():
+                    self._bus.send(can.Message(arbitration_id=cp.TPDO1_BASE + nid, is_extended_id=False,
+                                               data=(word & 0x0F).to_bytes(2, "little") + bytes(4)))
                 self._counter = (self._counter + 1) & cp.ENC_COUNTER_MASK
                 values = self.readings
                 for leg in range(cp.LEGS):

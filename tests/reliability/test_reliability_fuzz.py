@@ -59,10 +59,12 @@ def fuzz_targets(stack: contextlib.ExitStack) -> dict[str, Target]:
         can_id = ids[data[0] % len(ids)] if data[0] < 200 else int.from_bytes(data[:2], "little") & 0x7FF
         payload = data[1:9]
         legs.notify(can_id, payload, 0.0)  # never raises: bad frames are counted
-        for decode in (cp.decode_encoder_tpdo, cp.decode_drive_status, cp.decode_emcy, cp.decode_setpoint,
-                       cp.decode_control):
+        for decode in (cp.decode_encoder_tpdo, cp.decode_emcy):
             with contextlib.suppress(cp.FrameError):
                 decode(payload)
+        for codec in legs.drives.codecs:  # the CiA 408 status TPDO of the rig's drives
+            with contextlib.suppress(ValueError):
+                codec.decode(payload)
         legs.latest_readings()
         assert legs.health().frames_received > 0
 

@@ -14,8 +14,9 @@ import pytest
 
 from drivers.canopen import LegNetwork
 from drivers.canopen import protocol as cp
+from drivers.canopen.cia408 import DeviceState
 from drivers.cmm import CMM
-from drivers.errors import HeartbeatLost, NodeFault, StaleReadingError
+from drivers.errors import HeartbeatLost, NodeFault, NodeStateError, StaleReadingError
 from tests.guest_timing import scaled_s
 from tests.transports import Rig
 
@@ -24,16 +25,34 @@ LIVE_S = scaled_s(5.0)  # how long a wait that must succeed may take: a liveness
 
 @pytest.fixture
 def legs(rig: Rig) -> Iterator[LegNetwork]:
-    """A LegNetwork on a fresh bus, nodes reset, faults cleared, all OPERATIONAL."""
+    """A LegNetwork on a fresh bus, nodes reset, faults cleared, configured by the start-up, all OPERATIONAL."""
     rig.call("clear_faults")
     with rig.open_bus() as bus, LegNetwork(bus) as net:
         net.reset_nodes()
         net.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, LIVE_S)
+        net.set_sdo_timeout(scaled_s(0.3))
+        net.check_devices()  # the drives' status TPDOs are silent until it configures them
         net.start_nodes()
         net.wait_nmt_state(cp.NMTState.OPERATIONAL, LIVE_S)
         yield net
         net.disable()
     rig.call("clear_faults")
+
+
+def wait_drive_state(legs: LegNetwork, state: DeviceState, timeout_s: float, which: list[int] | None = None,
+                     after_reset: bool = False) -> None:
+    """SYNCs until the status TPDOs (every 10th SYNC once the start-up configured them) report `state`;
+    `after_reset`: a fault state reported by a TPDO still on its way from before the reset is waited out."""
+    deadline = time.monotonic() + timeout_s
+    retried: tuple[type[Exception], ...] = (NodeFault, NodeStateError) if after_reset else (NodeStateError,)
+    while True:
+        legs.send_sync()
+        try:
+            legs.wait_drive_state(state, 0.002, which)
+            return
+        except retried:
+            if time.monotonic() > deadline:
+                raise
 
 
 class Arrivals:
@@ -109,7 +128,7 @@ def run_cycles(legs: LegNetwork, setpoints: np.ndarray, seconds: float, hz: floa
 
 def test_sdo_nmt_and_readings_match_the_true_legs(rig: Rig, legs: LegNetwork) -> None:
     assert "linear encoder" in legs.device_name(cp.ENCODER_NODE_IDS[0])
-    assert "servo-valve drive" in legs.device_name(cp.DRIVE_NODE_IDS[5])
+    assert "hydraulic axis (CiA 408)" in legs.device_name(cp.DRIVE_NODE_IDS[5])
     legs.set_heartbeat_time(50)
     legs.set_heartbeat_time(cp.HEARTBEAT_MS)
     t = legs.send_sync()
@@ -123,7 +142,7 @@ def test_sdo_nmt_and_readings_match_the_true_legs(rig: Rig, legs: LegNetwork) ->
 def test_enable_setpoints_and_encoders_follow_the_leg_dynamics(rig: Rig, legs: LegNetwork) -> None:
     start = legs.sync_and_wait(timeout_s=LIVE_S).readings_mm
     legs.enable()
-    legs.wait_drive_state(cp.DriveState.ACTIVE, LIVE_S)
+    wait_drive_state(legs, DeviceState.ACTIVE, LIVE_S)
     step = np.array([10.0, -10.0, 5.0, -5.0, 8.0, -8.0])
     trace = run_cycles(legs, start + step, seconds=0.5)
     moved = (np.array(trace.readings) - start) / step  # fraction of the step done, per cycle and leg
@@ -138,7 +157,7 @@ def test_enable_setpoints_and_encoders_follow_the_leg_dynamics(rig: Rig, legs: L
     assert np.all(moved[later] > 0.5), moved[later]
     np.testing.assert_allclose(trace.readings[-1], start + step, atol=0.005)
     legs.hold()
-    legs.wait_drive_state(cp.DriveState.HOLD, LIVE_S)
+    wait_drive_state(legs, DeviceState.HOLD, LIVE_S)
     held = run_cycles(legs, start, seconds=0.1)  # set-points are ignored in HOLD
     np.testing.assert_allclose(held.readings[-1], start + step, atol=0.005)
 
@@ -177,19 +196,20 @@ def test_heartbeat_loss_is_reported(rig: Rig, legs: LegNetwork) -> None:
 
 def test_emcy_faults_a_drive_until_reset(rig: Rig, legs: LegNetwork) -> None:
     legs.enable()
-    legs.wait_drive_state(cp.DriveState.ACTIVE, LIVE_S)
+    wait_drive_state(legs, DeviceState.ACTIVE, LIVE_S)
     rig.call("send_emcy", 0x12, 0x5000, 0x01)
-    legs.wait_drive_state(cp.DriveState.FAULT, LIVE_S, legs=[2])
+    wait_drive_state(legs, DeviceState.FAULT_DISABLED, LIVE_S, [2])
     with pytest.raises(NodeFault, match="leg 2"):
-        legs.wait_drive_state(cp.DriveState.ACTIVE, 0.1)
+        wait_drive_state(legs, DeviceState.ACTIVE, 0.1)
     time.sleep(0.01)  # the EMCY follows the status TPDO
     health = {n.node_id: n for n in legs.health().nodes}
     assert health[0x12].last_emcy is not None and health[0x12].last_emcy.code == 0x5000
-    assert health[0x12].drive_state == cp.DriveState.FAULT
+    assert health[0x12].drive_state == DeviceState.FAULT_DISABLED  # fail-safe: valve closed
     with pytest.raises(NodeFault):
         legs.check_health()
     legs.reset_faults()
-    legs.wait_drive_state(cp.DriveState.DISABLED, LIVE_S)
+    assert [DeviceState(legs.drives.read_status(leg) & 0x0F) for leg in range(1, 7)] == [DeviceState.DISABLED] * 6
+    wait_drive_state(legs, DeviceState.DISABLED, LIVE_S, after_reset=True)
     time.sleep(0.02)
     legs.check_health()  # the reset EMCY (code 0) cleared it
 
@@ -207,11 +227,11 @@ def test_encoder_alarm_sends_emcy_and_is_not_fresh(rig: Rig, legs: LegNetwork) -
 def test_stuck_leg_trips_a_following_error(rig: Rig, legs: LegNetwork) -> None:
     start = legs.sync_and_wait(timeout_s=LIVE_S).readings_mm
     legs.enable()
-    legs.wait_drive_state(cp.DriveState.ACTIVE, LIVE_S)
+    wait_drive_state(legs, DeviceState.ACTIVE, LIVE_S)
     rig.call("stick_leg", 4)
     run_cycles(legs, start + 20.0, seconds=0.3)
     states = legs.drive_states()
-    assert states[3] == cp.DriveState.FAULT and states.count(cp.DriveState.ACTIVE) == 5
+    assert states[3] == DeviceState.FAULT_DISABLED and states.count(DeviceState.ACTIVE) == 5
     health = {n.node_id: n for n in legs.health().nodes}
     assert health[0x14].last_emcy is not None and health[0x14].last_emcy.code == cp.EMCY_FOLLOWING_ERROR
     legs.reset_faults()
