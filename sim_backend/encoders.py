@@ -45,8 +45,8 @@ class SimEncoder:
 
     def __post_init__(self) -> None:
         self.default_codec = self.codec
-        self.position_object = self.codec.tpdo.objects[self.codec.position].index, \
-            self.codec.tpdo.objects[self.codec.position].subindex
+        position = self.codec.tpdo.values()[self.codec.position]  # the slot counts values, not dummy entries
+        self.position_object = position.index, position.subindex
         self.configure()
 
     @property

@@ -54,6 +54,7 @@ from drivers.canopen.nmt import NodeManager
 from drivers.canopen.pdo_layout import ASYNC_TYPES, Tpdo
 from drivers.canopen.rig import Rig, default_rig
 from drivers.canopen.startup import check_devices
+from drivers.errors import NodeFault, NodeStateError
 
 logger = logging.getLogger(__name__)
 DRIVE_STEP_S = 1.0  # how long one step of the drive state machine may take
@@ -235,8 +236,30 @@ class LegNetwork(BusNetwork):
         self.management.set_state("RESET")
 
     def wait_nmt_state(self, state: cp.NMTState, timeout_s: float) -> None:
-        """Wait until every node's heartbeat reports `state`; NodeStateError naming the others on timeout."""
-        self.management.wait_state(state, timeout_s)
+        """Wait until every node's heartbeat reports `state`; NodeStateError naming the others on timeout.
+
+        A node that answers SDO but produces no heartbeat (0x1017 = 0, as many drives ship) gets the producer
+        heartbeat time HEARTBEAT_MS first (logged): the supervision needs it.
+        """
+        deadline = time.monotonic() + timeout_s
+        try:
+            self.management.wait_state(state, min(timeout_s, 3 * cp.HEARTBEAT_MS / 1000))
+            return
+        except NodeStateError:
+            if not self.management.nodes:
+                raise
+        _, states = self.management.heartbeats()
+        for nid, code in states.items():
+            if code is not None and code != cp.NMTState.BOOTUP:
+                continue
+            try:
+                if int.from_bytes(self.management.sdo_read(nid, cp.OD_HEARTBEAT_TIME), "little") == 0:
+                    self.management.sdo_write(nid, cp.OD_HEARTBEAT_TIME, 0, struct.pack("<H", cp.HEARTBEAT_MS))
+                    logger.info("node 0x%02X produced no heartbeat (0x1017 = 0): set to %d ms", nid,
+                                cp.HEARTBEAT_MS)
+            except NodeFault:
+                continue  # not there: the wait below names it
+        self.management.wait_state(state, max(0.0, deadline - time.monotonic()))
 
     def sdo_read(self, node_id: int, index: int, subindex: int = 0) -> bytes:
         """Read an object over SDO (canopen client); NodeFault if the node does not answer."""

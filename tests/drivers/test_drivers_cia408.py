@@ -1,0 +1,372 @@
+"""CiA 408 drives: the profile's tables against values written by hand from the profile, the simulated drive on
+an explicit clock, the python canopen library as an outside master, and a vendor-style drive through the
+host's start-up (fixed mapping, dummy entries, silent TPDO, local mode), with what bad input gets."""
+
+from __future__ import annotations
+
+import struct
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+import canopen
+import numpy as np
+import pytest
+
+import kinematics
+from drivers.canopen import LegNetwork
+from drivers.canopen import cia408 as c408
+from drivers.canopen import protocol as cp
+from drivers.canopen.rig import RigFileError, load_rig
+from drivers.canopen.startup import StartupCheckError
+from drivers.errors import NodeStateError
+from sim_backend.nodes import Frame, LegNodes
+from sim_backend.plant import Plant
+from sim_backend.simulator import SimConfig, Simulator
+from tests.helpers import REPO_ROOT
+
+S = c408.DeviceState
+CONFIGS = REPO_ROOT / "configs"
+VENDOR_RIG = CONFIGS / "rig-cia408.toml"
+SHIPPED_EDS = REPO_ROOT / "drivers" / "canopen" / "eds" / "leg_drive.eds"
+LIVE_S = 5.0  # a liveness bound for waits that must succeed, not a timing figure
+
+
+# --- the tables, against the profile's own values (status bits 3..0 = R M H D) ----------------------------
+
+
+def test_status_patterns_and_control_words_are_the_profiles() -> None:
+    by_hand = {0b0000: S.NOT_READY, 0b1000: S.INIT, 0b1001: S.DISABLED, 0b1011: S.HOLD, 0b1111: S.ACTIVE,
+               0b0001: S.FAULT_DISABLED, 0b0011: S.FAULT_HOLD, 0b0111: S.FAULT_REACTION}
+    for word, state in by_hand.items():
+        assert c408.state_of(word) == state
+        assert c408.state_of(word | 0x0C10) == state  # limit, deviation, local: other bits do not matter
+    assert c408.state_of(0b1010) is None and c408.state_of(0b0101) is None  # patterns the profile leaves out
+    assert [c408.CONTROL_WORDS[s] for s in (S.INIT, S.DISABLED, S.HOLD, S.ACTIVE)] == [0x08, 0x09, 0x0B, 0x0F]
+    # INIT->DISABLED xxx1, DISABLED->HOLD xx11, HOLD->ACTIVE x111; ACTIVE->HOLD x0xx, HOLD->DISABLED x00x,
+    # DISABLED->INIT x000
+    t = c408.TRANSITIONS
+    assert (t[S.INIT, S.DISABLED] & 0x1, t[S.DISABLED, S.HOLD] & 0x3, t[S.HOLD, S.ACTIVE] & 0x7) == (1, 3, 7)
+    assert (t[S.ACTIVE, S.HOLD] & 0x4, t[S.HOLD, S.DISABLED] & 0x6, t[S.DISABLED, S.INIT] & 0x7) == (0, 0, 0)
+    assert [c408.requested_state(w) for w in (0x00, 0x08, 0x01, 0x03, 0x07, 0x0F, 0x0E, 0x05)] == \
+        [S.INIT, S.INIT, S.DISABLED, S.HOLD, S.ACTIVE, S.ACTIVE, S.INIT, S.DISABLED]
+    assert c408.steps(S.INIT, S.ACTIVE) == [S.DISABLED, S.HOLD, S.ACTIVE]
+    assert c408.steps(S.ACTIVE, S.DISABLED) == [S.HOLD, S.DISABLED]
+    assert c408.steps(S.HOLD, S.HOLD) == []
+    with pytest.raises(ValueError, match="reset a fault first"):
+        c408.steps(S.FAULT_HOLD, S.ACTIVE)
+    # a fault reset: the fault's pattern with R clear, then with R set (the rising edge)
+    assert c408.fault_reset_words(S.FAULT_HOLD) == (0x03, 0x0B)
+    assert c408.fault_reset_words(S.FAULT_DISABLED) == (0x01, 0x09)
+    with pytest.raises(ValueError):
+        c408.fault_reset_words(S.FAULT_REACTION)
+    assert c408.counts_per_mm(0x01, -6) == pytest.approx(1000.0) and c408.counts_per_mm(0x01, -3) == 1.0
+    assert "fixed by the vendor" in c408.abort_meaning(0x06040047)
+
+
+# --- the simulated drive, on an explicit clock --------------------------------------------------------------
+
+
+class Clock:
+    """A hand-driven time.monotonic_ns()."""
+
+    def __init__(self) -> None:
+        self.ns = 1_000_000_000
+
+    def __call__(self) -> int:
+        return self.ns
+
+
+@pytest.fixture
+def nodes() -> tuple[LegNodes, Clock]:
+    """The twelve emulated nodes of the shipped rig on an explicit clock, OPERATIONAL."""
+    clock = Clock()
+    plant = Plant(kinematics.load_geometry(kinematics.default_geometry_path()), seed=3, now_ns=clock.ns)
+    legs = LegNodes(plant, lambda frames: None, clock=clock)
+    legs.boot()
+    legs.deliver([(cp.NMT_ID, cp.encode_nmt(cp.NMTCommand.START))])
+    return legs, clock
+
+
+def rpdo(leg: int, word: int, counts: int) -> Frame:
+    """The shipped drive's RPDO1 by hand: 0x200 + id, control word U16, then 0x6600:1 INT32."""
+    return 0x211 + leg, struct.pack("<Hi", word, counts)
+
+
+def test_the_sim_drive_passes_every_state_on_the_way_and_resets_only_on_the_rising_edge(
+        nodes: tuple[LegNodes, Clock]) -> None:
+    legs, clock = nodes
+    drive, plant = legs.drives[0], legs.plant
+    assert drive.state == S.INIT and drive.tpdo is not None and drive.tpdo.transmission_type == 255
+    here = round(plant.encoder_reading(0) * 1000)
+    drive.node.sdo.download(c408.OD_AXIS_HOLD, 1, struct.pack("<i", here))
+    seen: list[S] = []
+    real = legs.drive_logic._enter
+
+    def record(drv: object, state: S) -> None:
+        seen.append(state)
+        real(drv, state)  # type: ignore[arg-type]
+
+    legs.drive_logic._enter = record  # type: ignore[method-assign]
+    legs.deliver([rpdo(0, 0x07, here + 2000)])  # M|H|D without R: the device climbs to ACTIVE
+    legs.drive_logic._enter = real  # type: ignore[method-assign]
+    assert seen == [S.DISABLED, S.HOLD, S.ACTIVE] and drive.state == S.ACTIVE
+    assert plant.target[0] == pytest.approx((here + 2000) / 1000)  # the bus set-point, µm
+    legs.send_emcy(0x11, 0x5000)
+    clock.ns += 5_000_000
+    legs.tick()  # the fault reaction ends: fail-safe
+    assert drive.state == S.FAULT_DISABLED and drive.error_code == 0x5000 and not plant.servo_on[0]
+    legs.deliver([rpdo(0, 0x01, here)])  # the fault's pattern, R clear: no reset yet
+    assert drive.state == S.FAULT_DISABLED
+    legs.deliver([rpdo(0, 0x09, here)])  # ... then with R: the rising edge resets
+    assert drive.state == S.DISABLED and drive.error_code == 0
+    legs.send_emcy(0x11, 0x5000)
+    clock.ns += 5_000_000
+    legs.tick()
+    legs.deliver([rpdo(0, 0x09, here)])  # R held set since before the fault: no edge, still the fault
+    assert drive.state == S.FAULT_DISABLED
+
+
+def test_the_sim_drive_follows_the_bus_only_with_device_mode_1_and_holds_its_hold_setpoint(
+        nodes: tuple[LegNodes, Clock]) -> None:
+    legs, _ = nodes
+    drive, plant = legs.drives[1], legs.plant
+    here = round(plant.encoder_reading(1) * 1000)
+    drive.node.sdo.download(c408.OD_AXIS_HOLD, 1, struct.pack("<i", here - 3000))
+    drive.node.sdo.download(c408.OD_DEVICE_MODE, 0, struct.pack("<b", 2))  # local
+    legs.deliver([rpdo(1, 0x0F, here + 5000)])
+    assert drive.state == S.ACTIVE and plant.target[1] == pytest.approx((here - 3000) / 1000)  # not the bus
+    drive.node.sdo.download(c408.OD_DEVICE_MODE, 0, struct.pack("<b", 1))
+    legs.deliver([rpdo(1, 0x0F, here + 5000)])
+    assert plant.target[1] == pytest.approx((here + 5000) / 1000)
+    legs.deliver([rpdo(1, 0x0B, here + 9000)])  # HOLD: the hold set-point, the bus ignored
+    assert drive.state == S.HOLD and plant.target[1] == pytest.approx((here - 3000) / 1000)
+
+
+# --- the python canopen library as an outside master ---------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def vendor_sim() -> Iterator[Simulator]:
+    with Simulator(SimConfig(transport="virtual", channel="cia408-vendor", seed=5,
+                             rig_path=str(VENDOR_RIG))) as sim:
+        yield sim
+
+
+@pytest.fixture
+def master(vendor_sim: Simulator) -> Iterator[canopen.Network]:
+    network = canopen.Network()
+    network.connect(interface="virtual", channel="cia408-vendor")
+    try:
+        network.nmt.state = "RESET"
+        time.sleep(0.05)
+        yield network
+    finally:
+        network.disconnect()
+
+
+def wait_status(node: canopen.RemoteNode, pattern: int) -> int:
+    """Read 0x6041 by SDO until its bits 3..0 are `pattern` (or LIVE_S)."""
+    deadline = time.monotonic() + LIVE_S
+    while True:
+        word = int(node.sdo[0x6041].raw)
+        if word & 0x0F == pattern or time.monotonic() > deadline:
+            return word
+        time.sleep(0.005)
+
+
+def test_the_canopen_library_as_outside_master_brings_a_simulated_drive_to_active_and_moves_it(
+        master: canopen.Network) -> None:
+    node = canopen.RemoteNode(0x13, str(CONFIGS / "cia408-axis.eds"))
+    master.add_node(node)
+    # configuration by SDO, as docs/controller.md lists it
+    node.sdo[0x6042].raw = 1  # set-point via the bus
+    node.sdo[0x6043].raw = 9  # axis position closed loop
+    node.sdo[0x1800][2].raw = 1  # the status TPDO on every SYNC
+    actual = int(node.sdo[0x6601][1].raw)
+    node.sdo[0x6614][1].raw = actual  # HOLD holds here
+    with pytest.raises(canopen.SdoAbortedError) as refused:
+        node.sdo[0x1600][2].raw = 0x60400010  # the vendor fixed the mapping
+    assert refused.value.code == 0x06040047
+    with pytest.raises(canopen.SdoAbortedError) as too_high:
+        node.sdo[0x6043].raw = 14
+    assert too_high.value.code == 0x06090031
+    with pytest.raises(canopen.SdoAbortedError) as read_only:
+        node.sdo.download(0x6041, 0, b"\x0f\x00")
+    assert read_only.value.code == 0x06010002
+    node.rpdo.read()  # the mapping from the device, over SDO: dummy INT16, control word, set-point
+    node.tpdo.read()
+    assert [v.index for v in node.rpdo[1].map] == [0x0003, 0x6040, 0x6600]
+    node.nmt.state = "OPERATIONAL"
+    time.sleep(0.05)
+    setpoint = node.rpdo[1]
+    for word, pattern in ((0x08, 0b1000), (0x09, 0b1001), (0x0B, 0b1011), (0x0F, 0b1111)):
+        setpoint[1].raw = word
+        setpoint[2].raw = actual
+        setpoint.transmit()
+        assert wait_status(node, pattern) & 0x0F == pattern, f"control word 0x{word:02X}"
+    setpoint[2].raw = actual + 20_000  # 20 mm out
+    setpoint.transmit()
+    deadline = time.monotonic() + LIVE_S
+    while abs(int(node.sdo[0x6601][1].raw) - (actual + 20_000)) > 50 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert abs(int(node.sdo[0x6601][1].raw) - (actual + 20_000)) <= 50  # it moved there
+    master.sync.transmit()
+    node.tpdo[1].wait_for_reception(LIVE_S)  # on SYNC, as configured; silent before
+    assert int(node.tpdo[1][0].raw) & 0x0F == 0b1111
+    setpoint[1].raw = 0x0B  # HOLD
+    setpoint.transmit()
+    assert wait_status(node, 0b1011) & 0x0F == 0b1011
+
+
+# --- a vendor-style drive through the host's start-up ---------------------------------------------------------
+
+
+def _started(vendor_sim: Simulator, rig_path: Path = VENDOR_RIG) -> tuple[can.BusABC, LegNetwork]:
+    bus = can.Bus(interface="virtual", channel="cia408-vendor")
+    net = LegNetwork(bus, rig=load_rig(rig_path)).start()
+    net.reset_nodes()
+    net.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, LIVE_S)
+    return bus, net
+
+
+def test_the_host_configures_a_vendor_drive_and_drives_it_through_its_fixed_mapping(vendor_sim: Simulator) -> None:
+    bus, net = _started(vendor_sim)
+    sent: list[tuple[int, bytes]] = []
+    net.add_frame_tap(lambda direction, can_id, data, _ns: sent.append((can_id, data)) if direction == "tx" else None)
+    try:
+        strokes = [(0.0, 700.0)] * cp.LEGS
+        net.check_devices(strokes)
+        # the SDO writes of the start-up on the wire (expedited downloads to 0x600 + id): index LE at bytes 1-2
+        written = {(can_id - 0x600, int.from_bytes(d[1:3], "little"), d[3]) for can_id, d in sent
+                   if 0x600 < can_id < 0x680 and d[0] & 0xE0 == 0x20}
+        for nid in cp.DRIVE_NODE_IDS:
+            assert {(nid, 0x6042, 0), (nid, 0x6043, 0), (nid, 0x1800, 2), (nid, 0x1017, 0), (nid, 0x1029, 1),
+                    (nid, 0x6620, 1), (nid, 0x6621, 1)} <= written
+        assert net.sdo_read(0x14, 0x6042) == b"\x01" and net.sdo_read(0x14, 0x6043) == b"\x09"
+        assert net.sdo_read(0x14, 0x1800, 2) == bytes([10])
+        assert struct.unpack("<i", net.sdo_read(0x14, 0x6620, 1))[0] == 700_000  # µm
+        net.start_nodes()
+        net.wait_nmt_state(cp.NMTState.OPERATIONAL, LIVE_S)
+        start = net.sync_and_wait(LIVE_S).readings_mm
+        net.enable()
+        sent.clear()
+        target = start + 5.0
+        deadline = time.monotonic() + LIVE_S
+        while time.monotonic() < deadline:
+            net.sync_and_wait(LIVE_S)
+            net.send_setpoints(target)
+            time.sleep(0.002)
+            if np.abs(net.latest_readings().readings_mm - target).max() < 0.01:
+                break
+        np.testing.assert_allclose(net.latest_readings().readings_mm, target, atol=0.01)
+        # its RPDO, by hand: dummy INT16 (any), control word 0x000F, 0x6600:1 INT32 in µm
+        rpdos = {can_id: d for can_id, d in sent if 0x211 <= can_id <= 0x216}
+        assert len(rpdos) == 6 and all(len(d) == 8 and d[2:4] == b"\x0f\x00" for d in rpdos.values())
+        assert [struct.unpack("<i", rpdos[0x211 + i][4:8])[0] for i in range(6)] == \
+            [round(v * 1000) for v in target]
+        assert net.drive_states() == [S.ACTIVE] * cp.LEGS  # its status TPDO (a dummy byte at its end)
+        net.hold()
+        net.set_drive_state(S.HOLD)  # checked by SDO
+        net.set_drive_state(S.DISABLED)
+    finally:
+        net.close()
+        bus.shutdown()
+
+
+def test_bad_drive_input_gets_one_line_that_names_the_object(vendor_sim: Simulator, tmp_path: Path) -> None:
+    text = VENDOR_RIG.read_text().replace('device = "cia408-axis.eds"', f'device = "{CONFIGS / "cia408-axis.eds"}"')
+    rig = tmp_path / "rig.toml"
+    rig.write_text(text.replace("product_code = 0x00408A01", "product_code = 0x00408A02"))
+    bus, net = _started(vendor_sim, rig)
+    try:
+        with pytest.raises(StartupCheckError, match=r"0x1018:2 product code: expected 0x00408A02, found "
+                                                     r"0x00408A01"):
+            net.check_devices()
+    finally:
+        net.close()
+        bus.shutdown()
+    rig.write_text(text.replace("control_mode = 9", "control_mode = 12"))
+    with pytest.raises(RigFileError, match="control_mode = 12 is not a CiA 408 control mode"):
+        load_rig(rig)
+    no_control = tmp_path / "no-control.eds"
+    eds = (CONFIGS / "cia408-axis.eds").read_text()
+    no_control.write_text(eds.replace("[6040]", "[2040]").replace("0x60400010", "0x20400010"))
+    rig.write_text(text.replace(f'"{CONFIGS / "cia408-axis.eds"}"', f'"{no_control}"'))
+    with pytest.raises(RigFileError, match=r"no control word 0x6040:0"):
+        load_rig(rig)
+    rig.write_text(text.replace('setpoint = "0x6600:1"', 'setpoint = "0x6614:1"'))  # not in its fixed RPDO
+    bus, net = _started(vendor_sim, rig)
+    try:
+        with pytest.raises(StartupCheckError, match=r"maps no RPDO with 0x6040:0, 0x6614:1 and its RPDO1 mapping "
+                                                     r"is fixed.*Fix: set rig.drive.setpoint"):
+            net.check_devices()
+    finally:
+        net.close()
+        bus.shutdown()
+
+
+def test_a_drive_that_does_not_reach_active_names_the_leg_its_state_and_status_word(vendor_sim: Simulator) -> None:
+    bus, net = _started(vendor_sim)
+    try:
+        net.check_devices()
+        net.start_nodes()
+        net.wait_nmt_state(cp.NMTState.OPERATIONAL, LIVE_S)
+        net.sync_and_wait(LIVE_S)
+        net.send_message(cp.NMT_ID, cp.encode_nmt(cp.NMTCommand.STOP, 0x13))  # leg 3 takes no PDO any more
+        net.send_message(cp.NMT_ID, cp.encode_nmt(cp.NMTCommand.STOP, 0x13))
+        time.sleep(0.05)
+        with pytest.raises(NodeStateError, match=r"drive of leg 3 \(node 0x13\) did not reach DISABLED within "
+                                                  r"0.2 s: it is in INIT, status word 0x0008\. Fix: "):
+            net.set_drive_state(S.ACTIVE, 0.2)
+    finally:
+        net.close()
+        bus.shutdown()
+
+
+# --- dummy entries (CiA 301 objects 0x0001-0x0007) on both sides: a CiA 406 sensor whose TPDO starts with one ---
+
+
+def _dummy_first_encoder(folder: Path) -> Path:
+    """The shipped encoder's EDS with TPDO1 = dummy UNSIGNED8 (0x00050008), status byte, position: the position
+    is the second value and the third mapped object."""
+    eds = (REPO_ROOT / "drivers" / "canopen" / "eds" / "leg_encoder.eds").read_text()
+    eds = eds.replace("Dummy0005=0", "Dummy0005=1")
+    eds = eds.replace("[1A00]\nParameterName=TPDO1 mapping parameter\nObjectType=0x9\nSubNumber=3",
+                      "[1A00]\nParameterName=TPDO1 mapping parameter\nObjectType=0x9\nSubNumber=4")
+    eds = eds.replace("AccessType=ro\nDefaultValue=2\nPDOMapping=0\n\n[1A00sub1]",
+                      "AccessType=rw\nDefaultValue=3\nPDOMapping=0\n\n[1A00sub1]")
+    eds = eds.replace("DefaultValue=0x60040020\nPDOMapping=0\n\n[1A00sub2]",
+                      "DefaultValue=0x00050008\nPDOMapping=0\n\n[1A00sub2]")
+    eds = eds.replace("DefaultValue=0x21010008\nPDOMapping=0\n",
+                      "DefaultValue=0x21010008\nPDOMapping=0\n\n[1A00sub3]\nParameterName=Mapped object 3\n"
+                      "ObjectType=0x7\nDataType=0x0007\nAccessType=rw\nDefaultValue=0x60040020\nPDOMapping=0\n", 1)
+    path = folder / "dummy-first-encoder.eds"
+    path.write_text(eds)
+    return path
+
+
+def test_a_sensor_whose_tpdo_starts_with_a_dummy_byte_is_read_right_after_the_start_up(tmp_path: Path) -> None:
+    eds = _dummy_first_encoder(tmp_path)
+    rig_path = tmp_path / "rig.toml"
+    rig_path.write_text((CONFIGS / "rig-ours.toml").read_text().replace('"leg_encoder.eds"', f'"{eds}"'))
+    rig = load_rig(rig_path)
+    codec = rig.codecs[0]
+    assert codec.tpdo.mapping == (0x00050008, 0x21010008, 0x60040020) and codec.tpdo.struct_format() == "<1xBi"
+    # the host's decoder, against a frame written by hand: pad byte, status byte, INT32 counts of 0.1 µm
+    assert codec.decode(b"\xee\x03" + (6_123_450).to_bytes(4, "little"))[:2] == (pytest.approx(612.345), 3)
+    with Simulator(SimConfig(transport="virtual", channel="dummy-first", seed=4, rig_path=str(rig_path))) as sim, \
+            can.Bus(interface="virtual", channel="dummy-first") as bus, LegNetwork(bus, rig=rig) as net:
+        net.reset_nodes()
+        net.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, LIVE_S)
+        net.check_devices()  # writes the (writable) mapping: the sim's TPDO is the written one
+        net.start_nodes()
+        net.wait_nmt_state(cp.NMTState.OPERATIONAL, LIVE_S)
+        frames: list[bytes] = []
+        net.subscribe(0x181, lambda can_id, data, _t: frames.append(bytes(data)))
+        readings = net.sync_and_wait(LIVE_S).readings_mm
+        np.testing.assert_allclose(readings, sim.true_readings(), atol=0.005)
+        assert frames and len(frames[-1]) == 6
+        by_hand = int.from_bytes(frames[-1][2:6], "little", signed=True) / 10_000  # after pad and status bytes
+        assert by_hand == pytest.approx(readings[0], abs=1e-9)
