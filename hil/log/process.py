@@ -175,8 +175,10 @@ def _start_at_normal_priority(args: list[str]) -> subprocess.Popen[bytes]:
     def start() -> None:
         drop_realtime_for_this_thread()
         try:
-            started.append(subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+            # cwd: the folder that holds the `hil` package (hil/log/process.py is three levels down), so that
+            # `-m hil.log.process` runs this checkout's writer, not another installed one
+            root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+            started.append(subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, cwd=root))
         except BaseException as exc:  # raised again on the caller's thread
             started.append(exc)
 
