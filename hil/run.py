@@ -19,6 +19,9 @@ from tqdm import tqdm
 import configs
 from calibration import read_poses_csv, write_poses_csv
 from configs import shipped_path
+from drivers.canopen import LegNetwork
+from drivers.canopen.cia408 import DeviceState
+from drivers.errors import DriverError
 from hil.campaign import (
     CampaignConfig,
     CampaignResult,
@@ -185,9 +188,20 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
                 controller.wait_stopped(2.0 * time_scale)
                 if end_drives == "disabled":
                     controller.disable()
+                _drives_reported(legs, end_drives, 1.0 * time_scale)
             log.event(f"campaign {'interrupted: ' + result.interrupted if result.interrupted else 'complete'}: "
                       f"{len(result.taken) + len(carried)} samples, {len(result.skipped)} skipped")
     return RunReport(result, output, len(carried), loop)
+
+
+def _drives_reported(legs: LegNetwork, end_drives: str, timeout_s: float) -> None:
+    """Wait (the loop still SYNCs, in IDLE) until the drives' status TPDOs report the end state, so that the log
+    ends with it; a drive that does not is logged, the campaign's result stands."""
+    state = DeviceState.DISABLED if end_drives == "disabled" else DeviceState.HOLD
+    try:
+        legs.wait_drive_state(state, timeout_s)
+    except DriverError as error:
+        logger.warning("at the end of the campaign: %s", error)
 
 
 def write_default_poses(path: Path, poses: Poses) -> None:

@@ -94,6 +94,7 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0, time_scale: 
         with LegNetwork(bus, rig=rig) as legs, CMM(endpoints.cmm_port, timeout_s=cmm_timeout_s, retries=0) as cmm:
             # PDO layouts are configured and checked by SDO before any PDO flows (docs/can-protocol.md,
             # "Bringing your own devices"): a mismatch stops here with one line per object.
+            legs.record_startup()  # the start-up's frames go to the log with the first cycle's
             legs.set_sdo_timeout(SDO_TIMEOUT_S * time_scale)
             legs.preoperational_nodes()
             legs.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, NMT_WAIT_S * time_scale)

@@ -59,6 +59,7 @@ from drivers.errors import NodeFault, NodeStateError
 logger = logging.getLogger(__name__)
 DRIVE_STEP_S = 1.0  # how long one step of the drive state machine may take
 HOLD_SDO_S = 0.1  # how long a controlled stop waits for the drives to take their hold set-points
+STARTUP_FRAMES = 20_000  # frames of the start-up kept for the log
 
 __all__ = ["LegNetwork", "LegReadings", "NetworkHealth", "NodeHealth", "Readings"]
 
@@ -108,6 +109,23 @@ class LegNetwork(BusNetwork):
         return self.management.nodes
 
     # --- life cycle -------------------------------------------------------------------------------------
+
+    def record_startup(self, max_frames: int = STARTUP_FRAMES) -> None:
+        """Keep the frames from now on (at most `max_frames`) until `take_startup_frames`: the start-up's SDO
+        exchange, for the log that opens after it."""
+        self._startup: list[tuple[str, int, bytes, int]] | None = []
+
+        def keep(direction: str, can_id: int, data: bytes, t_ns: int) -> None:
+            frames = self._startup
+            if frames is not None and len(frames) < max_frames:
+                frames.append((direction, can_id, data, t_ns))
+
+        self.add_frame_tap(keep)
+
+    def take_startup_frames(self) -> list[tuple[str, int, bytes, int]]:
+        """The frames kept since `record_startup` (direction, CAN id, data, ns); keeping stops."""
+        frames, self._startup = getattr(self, "_startup", None) or [], None
+        return frames
 
     def start(self) -> LegNetwork:
         """Start the receive thread (idempotent)."""

@@ -34,8 +34,8 @@ class StartupCheckError(DriverError):
 
     def __init__(self, lines: list[str]) -> None:
         self.lines = lines
-        super().__init__(f"start-up check failed ({len(lines)} objects): fix the device files or the rig file, "
-                         "or the devices' configuration\n" + "\n".join(lines))
+        super().__init__(f"start-up check failed ({len(lines)} objects, one line each below). Fix: the device "
+                         "files or the rig file, or the devices' configuration\n" + "\n".join(lines))
 
 
 class _Check:

@@ -33,6 +33,9 @@ class Recorder:
         """Record the leg network's frames (when it offers a frame tap and there is a log)."""
         add_tap = getattr(legs, "add_frame_tap", None)
         if self.log is not None and add_tap is not None:
+            take = getattr(legs, "take_startup_frames", None)  # the start-up's SDO exchange, before the log
+            for frame in take() if take is not None else ():
+                self.frame(*frame)
             add_tap(self.frame)
 
     def frame(self, direction: str, can_id: int, data: bytes, t_ns: int) -> None:

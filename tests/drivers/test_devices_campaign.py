@@ -153,3 +153,40 @@ def test_each_fault_stops_within_its_bound_on_each_layout(
         assert len(after) <= 2 * HEALTH_EVERY + 1, reason
     else:  # k = stale_cycles: at most k set-points after the last good reading (one more for the pipeline)
         assert len(after) <= STALE_CYCLES + 1, reason
+
+
+def test_a_cia408_campaign_at_400_hz_drives_vendor_axes_in_their_own_layout(tmp_path: Path) -> None:
+    """The vendor-style CiA 408 drives of configs/rig-cia408.toml (fixed mapping with a dummy INT16 first, TPDO
+    silent by default, local mode until configured) at nodes 0x11..0x16: the campaign completes and calibrates;
+    the log shows the start-up's SDO writes, the RPDOs in that EDS's layout and the profile's states."""
+    truth, log = tmp_path / "truth.toml", tmp_path / "run.mcap"
+    path = str(REPO_ROOT / "configs" / "rig-cia408.toml")
+    with SimProcess(seed=12, truth=truth, extra_args=("--cmm-time", "0.1", "--rig", path)) as endpoints:
+        report = run_session(dataclasses.replace(endpoints, rig=path), NOMINAL, POSES, list(range(12)), log,
+                             controller_config=ControllerConfig(rate_hz=400.0), progress=False)
+    assert report.result.taken == list(range(12)) and not report.result.interrupted, report.result.interrupted
+    result = identify(NOMINAL, fmt.read_samples(log), "48")
+    assert 0.3 < result.reduced_chi2 < 3.0
+    assert pose_error_rms(result.geometry, load_geometry(truth)) < 0.05 * pose_error_rms(NOMINAL, load_geometry(truth))
+    buffer = io.BytesIO(log.read_bytes())
+    tx = [f for m in log_messages(buffer, fmt.TOPIC_CAN_TX) for f in m["frames"]]
+    rx = [f for m in log_messages(buffer, fmt.TOPIC_CAN_RX) for f in m["frames"]]
+    # the start-up, by hand from CiA 301: expedited SDO downloads to 0x600 + id, index LE in bytes 1-2, sub in 3
+    written = {(f["id"] - 0x600, int.from_bytes(bytes.fromhex(f["data"])[1:3], "little"), bytes.fromhex(f["data"])[3])
+               for f in tx if 0x611 <= f["id"] <= 0x616 and int(f["data"][:2], 16) & 0xE0 == 0x20}
+    for nid in range(0x11, 0x17):
+        assert {(nid, 0x6042, 0), (nid, 0x6043, 0), (nid, 0x1800, 2), (nid, 0x1016, 1)} <= written
+    # the RPDO in that EDS's layout: dummy INT16, control word, 0x6600:1 INT32 in µm
+    rpdos = [bytes.fromhex(f["data"]) for f in tx if 0x211 <= f["id"] <= 0x216]
+    assert rpdos and all(len(d) == 8 for d in rpdos)
+    words = [int.from_bytes(d[2:4], "little") for d in rpdos]
+    assert words.count(0x000F) > 0.95 * len(words)  # R|M|H|D in motion; the steps and the HOLD at the end
+    logged = {round(v * 1000) for m in log_messages(buffer, fmt.TOPIC_SETPOINTS) for v in m["setpoints_mm"]}
+    in_motion = [int.from_bytes(d[4:8], "little", signed=True) for d, w in zip(rpdos, words, strict=True)
+                 if w == 0x000F]
+    assert sum(c in logged for c in in_motion) >= len(in_motion) - 6  # = the logged set-points (the enable's aside)
+    status = [(f["id"], int.from_bytes(bytes.fromhex(f["data"])[:2], "little") & 0x0F) for f in rx
+              if 0x191 <= f["id"] <= 0x196]
+    assert sum(s == 0b1111 for _, s in status) > 0.8 * len(status)  # ACTIVE in motion
+    last = {can_id: s for can_id, s in status}
+    assert last == dict.fromkeys(range(0x191, 0x197), 0b1011)  # HOLD at the end (the default)

@@ -287,6 +287,15 @@ def test_bad_drive_input_gets_one_line_that_names_the_object(vendor_sim: Simulat
     finally:
         net.close()
         bus.shutdown()
+    bus, net = _started(vendor_sim)
+    try:  # a stroke beyond the drive's range: the limit write is refused, the line says what the abort means
+        with pytest.raises(StartupCheckError, match=r"node 0x11 \(leg 1 drive, cia408-axis\.eds\) 0x6620:1 \(upper "
+                                                     r"position limit \(counts\)\): write of 1600000 refused: value "
+                                                     r"of the parameter written too high\. Fix: "):
+            net.check_devices([(0.0, 1600.0)] * cp.LEGS)
+    finally:
+        net.close()
+        bus.shutdown()
     rig.write_text(text.replace("control_mode = 9", "control_mode = 12"))
     with pytest.raises(RigFileError, match="control_mode = 12 is not a CiA 408 control mode"):
         load_rig(rig)
