@@ -10,6 +10,7 @@ at a time, and reads the status word back over SDO (canopen's client) after each
 
 from __future__ import annotations
 
+import struct
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -23,6 +24,7 @@ from drivers.errors import NodeFault, NodeStateError, ProtocolError
 
 State = c408.DeviceState
 POLL_S = 0.002  # between two status-word reads while a step is awaited
+INF = float("inf")
 
 
 class DriveBank:
@@ -41,6 +43,12 @@ class DriveBank:
         self.control_words = [c408.CONTROL_WORDS[State.INIT]] * cp.LEGS
         self._last_mm: list[float | None] = [None] * cp.LEGS  # the last set-point sent
         self._leg = {c.tpdo.cob_id: i for i, c in enumerate(self.codecs)}
+        # the hot path for drives with one RPDO carrying both (the shipped and most vendors'): per leg its
+        # COB-ID, pack, slots, a reused value list and the scale; others go through DriveCodec.encode
+        self._fast = [(c.rx[0].pdo.cob_id, c.rx[0].frame.pack, c.rx[0].control, c.rx[0].setpoint,
+                       list(c.rx[0].values), c.counts_per_mm, c.offset_mm)
+                      if len(c.rx) == 1 and c.rx[0].control is not None and c.rx[0].setpoint is not None else None
+                      for c in self.codecs]
         for can_id in self._leg:
             network.subscribe(can_id, self._on_drive_status)
 
@@ -66,12 +74,22 @@ class DriveBank:
         words, last = self.control_words, self._last_mm
         if len(readings_mm) != cp.LEGS:
             raise ValueError(f"send_setpoints needs six finite readings in mm, got {list(readings_mm)!r}")
-        for leg, codec in enumerate(self.codecs):
+        for leg, fast in enumerate(self._fast):
             value = float(readings_mm[leg])
-            if value != value or value in (float("inf"), float("-inf")):
+            if value != value or value in (INF, -INF):
                 raise ValueError(f"send_setpoints needs six finite readings in mm, got {list(readings_mm)!r}")
-            frames += codec.encode(words[leg], value)  # all encoded before any is sent
-            last[leg] = value
+            if fast is None:
+                frames += self.codecs[leg].encode(words[leg], value)
+            else:
+                cob_id, pack, control, setpoint, values, per_mm, offset = fast
+                values[control] = words[leg]
+                values[setpoint] = round((value + offset) * per_mm)
+                try:
+                    frames.append((cob_id, pack(*values)))  # all encoded before any is sent
+                except struct.error:
+                    raise ValueError(f"set-point {value} mm of leg {leg + 1} does not fit its object") from None
+        for leg in range(cp.LEGS):
+            last[leg] = float(readings_mm[leg])
         self._network.send_messages(frames)
 
     def send_control(self, control_word: int, legs: Sequence[int] | None = None,

@@ -1,4 +1,4 @@
-"""Host side of the leg CAN network: six CiA 406-style encoders and six CiA 408-style servo-valve drives.
+"""Host side of the leg CAN network: six CiA 406 encoders and six CiA 408 hydraulic axis controllers.
 
 `LegNetwork(bus)` takes a `can.BusABC` that the caller opened and never opens or shuts it. It is the façade
 over five rooms, each with its own lock:

@@ -2,7 +2,7 @@
 
 Drawn from the geometry in use (a calibrated geometry draws the calibrated rig):
 - the base and platform plates (joint circles as line loops, joints as spheres);
-- six legs from base joint to platform joint, coloured by drive state (active, hold, fault, at a stroke limit);
+- six legs from base joint to platform joint, coloured by CiA 408 drive state (ACTIVE, HOLD, a FAULT_* state, INIT or DISABLED, at a stroke limit);
 - the tooling balls of the last CMM sample: measured, and predicted by the geometry from that sample's leg
   readings (FK), side by side; their gap is the geometry's error at that pose;
 - the commanded pose as a translucent ghost platform.
