@@ -379,3 +379,19 @@ def test_a_sensor_whose_tpdo_starts_with_a_dummy_byte_is_read_right_after_the_st
         assert frames and len(frames[-1]) == 6
         by_hand = int.from_bytes(frames[-1][2:6], "little", signed=True) / 10_000  # after pad and status bytes
         assert by_hand == pytest.approx(readings[0], abs=1e-9)
+
+
+def test_a_rig_without_a_drive_table_gets_the_shipped_drive_and_an_offset_shifts_the_axis(tmp_path: Path) -> None:
+    legs = "".join(f"[[rig.leg]]\nencoder_node = {i}\ndrive_node = {0x10 + i}\n" for i in range(1, 7))
+    bare = tmp_path / "bare.toml"
+    bare.write_text('[rig]\nname = "defaults"\n' + legs)
+    rig = load_rig(bare)
+    assert {n.device.path.name for n in rig.drives} == {"leg_drive.eds"}
+    assert {n.device.path.name for n in rig.encoders} == {"leg_encoder.eds"}
+    shifted = tmp_path / "offset.toml"
+    shifted.write_text('[rig]\n[rig.drive]\nposition_offset_mm = 12.5\n' + legs)
+    codec = load_rig(shifted).drives[0].drive
+    assert codec is not None
+    # the drive's axis is 12.5 mm ahead of the sensor: a reading of 100 mm is 112 500 µm on the drive
+    assert codec.encode(0x0F, 100.0) == [(0x211, struct.pack("<Hi", 0x0F, 112_500))]
+    assert codec.decode(struct.pack("<Hi", 0x0F, 112_500)) == (0x0F, pytest.approx(100.0))
