@@ -104,8 +104,8 @@ class BusNetwork(Network):
         try:
             self._receive_loop()
         except BaseException as exc:  # never die silently: check_health() reports it from now on
+            logger.exception("the CAN receive thread died; check_health() reports it")  # said before it shows
             self._receiver_died = repr(exc)
-            logger.exception("the CAN receive thread died; check_health() reports it")
 
     def _receive_loop(self) -> None:
         if self._recv_frames is not None and not self.bus.filters:
