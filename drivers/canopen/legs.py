@@ -217,6 +217,21 @@ class LegNetwork(BusNetwork):
         self.drives.reset_faults()
         self.drives.send_control(c408.CONTROL_WORDS[c408.DeviceState.DISABLED])
 
+    def reset_watchdog_faults(self) -> list[int]:
+        """At start-up: reset the drives whose fault is a lost heartbeat (0x604E = 0x8130, the previous master
+        fell silent), read over SDO; returns their legs (1-based). Other faults stay: enable() names them."""
+        legs = []
+        for leg, nid in enumerate(self.drive_ids, 1):
+            state = c408.state_of(int.from_bytes(self.sdo_read(nid, c408.OD_STATUS_WORD)[:2], "little"))
+            code = int.from_bytes(self.sdo_read(nid, c408.OD_ERROR_CODE)[:2], "little")
+            if state is not None and state.fault and code == cp.EMCY_HEARTBEAT_CONSUMER:
+                legs.append(leg)
+        if legs:
+            logger.warning("drives of legs %s faulted on a lost heartbeat before this session (0x604E = 0x%04X): "
+                           "reset", legs, cp.EMCY_HEARTBEAT_CONSUMER)
+            self.drives.reset_faults(legs)
+        return legs
+
     def drive_states(self) -> list[c408.DeviceState | None]:
         """The last reported state of each of the six drives (None before its first status TPDO)."""
         return self.drives.states()

@@ -395,3 +395,25 @@ def test_a_rig_without_a_drive_table_gets_the_shipped_drive_and_an_offset_shifts
     # the drive's axis is 12.5 mm ahead of the sensor: a reading of 100 mm is 112 500 µm on the drive
     assert codec.encode(0x0F, 100.0) == [(0x211, struct.pack("<Hi", 0x0F, 112_500))]
     assert codec.decode(struct.pack("<Hi", 0x0F, 112_500)) == (0x0F, pytest.approx(100.0))
+
+
+def test_a_drive_left_faulted_by_a_previous_masters_silence_is_reset_at_start_up(vendor_sim: Simulator) -> None:
+    bus, net = _started(vendor_sim)
+    try:
+        net.check_devices()
+        net.start_nodes()  # the reset goes in the RPDOs, as in hil.session
+        net.wait_nmt_state(cp.NMTState.OPERATIONAL, LIVE_S)
+        net.configure_drive_watchdog(50)
+        net.start_heartbeat(0.01)
+        time.sleep(0.05)
+        net.stop_heartbeat()  # the previous master falls silent
+        deadline = time.monotonic() + LIVE_S
+        while net.sdo_read(0x16, 0x6041)[0] & 0x0F != 0b0001 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert net.sdo_read(0x16, 0x604E) == (0x8130).to_bytes(2, "little")  # heartbeat error, fail-safe
+        assert net.reset_watchdog_faults() == [1, 2, 3, 4, 5, 6]
+        assert [net.sdo_read(nid, 0x6041)[0] & 0x0F for nid in cp.DRIVE_NODE_IDS] == [0b1001] * 6  # DISABLED
+        assert net.reset_watchdog_faults() == []
+    finally:
+        net.close()
+        bus.shutdown()
