@@ -19,6 +19,9 @@ from tqdm import tqdm
 import configs
 from calibration import read_poses_csv, write_poses_csv
 from configs import shipped_path
+from drivers.canopen import LegNetwork
+from drivers.canopen.cia408 import DeviceState
+from drivers.errors import DriverError
 from hil.campaign import (
     CampaignConfig,
     CampaignResult,
@@ -128,10 +131,12 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
                 resume: Path | None = None, campaign: CampaignConfig | None = None,
                 controller_config: ControllerConfig | None = None, progress: bool = True,
                 geometry_source: str = "", on_sample: Callable[[int, str], None] | None = None,
-                live: LiveView | None = None, scene_hz: float = SCENE_RATE_HZ, time_scale: float = 1.0) -> RunReport:
+                live: LiveView | None = None, scene_hz: float = SCENE_RATE_HZ, time_scale: float = 1.0,
+                end_drives: str = "hold") -> RunReport:
     """Run (or resume) a campaign over `poses` and log it to `output` (and to `live` viewers); returns what was
     done. `scene_hz` 0 logs no /scene; `time_scale`: start-up waits and the drives' watchdog that many times
-    longer (the configurations carry their own, ControllerConfig.slowed and CampaignConfig.slowed)."""
+    longer (the configurations carry their own, ControllerConfig.slowed and CampaignConfig.slowed); `end_drives`:
+    "hold" leaves the drives in HOLD at the end, "disabled" in DISABLED."""
     campaign = campaign or CampaignConfig()
     controller_config = controller_config or ControllerConfig()
     carried: set[int] = set()
@@ -153,7 +158,8 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
         if previous is not None:
             carried = carry_over(previous, writer)
         todo = [i for i, pid in enumerate(pose_ids) if pid not in carried]
-        with open_hardware(endpoints, campaign.cmm_timeout_s, time_scale) as (_bus, legs, cmm):
+        strokes = [(float(lo), float(hi)) for lo, hi in geometry.stroke]
+        with open_hardware(endpoints, campaign.cmm_timeout_s, time_scale, strokes) as (_bus, legs, cmm):
             controller = Controller(legs, geometry, log, controller_config)
             bar = tqdm(total=len(pose_ids), initial=len(pose_ids) - len(todo), desc="campaign", unit="pose",
                        disable=not progress, file=sys.stderr, dynamic_ncols=True)
@@ -180,10 +186,22 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
                         "poses_repeated": result.repeated}
                 controller.stop("campaign over", fault=False)  # no-op unless it is still under control
                 controller.wait_stopped(2.0 * time_scale)
-                controller.disable()
+                if end_drives == "disabled":
+                    controller.disable()
+                _drives_reported(legs, end_drives, 1.0 * time_scale)
             log.event(f"campaign {'interrupted: ' + result.interrupted if result.interrupted else 'complete'}: "
                       f"{len(result.taken) + len(carried)} samples, {len(result.skipped)} skipped")
     return RunReport(result, output, len(carried), loop)
+
+
+def _drives_reported(legs: LegNetwork, end_drives: str, timeout_s: float) -> None:
+    """Wait (the loop still SYNCs, in IDLE) until the drives' status TPDOs report the end state, so that the log
+    ends with it; a drive that does not is logged, the campaign's result stands."""
+    state = DeviceState.DISABLED if end_drives == "disabled" else DeviceState.HOLD
+    try:
+        legs.wait_drive_state(state, timeout_s)
+    except DriverError as error:
+        logger.warning("at the end of the campaign: %s", error)
 
 
 def write_default_poses(path: Path, poses: Poses) -> None:

@@ -18,7 +18,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -68,12 +68,13 @@ class Endpoints:
 
 
 @contextlib.contextmanager
-def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0,
-                  time_scale: float = 1.0) -> Iterator[tuple[can.BusABC, LegNetwork, AnyCMM]]:
+def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0, time_scale: float = 1.0,
+                  strokes_mm: Sequence[tuple[float, float]] | None = None,
+                  ) -> Iterator[tuple[can.BusABC, LegNetwork, AnyCMM]]:
     """Open the bus, start the leg network (nodes OPERATIONAL) and open the CMM; closes all on exit.
 
     `time_scale`: the start-up waits (NMT states, SDO answers) and the drives' watchdog that many times
-    longer (a slow machine).
+    longer (a slow machine). `strokes_mm`: per leg (lowest, highest) reading, the drives' position limits.
     """
     rig = load_rig(endpoints.rig) if endpoints.rig else None  # a bad rig or device file: before the bus opens
     # Same wire protocol and arguments; python-can's own slcan reader costs ~0.3 ms of CPU per SYNC.
@@ -94,14 +95,16 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0,
         with LegNetwork(bus, rig=rig) as legs, open_cmm(endpoints.cmm_port, cmm_timeout_s, 0, endpoints.ipp) as cmm:
             # PDO layouts are configured and checked by SDO before any PDO flows (docs/can-protocol.md,
             # "Bringing your own devices"): a mismatch stops here with one line per object.
+            legs.record_startup()  # the start-up's frames go to the log with the first cycle's
             legs.set_sdo_timeout(SDO_TIMEOUT_S * time_scale)
             legs.preoperational_nodes()
             legs.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, NMT_WAIT_S * time_scale)
-            legs.check_devices()
+            legs.check_devices(strokes_mm)
             legs.start_nodes()
             legs.wait_nmt_state(cp.NMTState.OPERATIONAL, NMT_WAIT_S * time_scale)
             # The drives hold on their own if this process falls silent (docs/can-protocol.md, "Drive
             # watchdog"); started here, before the loop takes the drives, like every other thread.
+            legs.reset_watchdog_faults()  # left by a previous session's end: its heartbeat stopped
             legs.configure_drive_watchdog(min(round(DRIVE_WATCHDOG_MS * time_scale), 0xFFFF))
             legs.start_heartbeat(CONTROLLER_HEARTBEAT_S)
             yield bus, legs, cmm
