@@ -54,6 +54,7 @@ class BusNetwork(Network):
             try:
                 with self._send_lock:
                     self._send_frames(frames, remote)
+                    self._tap_sent(frames, remote)
             except ValueError as error:  # not a classic 11-bit frame: refused before anything is written
                 raise can.CanError(str(error)) from error
         else:
@@ -62,6 +63,11 @@ class BusNetwork(Network):
             with self._send_lock:
                 for msg in messages:
                     self.bus.send(msg)
+                self._tap_sent(frames, remote)
+
+    def _tap_sent(self, frames: Sequence[tuple[int, bytes]], remote: bool) -> None:
+        """The taps see sent frames under the send lock: in the order they went out, whichever thread sent them
+        (a CiA 408 drive's RPDO goes out from the loop and from a command's thread alike)."""
         if self._taps:
             for can_id, data in frames:
                 self._tap("tx", can_id, b"" if remote else data)  # a remote frame carries no data

@@ -144,6 +144,36 @@ def test_setpoints_and_control_words_on_the_wire() -> None:
                     for i, v in enumerate([1.0, 2.0, 3.0, 4.0, 5.0, 600.123])}  # the last set-points, now ACTIVE
 
 
+def test_the_frame_tap_sees_sent_frames_in_the_order_of_the_bus_whichever_thread_sends() -> None:
+    """A CiA 408 RPDO goes out from the loop and from a command's thread alike: the log's order must be the bus's."""
+    import threading
+
+    with can.Bus(interface="virtual", channel="tap-order") as host, \
+            can.Bus(interface="virtual", channel="tap-order", receive_own_messages=False) as wire:
+        net = BusNetwork(host)
+        tapped: list[bytes] = []
+
+        def tap(direction: str, can_id: int, data: bytes, _t: int) -> None:
+            time.sleep(0.0001)  # a tap that gives the interpreter to the other sender, as a loaded machine would
+            tapped.append(data)
+
+        net.add_frame_tap(tap)
+
+        def send(tag: int) -> None:
+            for k in range(500):
+                net.send_messages([(0x212, bytes([tag]) + k.to_bytes(2, "little"))])
+
+        senders = [threading.Thread(target=send, args=(tag,)) for tag in (1, 2)]
+        for sender in senders:
+            sender.start()
+        for sender in senders:
+            sender.join()
+        on_bus = []
+        while (msg := wire.recv(0.2)) is not None:
+            on_bus.append(bytes(msg.data))
+    assert len(on_bus) == 1000 and tapped == on_bus
+
+
 def test_receive_thread_survives_a_dead_serial_port_and_leaves_the_bus_to_its_owner() -> None:
     master, slave = os.openpty()
     tty.setraw(slave)
