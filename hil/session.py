@@ -104,9 +104,11 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0, time_scale: 
             legs.wait_nmt_state(cp.NMTState.OPERATIONAL, NMT_WAIT_S * time_scale)
             # The drives hold on their own if this process falls silent (docs/can-protocol.md, "Drive
             # watchdog"); started here, before the loop takes the drives, like every other thread.
+            # Beating before the reset: a drive still watching a previous session's heartbeat (same node id)
+            # would otherwise trip after the reset, before this session's first beat.
+            legs.start_heartbeat(CONTROLLER_HEARTBEAT_S)
             legs.reset_watchdog_faults()  # left by a previous session's end: its heartbeat stopped
             legs.configure_drive_watchdog(min(round(DRIVE_WATCHDOG_MS * time_scale), 0xFFFF))
-            legs.start_heartbeat(CONTROLLER_HEARTBEAT_S)
             yield bus, legs, cmm
     finally:
         try:
