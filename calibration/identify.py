@@ -9,7 +9,7 @@ weakest combinations), `noise` (the scale of the pose covariances, learnt from t
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -39,7 +39,7 @@ from calibration.residuals import (
 )
 from calibration.robust import ROBUST_LOSSES, Loss, robust_loss, row_weights
 from calibration.samples import SampleSet
-from kinematics import Geometry, parameter_vector
+from kinematics import Geometry, ParameterCovariance, parameter_vector
 
 __all__ = [
     "DEFAULT_BALL_SIGMA_MM", "ROBUST_LOSSES", "CalibrationResult", "Outlier", "estimation_error",
@@ -212,18 +212,28 @@ def identify(nominal: Geometry, samples: SampleSet, model: ModelSpec = "48", pri
     covariance = np.asarray(np.linalg.pinv(weighted.T @ weighted), dtype=np.float64)
     data = fit.residual[:n_data].reshape(-1, 6)
     name = nominal.name if nominal.name.endswith("-calibrated") else f"{nominal.name}-calibrated"
+    noise_estimate = NoiseEstimate.from_statistics(stats, estimate, rounds, sigma_start if assumed else None,
+                                                   ball_sigma_mm is not None or not assumed)
+    carried = ParameterCovariance(model_label(model, pm.names), pm.names, covariance,
+                                  noise_estimate.scale if estimate else None)
     return CalibrationResult(
-        geometry=pm.geometry(x, name=name), nominal=nominal, names=pm.names, mask=pm.mask, estimates=x,
+        geometry=replace(pm.geometry(x, name=name), covariance=carried), nominal=nominal, names=pm.names, mask=pm.mask, estimates=x,
         nominal_values=pm.x0(), covariance=covariance, sigma=np.sqrt(np.maximum(np.diag(covariance), 0.0)),
         chi2=float(np.sum(data**2)), dof=n_data - pm.size, noise_assumed=assumed,
-        noise=NoiseEstimate.from_statistics(stats, estimate, rounds, sigma_start if assumed else None,
-                                            ball_sigma_mm is not None or not assumed),
+        noise=noise_estimate,
         observability=observability_of(jac[:n_data], pm.names, pm.units()),
         outliers=_outliers(samples, data, fit.weights[:n_data]), evaluations=evaluations,
         message=str(fit.result.message),
         settings={"model": model if isinstance(model, str) else list(pm.names), "prior": prior,
                   "robust": robust, "start": start, "samples": len(samples), "noise": noise},
     )
+
+
+def model_label(model: ModelSpec, names: tuple[str, ...]) -> str:
+    """The model as the geometry file names it: "42", "48", or the comma-separated free parameters."""
+    if isinstance(model, str) and model.strip() in ("42", "48"):
+        return model.strip()
+    return ",".join(names)
 
 
 def estimation_error(truth: Geometry, estimate: Geometry) -> FloatArray:

@@ -3,6 +3,7 @@
 Imports nothing else of the project. Units: mm and rad in code, mm and degrees in files.
 """
 
+from kinematics.covariance import ParameterCovariance
 from kinematics.errors import FKError, GeometryError, KinematicsError, LimitError
 from kinematics.fk import (
     DEFAULT_SETTINGS,
@@ -72,6 +73,7 @@ __all__ = [
     "IKResult",
     "KinematicsError",
     "LimitError",
+    "ParameterCovariance",
     "Pose",
     "Poses",
     "Tolerance",

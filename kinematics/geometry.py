@@ -7,11 +7,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from configs import DEFAULT_GEOMETRY, shipped_path
+
+if TYPE_CHECKING:
+    from kinematics.covariance import ParameterCovariance
 
 LEG_COUNT = 6
 FloatArray = NDArray[np.float64]
@@ -28,7 +32,8 @@ class Tolerance:
 
 @dataclass(frozen=True, eq=False)
 class Geometry:
-    """A Stewart platform: joint centres, leg offsets and scales, stroke, workspace (mm, rad), tooling balls."""
+    """A Stewart platform: joint centres, leg offsets and scales, stroke, workspace (mm, rad), tooling balls,
+    and optionally the covariance of its calibrated parameters."""
 
     name: str
     base: FloatArray  # (6, 3) b_i, base frame, mm
@@ -42,6 +47,7 @@ class Geometry:
     balls_platform: FloatArray  # (M, 3) platform frame, mm
     balls_base: FloatArray  # (K, 3) base frame, mm
     tolerance: Tolerance = field(default_factory=Tolerance)
+    covariance: ParameterCovariance | None = None  # of the calibrated parameters, when a calibration made it
 
     def __post_init__(self) -> None:
         for name in ("base", "platform", "offset", "scale", "stroke", "workspace_min", "workspace_max", "home",

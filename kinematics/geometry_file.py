@@ -11,16 +11,18 @@ import os
 import re
 import tempfile
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from kinematics.covariance import covariance_from_table, covariance_lines
 from kinematics.errors import GeometryError
 from kinematics.geometry import LEG_COUNT, FloatArray, Geometry, Tolerance
 from kinematics.mechanism import check_mechanism
 
-_LABEL = re.compile(r"^(?P<table>[a-z_]+)(?:\[(?P<index>\d+)\])?(?:\.(?P<key>[a-z_]+))?")
+_LABEL = re.compile(r"^(?P<table>[a-z_]+)(?:\[(?P<index>\d+)\])?(?:\.(?P<key>[a-z_]+))?(?: row (?P<row>\d+))?")
 
 
 def key_line(text: str, label: str) -> int | None:
@@ -33,7 +35,14 @@ def key_line(text: str, label: str) -> int | None:
         return None
     table, index, key = match["table"], int(match["index"] or 1), match["key"]
     lines = text.splitlines()
-    if key is None and table not in ("leg", "workspace", "tooling_balls", "tolerance"):
+    if match["row"] is not None:  # a matrix row: its own line when the rows are written one per line
+        line = key_line(text, label[:match.start("row")].removesuffix(" row "))
+        row = int(match["row"])
+        if line is not None and line + row <= len(lines) and all(
+                lines[line + k - 1].lstrip().startswith("[") for k in range(1, row + 1)):
+            return line + row
+        return line
+    if key is None and table not in ("leg", "workspace", "tooling_balls", "tolerance", "covariance"):
         key, table = table, ""  # a top-level key such as 'name'
     start, seen = 0, 0
     if table:
@@ -175,6 +184,9 @@ def geometry_from_dict(doc: dict[str, Any], source: str = "<geometry>", text: st
         balls_base=reader.points(balls, "base", "tooling_balls.base", 3),
         tolerance=tolerance,
     )
+    if "covariance" in doc:
+        covariance = covariance_from_table(doc["covariance"], reader.fail)
+        geometry = replace(geometry, covariance=covariance)
     # here, not at the top: the check uses IK and the leg Jacobian, which import this module
     check_mechanism(geometry, reader.fail)
     return geometry
@@ -238,6 +250,8 @@ def geometry_to_toml(geometry: Geometry, comment: str = "") -> str:
         f"scale = {_number(geometry.tolerance.scale)}",
         "",
     ]
+    if geometry.covariance is not None:
+        lines[-1:] = covariance_lines(geometry.covariance, _number)
     return "\n".join(lines)
 
 

@@ -30,13 +30,16 @@ def parameter_vector(geometry: Geometry) -> ParameterVector:
 
 
 def geometry_from_vector(geometry: Geometry, vector: ArrayLike, name: str | None = None) -> Geometry:
-    """A copy of `geometry` with its 48 parameters replaced by `vector` (PARAMETER_NAMES order)."""
+    """A copy of `geometry` with its 48 parameters replaced by `vector` (PARAMETER_NAMES order).
+
+    The copy carries no covariance: the parameters it would describe have changed.
+    """
     v = np.asarray(vector, dtype=np.float64)
     if v.shape != (PARAMETER_COUNT,):
         raise ValueError(f"a parameter vector has {PARAMETER_COUNT} entries, got shape {v.shape}")
     legs = v.reshape(LEG_COUNT, PARAMETERS_PER_LEG)
     return replace(geometry, name=geometry.name if name is None else name, base=legs[:, 0:3],
-                   platform=legs[:, 3:6], offset=legs[:, 6], scale=legs[:, 7])
+                   platform=legs[:, 3:6], offset=legs[:, 6], scale=legs[:, 7], covariance=None)
 
 
 def select_parameters(spec: str | Sequence[str]) -> Mask:
