@@ -93,8 +93,8 @@ def covariance_from_table(table: Any, fail: Fail) -> ParameterCovariance:
     scale = max(float(np.max(np.abs(np.diag(matrix)))), float(np.finfo(float).tiny))
     asymmetry = np.abs(matrix - matrix.T)
     if asymmetry.max() > SYMMETRY_TOLERANCE * scale:
-        i, j = np.unravel_index(int(np.argmax(asymmetry)), asymmetry.shape)
-        raise fail(_row_label(int(i)), f"item {j + 1} is {matrix[i, j]!r} but row {j + 1} item {i + 1} is "
+        i, j = (int(k) for k in np.unravel_index(int(np.argmax(asymmetry)), asymmetry.shape))
+        raise fail(_row_label(i), f"item {j + 1} is {matrix[i, j]!r} but row {j + 1} item {i + 1} is "
                    f"{matrix[j, i]!r}: the matrix is not symmetric", "write the full symmetric matrix")
     eigenvalues, vectors = np.linalg.eigh(0.5 * (matrix + matrix.T))
     if eigenvalues[0] < -PSD_TOLERANCE * max(float(eigenvalues[-1]), 0.0) or eigenvalues[-1] < 0:

@@ -36,12 +36,12 @@ def key_line(text: str, label: str) -> int | None:
     table, index, key = match["table"], int(match["index"] or 1), match["key"]
     lines = text.splitlines()
     if match["row"] is not None:  # a matrix row: its own line when the rows are written one per line
-        line = key_line(text, label[:match.start("row")].removesuffix(" row "))
+        matrix_line = key_line(text, label[:match.start("row")].removesuffix(" row "))
         row = int(match["row"])
-        if line is not None and line + row <= len(lines) and all(
-                lines[line + k - 1].lstrip().startswith("[") for k in range(1, row + 1)):
-            return line + row
-        return line
+        if matrix_line is not None and matrix_line + row <= len(lines) and all(
+                lines[matrix_line + k - 1].lstrip().startswith("[") for k in range(1, row + 1)):
+            return matrix_line + row
+        return matrix_line
     if key is None and table not in ("leg", "workspace", "tooling_balls", "tolerance", "covariance"):
         key, table = table, ""  # a top-level key such as 'name'
     start, seen = 0, 0
