@@ -210,6 +210,7 @@ def identify(nominal: Geometry, samples: SampleSet, model: ModelSpec = "48", pri
     x, jac = fit.result.x, fit.jacobian
     weighted = jac * np.sqrt(fit.weights)[:, None]
     covariance = np.asarray(np.linalg.pinv(weighted.T @ weighted), dtype=np.float64)
+    covariance = 0.5 * (covariance + covariance.T)  # pinv leaves a relative asymmetry of ~1e-6
     data = fit.residual[:n_data].reshape(-1, 6)
     name = nominal.name if nominal.name.endswith("-calibrated") else f"{nominal.name}-calibrated"
     noise_estimate = NoiseEstimate.from_statistics(stats, estimate, rounds, sigma_start if assumed else None,

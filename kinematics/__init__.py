@@ -3,7 +3,6 @@
 Imports nothing else of the project. Units: mm and rad in code, mm and degrees in files.
 """
 
-from kinematics.covariance import ParameterCovariance
 from kinematics.errors import FKError, GeometryError, KinematicsError, LimitError
 from kinematics.fk import (
     DEFAULT_SETTINGS,
@@ -14,7 +13,7 @@ from kinematics.fk import (
     plausibility_envelope,
     raise_for_batch,
 )
-from kinematics.geometry import LEG_COUNT, Geometry, Tolerance, default_geometry_path
+from kinematics.geometry import LEG_COUNT, Geometry, ParameterCovariance, Tolerance, default_geometry_path
 from kinematics.geometry_file import (
     atomic_write_text,
     geometry_from_dict,
@@ -40,6 +39,7 @@ from kinematics.parameters import (
     PARAMETER_COUNT,
     PARAMETER_NAMES,
     geometry_from_vector,
+    parameter_indices,
     parameter_sigmas,
     parameter_vector,
     select_parameters,
@@ -94,6 +94,7 @@ __all__ = [
     "leg_jacobians",
     "lengths_from_readings",
     "load_geometry",
+    "parameter_indices",
     "parameter_sigmas",
     "parameter_vector",
     "plausibility_envelope",

@@ -1,55 +1,25 @@
-"""The calibrated parameters' covariance a geometry may carry: which model and parameters, and the matrix.
+"""The geometry file's `[covariance]` table: the calibrated parameters' covariance, checked entry by entry.
 
 Units are the parameters' own: mm² between joint coordinates and offsets, mm between one of those and a
-scale, dimensionless² between scales. The geometry file's optional `[covariance]` table holds it (see
-docs/geometry.md); `covariance_from_table` checks it entry by entry and `covariance_lines` writes it.
+scale, dimensionless² between scales (`kinematics.geometry.ParameterCovariance`, see docs/geometry.md);
+`covariance_from_table` checks a parsed table and `covariance_lines` writes it.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from kinematics.errors import GeometryError
+from kinematics.geometry import ParameterCovariance
 from kinematics.parameters import PARAMETER_NAMES
 
 Fail = Callable[[str, str, str], GeometryError]
 SYMMETRY_TOLERANCE = 1e-9  # relative to the largest variance
 PSD_TOLERANCE = 1e-9  # a negative eigenvalue down to this fraction of the largest is rounding
-
-
-@dataclass(frozen=True, eq=False)
-class ParameterCovariance:
-    """Covariance (n, n) of the named free parameters (mm², mm, dimensionless²), of calibration `model`."""
-
-    model: str  # "42", "48" or the comma-separated names the calibration was asked for
-    names: tuple[str, ...]  # stable parameter names such as leg3.base.x, PARAMETER_NAMES order
-    matrix: NDArray[np.float64]
-    noise_scale: float | None = None  # σ_true / σ_stated of the pose noise the covariance was computed with
-
-    def __post_init__(self) -> None:
-        matrix = np.array(self.matrix, dtype=np.float64)
-        if matrix.shape != (len(self.names), len(self.names)):
-            raise ValueError(f"a covariance of {len(self.names)} parameters is {len(self.names)}×{len(self.names)}, "
-                             f"got shape {matrix.shape}")
-        matrix.setflags(write=False)
-        object.__setattr__(self, "matrix", matrix)
-        object.__setattr__(self, "names", tuple(self.names))
-
-    @property
-    def indices(self) -> NDArray[np.int64]:
-        """Positions (n,) of the names in the 48-parameter vector."""
-        return np.array([PARAMETER_NAMES.index(n) for n in self.names], dtype=np.int64)
-
-    @property
-    def sigma(self) -> NDArray[np.float64]:
-        """±1σ per parameter (n,), mm or dimensionless."""
-        return np.sqrt(np.maximum(np.diag(self.matrix), 0.0))
 
 
 def _row_label(index: int) -> str:
@@ -94,8 +64,8 @@ def covariance_from_table(table: Any, fail: Fail) -> ParameterCovariance:
     asymmetry = np.abs(matrix - matrix.T)
     if asymmetry.max() > SYMMETRY_TOLERANCE * scale:
         i, j = (int(k) for k in np.unravel_index(int(np.argmax(asymmetry)), asymmetry.shape))
-        raise fail(_row_label(i), f"item {j + 1} is {matrix[i, j]!r} but row {j + 1} item {i + 1} is "
-                   f"{matrix[j, i]!r}: the matrix is not symmetric", "write the full symmetric matrix")
+        raise fail(_row_label(i), f"item {j + 1} is {float(matrix[i, j])!r} but row {j + 1} item {i + 1} is "
+                   f"{float(matrix[j, i])!r}: the matrix is not symmetric", "write the full symmetric matrix")
     eigenvalues, vectors = np.linalg.eigh(0.5 * (matrix + matrix.T))
     if eigenvalues[0] < -PSD_TOLERANCE * max(float(eigenvalues[-1]), 0.0) or eigenvalues[-1] < 0:
         worst = int(np.argmax(np.abs(vectors[:, 0])))

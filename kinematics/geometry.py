@@ -7,15 +7,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from configs import DEFAULT_GEOMETRY, shipped_path
-
-if TYPE_CHECKING:
-    from kinematics.covariance import ParameterCovariance
 
 LEG_COUNT = 6
 FloatArray = NDArray[np.float64]
@@ -28,6 +24,30 @@ class Tolerance:
     joint: float = 1.0
     offset: float = 1.0
     scale: float = 0.001
+
+
+@dataclass(frozen=True, eq=False)
+class ParameterCovariance:
+    """Covariance (n, n) of the named free parameters (mm², mm, dimensionless²), of calibration `model`."""
+
+    model: str  # "42", "48" or the comma-separated names the calibration was asked for
+    names: tuple[str, ...]  # stable parameter names such as leg3.base.x, PARAMETER_NAMES order
+    matrix: NDArray[np.float64]
+    noise_scale: float | None = None  # σ_true / σ_stated of the pose noise the covariance was computed with
+
+    def __post_init__(self) -> None:
+        matrix = np.array(self.matrix, dtype=np.float64)
+        if matrix.shape != (len(self.names), len(self.names)):
+            raise ValueError(f"a covariance of {len(self.names)} parameters is {len(self.names)}×{len(self.names)}, "
+                             f"got shape {matrix.shape}")
+        matrix.setflags(write=False)
+        object.__setattr__(self, "matrix", matrix)
+        object.__setattr__(self, "names", tuple(self.names))
+
+    @property
+    def sigma(self) -> NDArray[np.float64]:
+        """±1σ per parameter (n,), mm or dimensionless."""
+        return np.sqrt(np.maximum(np.diag(self.matrix), 0.0))
 
 
 @dataclass(frozen=True, eq=False)

@@ -64,6 +64,11 @@ def select_parameters(spec: str | Sequence[str]) -> Mask:
     return mask
 
 
+def parameter_indices(names: Sequence[str]) -> NDArray[np.int64]:
+    """Positions (n,) of parameter names (such as a covariance's) in the 48-parameter vector."""
+    return np.array([PARAMETER_NAMES.index(n) for n in names], dtype=np.int64)
+
+
 def parameter_sigmas(geometry: Geometry) -> ParameterVector:
     """Prior 1-sigma of each parameter from the geometry's tolerances (mm; scale dimensionless)."""
     t = geometry.tolerance

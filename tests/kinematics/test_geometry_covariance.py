@@ -15,6 +15,7 @@ from kinematics import (
     ParameterCovariance,
     geometry_from_vector,
     load_geometry,
+    parameter_indices,
     parameter_vector,
     save_geometry,
 )
@@ -41,7 +42,7 @@ def test_the_covariance_round_trips_exactly(tmp_path: Path) -> None:
     assert again is not None
     assert again.names == NAMES and again.model == original.model and again.noise_scale == 1.25
     assert np.array_equal(again.matrix, original.matrix)
-    assert np.array_equal(again.indices, [PARAMETER_NAMES.index(n) for n in NAMES])
+    assert np.array_equal(parameter_indices(again.names), [PARAMETER_NAMES.index(n) for n in NAMES])
 
 
 def test_a_geometry_without_the_table_has_none_and_new_parameters_drop_it(tmp_path: Path) -> None:
