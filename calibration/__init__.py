@@ -20,6 +20,7 @@ from calibration.initial import inverse_identify
 from calibration.model import ParameterModel, model_mask, parameter_units
 from calibration.noise import NOISE_MODES, NoiseEstimate
 from calibration.observability import (
+    DESIGN_KINDS,
     INDEX_KINDS,
     Combination,
     Observability,
@@ -29,12 +30,14 @@ from calibration.observability import (
 from calibration.poses import (
     METHODS,
     coordinate_exchange,
+    design_accuracy,
     factorial_poses,
     generate_poses,
     multistart_exchange,
     random_poses,
     stroke_margin,
     within_stroke,
+    workspace_sample,
 )
 from calibration.report import parameter_table, summary, to_dict
 from calibration.residuals import forward_jacobian, forward_residual, inverse_residual, pose_difference
@@ -59,6 +62,7 @@ from calibration.validate import (
 
 __all__ = [
     "DEFAULT_BALL_SIGMA_MM",
+    "DESIGN_KINDS",
     "INDEX_KINDS",
     "METHODS",
     "NOISE_MODES",
@@ -83,6 +87,7 @@ __all__ = [
     "coordinate_exchange",
     "cramer_rao",
     "cross_validate",
+    "design_accuracy",
     "error_row",
     "estimation_error",
     "factorial_poses",
@@ -114,6 +119,7 @@ __all__ = [
     "summary",
     "to_dict",
     "within_stroke",
+    "workspace_sample",
     "write_poses_csv",
     "write_samples_csv",
 ]

@@ -31,6 +31,8 @@ from kinematics import PARAMETER_NAMES, Geometry, error_jacobian, readings_from_
 
 Contributions = NDArray[np.float64]  # (N, 6, n) whitened, column-scaled J_G blocks
 INDEX_KINDS = ("nai", "dopt", "condition")
+ACCURACY_KINDS = ("g", "i")  # minimise the worst (G-optimal) / mean (I-optimal) predicted position variance
+DESIGN_KINDS = INDEX_KINDS + ACCURACY_KINDS
 RANK_TOLERANCE = 1e-9  # singular value below this fraction of the largest (scaled) one = not identifiable
 
 
@@ -151,6 +153,39 @@ def index_from_eigenvalues(eigenvalues: ArrayLike, kind: str = "nai") -> NDArray
         out = np.sqrt(lo / np.maximum(hi, 1e-300))
     else:
         raise ValueError(f"unknown index {kind!r}; use one of {', '.join(INDEX_KINDS)}")
+    return out
+
+
+def prediction_rows(geometry: Geometry, poses: ArrayLike, mask: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """Position rows (M, 3, n) of J_G at poses (mm, rad), columns per mm-equivalent: the pose error per parameter."""
+    p = np.asarray(poses, dtype=np.float64).reshape(-1, 6)
+    jg = error_jacobian(geometry, p, readings_from_poses(geometry, p))[:, :3, mask]
+    out: NDArray[np.float64] = jg / parameter_units(geometry)[mask]
+    return out
+
+
+def predicted_variances(infos: ArrayLike, rows: ArrayLike) -> NDArray[np.float64]:
+    """tr(J_m C J_mᵀ) (..., M) in mm² per mm² of ball noise, C = info⁻¹, for information matrices (..., n, n)."""
+    info = np.asarray(infos, dtype=np.float64)
+    r = np.asarray(rows, dtype=np.float64)
+    flat = r.reshape(-1, r.shape[-1])  # (3M, n)
+    ridge = 1e-12 * np.trace(info, axis1=-2, axis2=-1)[..., None, None] / info.shape[-1]
+    solved = np.linalg.solve(info + ridge * np.eye(info.shape[-1]), np.broadcast_to(flat.T, (*info.shape[:-2],
+                                                                                               *flat.T.shape)))
+    per_row = np.einsum("rj,...jr->...r", flat, solved)
+    out: NDArray[np.float64] = per_row.reshape(*per_row.shape[:-1], r.shape[0], 3).sum(axis=-1)
+    return out
+
+
+def design_score(infos: ArrayLike, kind: str, rows: ArrayLike | None = None) -> NDArray[np.float64]:
+    """What coordinate exchange maximises (...,): an index of INDEX_KINDS, or −(worst | mean) predicted variance
+    at the prediction `rows` (see `prediction_rows`) for "g" | "i"."""
+    if kind in INDEX_KINDS:
+        return index_from_eigenvalues(np.linalg.eigvalsh(np.asarray(infos, dtype=np.float64)), kind)
+    if kind not in ACCURACY_KINDS or rows is None:
+        raise ValueError(f"unknown criterion {kind!r} (or no prediction rows); use one of {', '.join(DESIGN_KINDS)}")
+    variances = predicted_variances(infos, rows)
+    out: NDArray[np.float64] = -(variances.max(axis=-1) if kind == "g" else variances.mean(axis=-1))
     return out
 
 

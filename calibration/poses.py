@@ -24,12 +24,21 @@ from numpy.typing import ArrayLike, NDArray
 from calibration.errors import CalibrationError
 from calibration.executors import Done, Executor, SerialExecutor, run_map
 from calibration.model import ModelSpec, model_mask
-from calibration.observability import INDEX_KINDS, contributions, index_from_eigenvalues, information
+from calibration.observability import (
+    ACCURACY_KINDS,
+    DESIGN_KINDS,
+    contributions,
+    design_score,
+    information,
+    predicted_variances,
+    prediction_rows,
+)
 from kinematics import Geometry, readings_from_poses, warm_up
 
 Poses = NDArray[np.float64]  # (N, 6) mm, rad
 MARGIN_FRACTION = 10.0 / 1180.0  # of the stroke span
 METHODS = ("factorial", "random", "coordinate-exchange")
+SAMPLE_RANDOM, SAMPLE_SEED = 136, 2026  # the workspace sample of g/i: the 64 corners and 136 random poses
 
 
 def stroke_margin(geometry: Geometry, margin_mm: float | None = None) -> float:
@@ -100,17 +109,19 @@ def coordinate_exchange(geometry: Geometry, count: int, rng: np.random.Generator
                         model: ModelSpec = "48", levels: int = 9, max_passes: int = 30,
                         margin_mm: float | None = None, start: ArrayLike | None = None,
                         progress: Callable[[int, float], None] | None = None) -> ExchangeResult:
-    """Maximise the index ("nai", "dopt", "condition") of `count` poses by coordinate exchange (mm, rad)."""
-    if index not in INDEX_KINDS:
-        raise CalibrationError(f"unknown index {index!r}. Fix: use one of {', '.join(INDEX_KINDS)}")
+    """Optimise `count` poses (mm, rad) by coordinate exchange: maximise the index ("nai", "dopt", "condition"),
+    or minimise the worst ("g") or mean ("i") predicted position variance over `workspace_sample`."""
+    if index not in DESIGN_KINDS:
+        raise CalibrationError(f"unknown index {index!r}. Fix: use one of {', '.join(DESIGN_KINDS)}")
     mask = model_mask(model)
+    rows = prediction_rows(geometry, workspace_sample(geometry), mask) if index in ACCURACY_KINDS else None
     poses = random_poses(geometry, count, rng, margin_mm) if start is None else np.array(start, dtype=np.float64)
     if len(poses) * 6 < mask.sum():
         raise CalibrationError(f"{len(poses)} poses cannot identify {int(mask.sum())} parameters; "
                                f"give at least {-(-int(mask.sum()) // 6)}")
     blocks = contributions(geometry, poses, mask)
     info = information(blocks)
-    current = float(index_from_eigenvalues(np.linalg.eigvalsh(info), index))
+    current = float(design_score(info, index, rows))
     grid = np.linspace(geometry.workspace_min, geometry.workspace_max, levels)  # (levels, 6)
     history = [current]
     passes = 0
@@ -126,16 +137,16 @@ def coordinate_exchange(geometry: Geometry, count: int, rng: np.random.Generator
                 candidates = candidates[ok]
                 new = contributions(geometry, candidates, mask)
                 trial = (info - blocks[k].T @ blocks[k])[None] + np.einsum("cij,cik->cjk", new, new)
-                values = index_from_eigenvalues(np.linalg.eigvalsh(trial), index)
+                values = design_score(trial, index, rows)
                 best = int(np.argmax(values))
-                if values[best] > current * (1 + 1e-9) + 1e-300 * (current == 0):
+                if values[best] > current + 1e-9 * (current if rows is None else abs(current)) + 1e-300 * (current == 0):
                     poses[k] = candidates[best]
                     blocks[k] = new[best]
                     info = trial[best]
                     current = float(values[best])
                     changed += 1
         info = information(blocks)  # refresh against drift of the rank-6 updates
-        current = float(index_from_eigenvalues(np.linalg.eigvalsh(info), index))
+        current = float(design_score(info, index, rows))
         history.append(current)
         if progress is not None:
             progress(passes, current)
@@ -184,13 +195,30 @@ def multistart_exchange(geometry: Geometry, count: int, seed: int, starts: int, 
     """`starts` independent coordinate exchanges (on `executor`, default this process); the best by `index`."""
     if starts < 1:
         raise CalibrationError(f"--starts must be at least 1, got {starts}")
-    if index not in INDEX_KINDS:
-        raise CalibrationError(f"unknown index {index!r}. Fix: use one of {', '.join(INDEX_KINDS)}")
+    if index not in DESIGN_KINDS:
+        raise CalibrationError(f"unknown index {index!r}. Fix: use one of {', '.join(DESIGN_KINDS)}")
     job = _ExchangeJob(geometry, count, seed, index, model, margin_mm, max_passes)
     results = run_map(executor or SerialExecutor(), _setup_exchange, _exchange_start, job, list(range(starts)), done)
     values = [r.history[-1] for r in results]
     best = int(np.argmax(values))  # ties: the lowest start
     return MultiStart(results[best], best, values, results)
+
+
+def workspace_sample(geometry: Geometry) -> Poses:
+    """Where g/i judge a design (mm, rad): the 64 box corners (pulled into the stroke) and 136 fixed random poses."""
+    rng = np.random.default_rng(SAMPLE_SEED)
+    return np.concatenate([factorial_poses(geometry, 0.0), random_poses(geometry, SAMPLE_RANDOM, rng, 0.0)])
+
+
+def design_accuracy(geometry: Geometry, poses: ArrayLike, ball_sigma_mm: float, model: ModelSpec = "48",
+                    sample: ArrayLike | None = None) -> tuple[float, float]:
+    """Worst and RMS predicted position σ (µm) over the workspace sample after calibrating on `poses` with CMM
+    ball noise σ (mm), no prior: the figures "g" and "i" optimise."""
+    mask = model_mask(model)
+    info = information(contributions(geometry, poses, mask))
+    rows = prediction_rows(geometry, workspace_sample(geometry) if sample is None else sample, mask)
+    variances = predicted_variances(info, rows) * ball_sigma_mm**2
+    return float(np.sqrt(variances.max()) * 1000.0), float(np.sqrt(variances.mean()) * 1000.0)
 
 
 def generate_poses(method: str, geometry: Geometry, count: int | None, rng: np.random.Generator,

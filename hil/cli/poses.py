@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 from typing import Any
 
 import numpy as np
 
 from calibration import (
+    DEFAULT_BALL_SIGMA_MM,
     INDEX_KINDS,
     METHODS,
     cramer_rao,
+    design_accuracy,
     generate_poses,
     multistart_exchange,
     pose_covariances,
@@ -26,6 +29,7 @@ from hil.cli.study import add_backend
 from kinematics import Geometry, load_geometry, parameter_sigmas
 
 RANDOM_SETS = 9  # random sets the chosen one is compared with (their median index)
+CRITERIA = {"g": "g", "i": "i", "nai": "nai", "d": "dopt"}  # --criterion -> the exchange's criterion
 
 
 def add_subparser(subparsers: Any) -> None:
@@ -38,8 +42,14 @@ def add_subparser(subparsers: Any) -> None:
     poses.add_argument("-n", type=int, default=None, help="pose count (default 100; factorial is always 64)")
     poses.add_argument("--seed", type=int, default=0)
     add_geometry(poses, "nominal geometry TOML")
-    poses.add_argument("--index", default="nai", choices=INDEX_KINDS,
-                       help="what coordinate exchange maximises (default nai)")
+    choose = poses.add_mutually_exclusive_group()
+    choose.add_argument("--criterion", choices=tuple(CRITERIA),
+                        help="what coordinate exchange optimises: g minimises the worst predicted position σ over a "
+                             "workspace sample (the 64 corners and 136 random poses; G-optimal), i its mean "
+                             "(I-optimal), nai maximises the noise amplification index, d log det (D-optimal); "
+                             "default nai")
+    choose.add_argument("--index", choices=INDEX_KINDS,
+                        help="the older name of --criterion for the indices: nai, dopt or condition")
     poses.add_argument("--starts", type=int, default=1,
                        help="coordinate exchange: independent starts, the best by --index is kept (default 1)")
     add_backend(poses)
@@ -60,6 +70,7 @@ def run_poses(args: argparse.Namespace) -> int:
     """Generate the poses, print their figures, write the CSV."""
     OutputPlan().read(args.geometry).write(args.output, "poses CSV").check(args.force)
     geometry = load_geometry(args.geometry)
+    args.index = CRITERIA[args.criterion] if args.criterion else args.index or "nai"
     if args.method == "coordinate-exchange":
         poses = _exchange(args, geometry)
     else:
@@ -73,6 +84,10 @@ def run_poses(args: argparse.Namespace) -> int:
                                                       args.margin), args.model).nai for k in range(RANDOM_SETS)]
     print(f"O is {figures.nai / statistics.median(randoms):.3g}x the median of {RANDOM_SETS} random sets of "
           f"{len(poses)} poses")
+    noise = DEFAULT_BALL_SIGMA_MM if args.ball_noise is None else args.ball_noise
+    worst, rms = design_accuracy(geometry, poses, noise, args.model)
+    print(f"predicted position σ after calibration over the workspace sample (ball noise {noise * 1000:g} µm, no "
+          f"prior): worst {worst:.4g} µm, rms {rms:.4g} µm")
     if args.ball_noise is not None:
         validation = random_poses(geometry, 400, np.random.default_rng([args.seed, 2000]))
         floor = cramer_rao(geometry, poses, pose_covariances(geometry.balls_platform, poses, args.ball_noise),
@@ -98,6 +113,8 @@ def _exchange(args: argparse.Namespace, geometry: Geometry) -> Any:
         bar.close()
         executor.close()
     if args.starts > 1:
-        print(f"{args.starts} starts on {executor.description}: {args.index} "
-              + ", ".join(f"{v:.4g}" for v in result.values) + f"; kept start {result.best_start}")
+        shown = result.values if args.index in INDEX_KINDS else [math.sqrt(-v) for v in result.values]
+        what = args.index if args.index in INDEX_KINDS else f"{args.index} (predicted σ per mm of ball noise)"
+        print(f"{args.starts} starts on {executor.description}: {what} "
+              + ", ".join(f"{v:.4g}" for v in shown) + f"; kept start {result.best_start}")
     return result.best.poses
