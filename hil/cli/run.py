@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from calibration.accuracy import accuracy_summary, predict_accuracy
 from drivers.canopen import protocol as cp
 from drivers.cmm import is_ipp, read_balls_file
 from hil.campaign import CampaignConfig
@@ -40,7 +41,7 @@ from hil.realtime import DEFAULT_PRIORITY, enable_realtime
 from hil.run import DEFAULT_POSES, check_plan, load_plan, plan_from_log, run_session
 from hil.session import Endpoints, SimProcess
 from hil.view import SCENE_RATE_HZ, open_live_view
-from kinematics import load_geometry
+from kinematics import Geometry, load_geometry
 from sim_backend import CMM_KINDS
 
 
@@ -123,6 +124,13 @@ def cmm_guess(text: str | None, parser_error: Any) -> dict[str, Any]:
     return {"cmm_frame_guess": (*values[:3], *np.radians(values[3:]).tolist())}
 
 
+def accuracy_report(source: str, geometry: Geometry, poses: Any) -> str:
+    """The predicted pose error over the plan's poses (mm, rad) when the geometry carries a covariance, else ""."""
+    if geometry.covariance is None:
+        return ""
+    return f"{source}, at the plan's poses: {accuracy_summary(predict_accuracy(geometry, poses))}"
+
+
 def run_command(args: argparse.Namespace) -> int:
     """Run or resume the campaign; 0 when it completed, 1 on errors, 3 when it was interrupted."""
     parser_error = args.error
@@ -193,6 +201,9 @@ def run_command(args: argparse.Namespace) -> int:
               f"{loop['poses_repeated']} measurements taken again")
     for pose_id, why in result.skipped.items():
         print(f"  pose {pose_id} skipped: {why}")
+    accuracy = accuracy_report(args.geometry, geometry, poses)
+    if accuracy:
+        print(accuracy)
     if result.interrupted:
         print(f"interrupted: {result.interrupted}; continue with: stewart run --resume {output} ...", file=sys.stderr)
         return 3

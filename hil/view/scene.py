@@ -5,7 +5,9 @@ Drawn from the geometry in use (a calibrated geometry draws the calibrated rig):
 - six legs from base joint to platform joint, coloured by drive state (active, hold, fault, at a stroke limit);
 - the tooling balls of the last CMM sample: measured, and predicted by the geometry from that sample's leg
   readings (FK), side by side; their gap is the geometry's error at that pose;
-- the commanded pose as a translucent ghost platform.
+- the commanded pose as a translucent ghost platform;
+- when the geometry carries a covariance (a calibrated geometry), the predicted 1σ pose error at the current
+  pose as a label on the platform (`calibration.accuracy`), or "outside" where it would be extrapolated.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from calibration.accuracy import INSIDE, predict_accuracy
 from hil.log import format as fmt
 from kinematics import FKError, Geometry, forward_kinematics, readings_from_poses, rotation_matrices
 
@@ -28,6 +31,7 @@ COLOURS: dict[str, tuple[float, float, float, float]] = {
     "limit": (0.85, 0.20, 0.85, 1.0), "unknown": (0.55, 0.55, 0.55, 1.0),
     "base": (0.35, 0.40, 0.50, 1.0), "platform": (0.25, 0.55, 0.85, 1.0), "ghost": (0.60, 0.80, 1.00, 0.35),
     "measured": (0.10, 0.35, 0.95, 1.0), "predicted": (1.00, 0.55, 0.00, 0.6), "probe": (0.95, 0.95, 0.20, 1.0),
+    "accuracy": (1.00, 1.00, 1.00, 1.0),
 }
 LIMIT_FRACTION = 0.01  # a reading within 1 % of the stroke from either end is "at limit"
 JOINT_MM, BALL_MM, LINE_MM, PROBE_MM = 40.0, 25.0, 15.0, 8.0
@@ -114,6 +118,7 @@ class SceneEncoder:
         self.geometry = geometry
         self._base = _entity("base", "%s", [_line(geometry.base, _LOOP, "base")],
                              _spheres(geometry.base, JOINT_MM, "base"))
+        self._accuracy: tuple[bytes, str] | None = None  # (pose bytes, label) of the last prediction
 
     def encode(self, snapshot: RigSnapshot) -> bytes:
         """The SceneUpdate of one snapshot (metres, frame base), as JSON bytes ready for the log and viewers."""
@@ -131,6 +136,9 @@ class SceneEncoder:
                       for k, state in enumerate(states)]
             entities.append(_entity("legs", stamp, [_line(ends, _SEGMENTS, "unknown",
                                                           [s for s in states for _ in (0, 1)])], texts=labels))
+            label = self._accuracy_label(snapshot.measured)
+            if label is not None:
+                entities.append(_entity("accuracy", stamp, texts=[_text(joints.mean(axis=0), label, "accuracy")]))
         if snapshot.balls_measured is not None and len(snapshot.balls_measured):
             entities.append(_entity("balls/measured", stamp,
                                     spheres=_spheres(snapshot.balls_measured, BALL_MM, "measured")))
@@ -146,6 +154,21 @@ class SceneEncoder:
             entities.append(_entity("commanded", stamp, [_line(ghost, _LOOP, "ghost"),
                                                          _line(ends, _SEGMENTS, "ghost")]))
         return ('{"deletions":[],"entities":[%s]}' % ",".join(entities)).encode()
+
+    def _accuracy_label(self, pose: NDArray[np.float64]) -> str | None:
+        """The predicted 1σ pose error at `pose` (µm, arcsec), or None without a covariance; kept while still."""
+        if self.geometry.covariance is None:
+            return None
+        key = np.round(np.asarray(pose, dtype=np.float64), 4).tobytes()  # 0.1 µm, 0.1 mrad
+        if self._accuracy is None or self._accuracy[0] != key:
+            accuracy = predict_accuracy(self.geometry, np.asarray(pose)[None])
+            if accuracy.status[0] != INSIDE:
+                label = f"predicted accuracy: {accuracy.status[0]}, not extrapolated"
+            else:
+                label = (f"predicted 1σ: {accuracy.sigma_position_um[0]:.3g} µm, "
+                         f"{accuracy.sigma_orientation_arcsec[0]:.3g} arcsec")
+            self._accuracy = (key, label)
+        return self._accuracy[1]
 
     def _predicted_balls(self, snapshot: RigSnapshot) -> Points | None:
         """The platform balls where the geometry puts them for the last sample's readings (FK), or None."""
