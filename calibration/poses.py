@@ -110,10 +110,17 @@ def coordinate_exchange(geometry: Geometry, count: int, rng: np.random.Generator
                         margin_mm: float | None = None, start: ArrayLike | None = None,
                         progress: Callable[[int, float], None] | None = None) -> ExchangeResult:
     """Optimise `count` poses (mm, rad) by coordinate exchange: maximise the index ("nai", "dopt", "condition"),
-    or minimise the worst ("g") or mean ("i") predicted position variance over `workspace_sample`."""
+    or minimise the worst ("g") or mean ("i") predicted position variance over `workspace_sample`.
+
+    "g" without a `start` starts from the D-optimal exchange of the same generator: the worst case alone is a
+    flat criterion that stalls from random poses (120 default-rig poses: 2.69 µm worst from random, 2.52 µm
+    from the D-optimal set, whose own worst is 2.54 µm).
+    """
     if index not in DESIGN_KINDS:
         raise CalibrationError(f"unknown index {index!r}. Fix: use one of {', '.join(DESIGN_KINDS)}")
     mask = model_mask(model)
+    if index == "g" and start is None:
+        start = coordinate_exchange(geometry, count, rng, "dopt", model, levels, max_passes, margin_mm).poses
     rows = prediction_rows(geometry, workspace_sample(geometry), mask) if index in ACCURACY_KINDS else None
     poses = random_poses(geometry, count, rng, margin_mm) if start is None else np.array(start, dtype=np.float64)
     if len(poses) * 6 < mask.sum():
