@@ -26,7 +26,8 @@ ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
 INSIDE, OUTSIDE_WORKSPACE, OUTSIDE_STROKE = "inside", "outside workspace", "outside stroke"
 CHUNK = 4096  # poses per Jacobian batch (memory: CHUNK × 6 × 48 doubles)
 _NODES = 16  # Gauss–Legendre nodes per axis of the octant quadrature (5 digits even for rank-1 Σ)
-_BISECTIONS = 26  # of [0, 3.5·√tr Σ]: 5e-8 relative
+_ITERATIONS = 12  # safeguarded Newton steps: quadratic from 1.8·√tr Σ, bisection of the bracket when a step leaves it
+_SETTLED = 1e-12  # |P(r) − p| at which the radius is taken
 
 
 def _octant_quadrature() -> tuple[FloatArray, FloatArray]:
@@ -50,6 +51,17 @@ def _chi3_cdf(x: FloatArray) -> FloatArray:
     return out
 
 
+def _probability_and_density(lam: FloatArray, r: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """P(‖e‖ ≤ r) and its derivative in r (N,), for eigenvalues (N, 3) ≥ 0 and radii (N,)."""
+    stretch = np.sqrt(lam @ _DIRECTIONS.T)  # (N, G) ‖Σ^½ u‖
+    flat = stretch <= 0
+    safe = np.where(flat, 1.0, stretch)
+    x = np.where(flat, 0.0, r[:, None] / safe)
+    inner = np.where(flat, 1.0, _chi3_cdf(x))
+    density = np.where(flat, 0.0, math.sqrt(2.0 / math.pi) * x**2 * np.exp(-0.5 * x**2) / safe)
+    return inner @ _WEIGHTS, density @ _WEIGHTS
+
+
 def ball_probability(eigenvalues: ArrayLike, radius: ArrayLike) -> FloatArray:
     """P(‖e‖ ≤ r) (N,) for e ~ N(0, Σ) with eigenvalues (N, 3) of Σ and radii (N,), same units squared/plain.
 
@@ -57,13 +69,24 @@ def ball_probability(eigenvalues: ArrayLike, radius: ArrayLike) -> FloatArray:
     the sphere average of the χ₃ CDF at r / √(Σ λ_k u_k²): exact, smooth, and done by Gauss–Legendre.
     """
     lam = np.maximum(np.asarray(eigenvalues, dtype=np.float64).reshape(-1, 3), 0.0)
-    r = np.asarray(radius, dtype=np.float64).reshape(-1)
-    stretch = np.sqrt(lam @ _DIRECTIONS.T)  # (N, G) ‖Σ^½ u‖
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x = np.where(stretch > 0, r[:, None] / np.where(stretch > 0, stretch, 1.0), np.inf)
-    inner = np.where(np.isinf(x), 1.0, _chi3_cdf(np.where(np.isinf(x), 0.0, x)))
-    out: FloatArray = inner @ _WEIGHTS
-    return out
+    return _probability_and_density(lam, np.asarray(radius, dtype=np.float64).reshape(-1))[0]
+
+
+def _radius(lam: FloatArray, probability: float) -> FloatArray:
+    root = np.sqrt(np.sum(lam, axis=1))
+    # the quantile lies between 0 and √(χ²₁(p)·tr Σ) (all variance in one direction), below 3.3·√tr Σ
+    low, high, r = np.zeros(len(lam)), 3.5 * root, 1.8 * root
+    for _ in range(_ITERATIONS):
+        p, density = _probability_and_density(lam, r)
+        if np.all(np.abs(p - probability) < _SETTLED):
+            break
+        below = p < probability
+        low, high = np.where(below, r, low), np.where(below, high, r)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            step = r - (p - probability) / density
+        inside = np.isfinite(step) & (step > low) & (step < high)
+        r = np.where(inside, step, 0.5 * (low + high))
+    return r
 
 
 def gaussian_radius(covariances: ArrayLike, probability: float = 0.95) -> FloatArray:
@@ -71,18 +94,12 @@ def gaussian_radius(covariances: ArrayLike, probability: float = 0.95) -> FloatA
 
     Isotropic Σ = s²·I gives s·√χ²₃(p) (= 1.614·√tr Σ at 95 %); one direction only gives 1.960·√tr Σ.
     """
-    cov = np.asarray(covariances, dtype=np.float64).reshape(-1, 3, 3)
-    lam = np.linalg.eigvalsh(0.5 * (cov + np.swapaxes(cov, 1, 2)))
-    lam = np.maximum(lam, 0.0)
     if not 0.0 < probability <= 0.999:
         raise CalibrationError(f"probability {probability} is not in (0, 0.999]")
-    # the quantile lies between 0 and √(χ²₁(p)·tr Σ) (all variance in one direction), below 3.3·√tr Σ
-    low, high = np.zeros(len(lam)), 3.5 * np.sqrt(np.sum(lam, axis=1))
-    for _ in range(_BISECTIONS):
-        mid = 0.5 * (low + high)
-        below = ball_probability(lam, mid) < probability
-        low, high = np.where(below, mid, low), np.where(below, high, mid)
-    out: FloatArray = 0.5 * (low + high)
+    cov = np.asarray(covariances, dtype=np.float64).reshape(-1, 3, 3)
+    lam = np.maximum(np.linalg.eigvalsh(0.5 * (cov + np.swapaxes(cov, 1, 2))), 0.0)
+    out: FloatArray = np.concatenate([_radius(lam[k:k + CHUNK], probability) for k in range(0, len(lam), CHUNK)]
+                                     or [np.zeros(0)])
     return out
 
 
