@@ -88,3 +88,21 @@ def test_a_geometry_without_covariance_is_one_line_with_the_fix(tmp_path: Path,
     error = capsys.readouterr().err.strip()
     assert error.startswith(f"error: {DEFAULT_GEOMETRY}: the geometry carries no [covariance] table")
     assert "Fix: run stewart calibrate" in error and "\n" not in error and not out.exists()
+
+
+@pytest.mark.parametrize(("option", "says"), [(["--grid", "9"], "is 531441 poses"),
+                                              (["--random", "0"], "need at least one pose")])
+def test_bad_pose_requests_are_one_line(calibrated: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                        option: list[str], says: str) -> None:
+    out = tmp_path / "map.csv"
+    assert main(["accuracy", str(calibrated), *option, "-o", str(out)]) == 1
+    error = capsys.readouterr().err.strip()
+    assert error.startswith("error: ") and says in error and "Fix:" in error and not out.exists()
+
+
+def test_help_names_every_option(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as done:
+        main(["accuracy", "--help"])
+    text = capsys.readouterr().out
+    assert done.value.code == 0
+    assert all(option in text for option in ("--poses", "--grid", "--random", "--seed", "--figure", "--force"))
