@@ -1,4 +1,5 @@
-"""A Stewart platform's geometry: six legs, stroke, workspace, tooling balls and tolerances (mm, rad).
+"""A Stewart platform's geometry: six legs, stroke, workspace, tooling balls and tolerances (mm, rad), and the
+covariance of its calibrated parameters when a calibration made it.
 
 Reading and writing the geometry file is `kinematics.geometry_file`, which also checks the mechanism.
 """
