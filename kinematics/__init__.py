@@ -13,7 +13,7 @@ from kinematics.fk import (
     plausibility_envelope,
     raise_for_batch,
 )
-from kinematics.geometry import LEG_COUNT, Geometry, Tolerance, default_geometry_path
+from kinematics.geometry import LEG_COUNT, Geometry, ParameterCovariance, Tolerance, default_geometry_path
 from kinematics.geometry_file import (
     atomic_write_text,
     geometry_from_dict,
@@ -39,6 +39,7 @@ from kinematics.parameters import (
     PARAMETER_COUNT,
     PARAMETER_NAMES,
     geometry_from_vector,
+    parameter_indices,
     parameter_sigmas,
     parameter_vector,
     select_parameters,
@@ -72,6 +73,7 @@ __all__ = [
     "IKResult",
     "KinematicsError",
     "LimitError",
+    "ParameterCovariance",
     "Pose",
     "Poses",
     "Tolerance",
@@ -92,6 +94,7 @@ __all__ = [
     "leg_jacobians",
     "lengths_from_readings",
     "load_geometry",
+    "parameter_indices",
     "parameter_sigmas",
     "parameter_vector",
     "plausibility_envelope",

@@ -1,4 +1,5 @@
-"""A Stewart platform's geometry: six legs, stroke, workspace, tooling balls and tolerances (mm, rad).
+"""A Stewart platform's geometry: six legs, stroke, workspace, tooling balls and tolerances (mm, rad), and the
+covariance of its calibrated parameters when a calibration made it.
 
 Reading and writing the geometry file is `kinematics.geometry_file`, which also checks the mechanism.
 """
@@ -27,8 +28,33 @@ class Tolerance:
 
 
 @dataclass(frozen=True, eq=False)
+class ParameterCovariance:
+    """Covariance (n, n) of the named free parameters (mm², mm, dimensionless²), of calibration `model`."""
+
+    model: str  # "42", "48" or the comma-separated names the calibration was asked for
+    names: tuple[str, ...]  # stable parameter names such as leg3.base.x, PARAMETER_NAMES order
+    matrix: NDArray[np.float64]
+    noise_scale: float | None = None  # σ_true / σ_stated of the pose noise the covariance was computed with
+
+    def __post_init__(self) -> None:
+        matrix = np.array(self.matrix, dtype=np.float64)
+        if matrix.shape != (len(self.names), len(self.names)):
+            raise ValueError(f"a covariance of {len(self.names)} parameters is {len(self.names)}×{len(self.names)}, "
+                             f"got shape {matrix.shape}")
+        matrix.setflags(write=False)
+        object.__setattr__(self, "matrix", matrix)
+        object.__setattr__(self, "names", tuple(self.names))
+
+    @property
+    def sigma(self) -> NDArray[np.float64]:
+        """±1σ per parameter (n,), mm or dimensionless."""
+        return np.sqrt(np.maximum(np.diag(self.matrix), 0.0))
+
+
+@dataclass(frozen=True, eq=False)
 class Geometry:
-    """A Stewart platform: joint centres, leg offsets and scales, stroke, workspace (mm, rad), tooling balls."""
+    """A Stewart platform: joint centres, leg offsets and scales, stroke, workspace (mm, rad), tooling balls,
+    and optionally the covariance of its calibrated parameters."""
 
     name: str
     base: FloatArray  # (6, 3) b_i, base frame, mm
@@ -42,6 +68,7 @@ class Geometry:
     balls_platform: FloatArray  # (M, 3) platform frame, mm
     balls_base: FloatArray  # (K, 3) base frame, mm
     tolerance: Tolerance = field(default_factory=Tolerance)
+    covariance: ParameterCovariance | None = None  # of the calibrated parameters, when a calibration made it
 
     def __post_init__(self) -> None:
         for name in ("base", "platform", "offset", "scale", "stroke", "workspace_min", "workspace_max", "home",
