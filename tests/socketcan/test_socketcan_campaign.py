@@ -131,9 +131,10 @@ class Candump:
         return out
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def sim() -> Iterator[dict[str, Any]]:
-    """`stewart sim --transport socketcan` in its own process; its endpoints (and its process, `proc`)."""
+    """`stewart sim --transport socketcan` in its own process; its endpoints (and its process, `proc`). One for the
+    module: under emulation a sim process takes ~50 s to start, and each campaign opens its own session."""
     proc, endpoints = start_sim_process("--transport", "socketcan", "--channel", CHANNEL, "--seed", "11",
                                         "--cmm-time", f"{CMM_TIME_S:.2f}", "--realtime", str(SIM_PRIORITY))
     try:
@@ -298,14 +299,15 @@ def test_a_foreign_flood_then_an_outside_emcy(can_utils: None, sim: dict[str, An
     from cansend stops the campaign (in a second campaign if the flood had stopped the first)."""
     plan, log, rate = write_plan(tmp_path / "poses.csv", POSES), tmp_path / "run.mcap", rate_hz()
     load = 1000 / FLOOD_GAP_MS * FLOOD_BITS / 1e6
+    before_run = call_sim_process(sim["proc"], "cmm_measurements")  # the sim may have served a campaign already
     run = start_run(sim, plan, log, rate)
     try:
-        assert wait_for_measurements(sim, 1, run, 900), finish(run)[1][-3000:]
+        assert wait_for_measurements(sim, 1, run, 900, before_run), finish(run)[1][-3000:]
         flood_ns = time.monotonic_ns()
         flood = subprocess.Popen(["cangen", CHANNEL, "-I", f"{FLOOD_ID:X}", "-L", "8", "-D", "r",
                                   "-g", str(FLOOD_GAP_MS)], stderr=subprocess.PIPE)
         try:
-            running = wait_for_measurements(sim, 3, run, 900)
+            running = wait_for_measurements(sim, 3, run, 900, before_run)
         finally:
             flood.send_signal(signal.SIGINT)
             flood.wait(timeout=10)
