@@ -19,21 +19,13 @@ from hil.demo import calibration_poses
 from hil.log import format as fmt
 from hil.run import run_session, write_default_poses
 from hil.session import Endpoints
-from kinematics import Geometry, forward_kinematics_batch, load_geometry, readings_from_poses
+from kinematics import load_geometry
 from sim_backend import PlantConfig, SimConfig, Simulator
 from tests.helpers import DEFAULT_GEOMETRY, stewart
+from tests.hil.test_hil_campaign import pose_error_rms
 
 NOMINAL = load_geometry(DEFAULT_GEOMETRY)
 POSES = calibration_poses(NOMINAL, 12, seed=4)
-
-
-def pose_error_rms(model: Geometry, truth: Geometry) -> float:
-    """RMS position error (mm) of FK with `model` over random workspace poses the truth reaches."""
-    rng = np.random.default_rng(0)
-    poses = rng.uniform(truth.workspace_min, truth.workspace_max, (300, 6))
-    fk = forward_kinematics_batch(model, readings_from_poses(truth, poses), poses)
-    assert fk.ok.all()
-    return float(np.sqrt(np.mean((fk.poses[:, :3] - poses[:, :3]) ** 2)))
 
 
 def test_an_ipp_campaign_with_faults_completes_and_calibrates(tmp_path: Path) -> None:
@@ -69,11 +61,12 @@ def test_an_ipp_campaign_with_faults_completes_and_calibrates(tmp_path: Path) ->
         summary = reader.get_summary()
         assert summary is not None
         schemas = {s.name: json.loads(s.data) for s in summary.schemas.values()}
+        validators = {name: jsonschema.validators.validator_for(schema)(schema) for name, schema in schemas.items()}
         messages: dict[str, list[dict[str, Any]]] = {fmt.TOPIC_CMM_POINTS: [], fmt.TOPIC_CMM_BALLS: [],
                                                      fmt.TOPIC_SCENE: []}
         for _, channel, message in reader.iter_messages(topics=list(messages)):
             payload = json.loads(message.data)
-            jsonschema.validate(payload, schemas[fmt.TOPIC_SCHEMAS[channel.topic]])
+            validators[fmt.TOPIC_SCHEMAS[channel.topic]].validate(payload)
             messages[channel.topic].append(payload)
     registration = [m for m in messages[fmt.TOPIC_CMM_POINTS] if m["pose_id"] == -1]
     assert len(registration) == 3 and {p["ball"] for p in registration[0]["points"]} == {"B1", "B2", "B3", "B4"}
