@@ -73,7 +73,20 @@ SLOW_TESTS = (
     "tests/cmm/test_cmm_cli.py::test_stewart_sim_cmm_ipp_serves_the_hidden_truth_to_stewart_cmm_measure",
     "tests/cmm/test_ipp_campaign.py::",
     "tests/calibration/test_design_accuracy.py::test_poses_criterion_on_the_command_line",
+    "tests/drivers/test_devices_layouts.py::test_each_layout_reads_the_true_legs_after_the_hosts_start_up",
+    "tests/calibration/test_calibration_validate.py::test_cross_validation_reports_nominal_42_and_48_with_improvements",
+    "tests/hil/test_hil_logwriter.py::test_writer_process_round_trip_and_bad_payloads_cost_only_themselves",
+    "tests/calibration/test_calibration_study.py::test_a_precision_rig_gets_levels_scaled_to_its_stroke",
+    "tests/cmm/test_ipp_client_wire.py::test_tags_are_five_digits_unique_and_one_transaction_at_a_time",
+    "tests/hil/test_hil_cycle.py::test_cycle_by_cycle_six_silent_encoders_while_on_time_are_held_through_then_a_device_fault",
+    "tests/calibration/test_calibration_identify.py::test_robust_loss_names_and_down_weights_the_outliers",
+    "tests/drivers/test_drivers_cia408_startup.py::test_bad_drive_input_gets_one_line_that_names_the_object",
+    "tests/drivers/test_drivers_cia408_startup.py::test_a_drive_that_does_not_reach_active_names_the_leg_its_state",
 )
+# The controller and the simulated hardware against a simulator that runs in real time (legs that move at their
+# speed, waits for settling): seconds of wall clock per module, so the slow tier's. The fast tier keeps the
+# cycle-by-cycle tests (tests/hil/test_hil_cycle.py), which step the same controller and simulator cycle by cycle.
+REAL_TIME_RIG_MODULES = ("tests/hil/test_hil_controller.py", "tests/sim/test_sim_hardware.py")
 RIG_MODULES = ("tests/sim/test_sim_hardware.py", "tests/hil/test_hil_cycle.py", "tests/hil/test_hil_controller.py",
                "tests/hil/test_hil_campaign.py", "tests/drivers/test_devices_campaign.py", "tests/sim/test_sim_cli.py",
                "tests/reliability/test_reliability_faults.py", "tests/reliability/test_reliability_resume.py")
@@ -89,7 +102,7 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         # the fast tier proves a rig test on the in-process simulator; the run against a separate sim process
         # over slcan on a pty (a second interpreter to start, real-time waits) is the slow tier's
         separate_process = callspec is not None and callspec.params.get("rig") == "slcan-process"
-        if node.startswith(SLOW_TESTS) or socketcan or separate_process:
+        if node.startswith(SLOW_TESTS) or node.startswith(REAL_TIME_RIG_MODULES) or socketcan or separate_process:
             item.add_marker(pytest.mark.slow)
         if "rig" in getattr(item, "fixturenames", ()) or node.startswith(RIG_MODULES):
             item.add_marker(pytest.mark.rig)

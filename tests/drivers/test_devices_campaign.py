@@ -1,6 +1,7 @@
-"""The whole job against each encoder layout, over slcan-pty to `stewart sim --rig` in its own process: a 12-pose
-campaign identifies the hidden truth within the noise, and each stale, frozen and alarm fault that applies to
-the layout ends in a controlled stop within its bound."""
+"""The whole job against vendor-style devices, over slcan-pty to `stewart sim --rig` in its own process: a 12-pose
+campaign on the CiA 406 rotary layout identifies the hidden truth within the noise (that every layout reads the
+true legs after the start-up is proven per layout in test_devices_layouts.py), each stale, frozen and alarm
+fault ends in a controlled stop within its bound on each layout, and CiA 408 drives run a campaign."""
 
 from __future__ import annotations
 
@@ -40,16 +41,19 @@ def rig_path(layout: str) -> str:
     return str(REPO_ROOT / "configs" / LAYOUTS[layout])
 
 
-@pytest.fixture(params=list(LAYOUTS))
-def platform(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tuple[str, Endpoints, Geometry]]:
+CAMPAIGN_LAYOUT = "cia406-rotary"  # a vendor layout: bare position, no counter, scale from the mechanics
+
+
+@pytest.fixture
+def platform(tmp_path: Path) -> Iterator[tuple[str, Endpoints, Geometry]]:
     """`stewart sim --rig` impersonating the layout's devices; endpoints carrying the same rig file; the truth."""
     truth = tmp_path / "truth.toml"
-    path = rig_path(request.param)
+    path = rig_path(CAMPAIGN_LAYOUT)
     with SimProcess(seed=11, truth=truth, extra_args=("--cmm-time", "0.1", "--rig", path)) as endpoints:
-        yield request.param, dataclasses.replace(endpoints, rig=path), load_geometry(truth)
+        yield CAMPAIGN_LAYOUT, dataclasses.replace(endpoints, rig=path), load_geometry(truth)
 
 
-def test_twelve_pose_campaign_against_each_layout_identifies_the_truth(
+def test_twelve_pose_campaign_on_a_vendor_layout_identifies_the_truth(
         platform: tuple[str, Endpoints, Geometry], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     layout, endpoints, truth = platform
     log = tmp_path / "run.mcap"

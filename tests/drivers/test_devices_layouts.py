@@ -3,6 +3,7 @@ wrong device file with one line per object (node, index:subindex, expected, foun
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import subprocess
 import sys
@@ -22,6 +23,7 @@ from drivers.canopen.pdo_layout import DeviceFileError, encoder_codec, load_devi
 from drivers.canopen.rig import RigFileError, default_rig, load_rig
 from drivers.canopen.startup import StartupCheckError
 from drivers.errors import StaleReadingError
+from hil.session import Endpoints, open_hardware
 from sim_backend.simulator import SimConfig, Simulator
 from tests.helpers import REPO_ROOT
 
@@ -213,3 +215,36 @@ def test_stewart_sim_impersonates_a_rig_and_refuses_a_device_file_it_cannot_scal
     assert sim("--rig", str(LAYOUTS["linear"])).returncode == 0
     refused = sim("--devices", str(CONFIGS / "cia406-rotary.eds"))
     assert refused.returncode == 2 and "no position step 0x6005:1; give mm_per_count" in refused.stderr
+
+
+LAYOUT_SETPOINTS_MM = (np.array([540.0, 555.0, 570.0, 585.0, 600.0, 615.0]),  # a different length per leg
+                       np.array([610.0, 520.0, 600.0, 530.0, 590.0, 540.0]))  # and a second, to show the scale
+
+
+@pytest.mark.parametrize("layout", list(LAYOUTS))
+def test_each_layout_reads_the_true_legs_after_the_hosts_start_up(layout: str) -> None:
+    """What a campaign needs of a layout: after the host's start-up (SDO checks and configuration), the readings
+    decoded from its TPDOs are the legs' true readings, leg by leg, at two sets of lengths (offset and scale),
+    to within a count and the encoders' noise. A 12-pose campaign on one layout (`tests/drivers/
+    test_devices_campaign.py`) shows the rest: such readings calibrate to the truth."""
+    path = str(LAYOUTS[layout])
+    rig = load_rig(path)
+    tolerance = np.array([c.mm_per_count for c in rig.codecs]) + 5 * 0.0005  # a count, 5 sigma of the noise
+    with Simulator(SimConfig(transport="virtual", channel=f"layout-{layout}", seed=3, rig_path=path)) as sim:
+        endpoints = dataclasses.replace(Endpoints.from_json(sim.endpoints()), rig=path)
+        with open_hardware(endpoints) as (_bus, legs, _cmm):
+            legs.sync_and_wait(0.5)
+            legs.enable()
+            for setpoints in LAYOUT_SETPOINTS_MM:
+                deadline = time.monotonic() + 5.0
+                while time.monotonic() < deadline:  # the drives follow set-points that come every cycle
+                    legs.send_setpoints(setpoints)
+                    readings = legs.sync_and_wait(0.05).readings_mm
+                    if sim.plant.settled():
+                        break
+                    time.sleep(0.002)
+                true = sim.plant.true_readings()
+                readings = legs.sync_and_wait(0.05).readings_mm
+                np.testing.assert_allclose(true, setpoints, atol=1e-6)  # the drives took the host's set-points
+                assert np.all(np.abs(readings - true) <= tolerance), (layout, readings - true)
+            legs.disable()

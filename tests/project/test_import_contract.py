@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 import pytest
@@ -40,10 +41,20 @@ MAX_MODULES_PER_FOLDER = 15
 STRING_IMPORTS = {"import_module", "__import__"}
 
 
+@functools.cache
+def _tree_of_text(text: str, filename: str) -> ast.Module:
+    return ast.parse(text, filename=filename)
+
+
+def parsed(path: Path) -> ast.Module:
+    """The syntax tree of a file, parsed once per content (the checks walk every module many times)."""
+    return _tree_of_text(path.read_text(encoding="utf-8"), str(path))
+
+
 def imports_of(path: Path) -> list[tuple[int, str]]:
     """(line, dotted module) of every import statement in a file, at any depth."""
     found: list[tuple[int, str]] = []
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path))):
+    for node in ast.walk(parsed(path)):
         if isinstance(node, ast.Import):
             found += [(node.lineno, alias.name) for alias in node.names]
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
@@ -54,7 +65,7 @@ def imports_of(path: Path) -> list[tuple[int, str]]:
 def string_imports_of(path: Path) -> list[int]:
     """Lines that call importlib.import_module or __import__."""
     lines = []
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+    for node in ast.walk(parsed(path)):
         if isinstance(node, ast.Call):
             name = node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", "")
             if name in STRING_IMPORTS:
@@ -105,7 +116,7 @@ def room_of(module: str, modules: dict[str, Path]) -> str:
 
 def exports_of(path: Path) -> set[str]:
     """The names in a module's literal `__all__` (a package lists its public names there)."""
-    for node in ast.parse(path.read_text(encoding="utf-8")).body:
+    for node in parsed(path).body:
         if isinstance(node, ast.Assign) and any(getattr(t, "id", "") == "__all__" for t in node.targets):
             return {str(element.value) for element in getattr(node.value, "elts", ())
                     if isinstance(element, ast.Constant)}
@@ -115,7 +126,7 @@ def exports_of(path: Path) -> set[str]:
 def import_edges(path: Path, modules: dict[str, Path]) -> list[tuple[int, str, list[str]]]:
     """(line, target module, names imported from it) of every import of ours in a file, at any depth."""
     edges: list[tuple[int, str, list[str]]] = []
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+    for node in ast.walk(parsed(path)):
         if isinstance(node, ast.Import):
             edges += [(node.lineno, alias.name, []) for alias in node.names if alias.name in modules]
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module in modules:
