@@ -19,9 +19,10 @@ from tqdm import tqdm
 import configs
 from calibration import read_poses_csv, write_poses_csv
 from configs import shipped_path
-from drivers.canopen import LegNetwork
+from drivers.canopen import DEFAULT_BUDGET_PCT, LegNetwork
 from drivers.canopen.cia408 import DeviceState
 from drivers.errors import DriverError
+from hil.bus_load import BusLoadMeter, checked_loads
 from hil.campaign import (
     CampaignConfig,
     CampaignResult,
@@ -54,6 +55,7 @@ class RunReport:
     log_path: Path
     carried_over: int = 0
     loop: dict[str, Any] = field(default_factory=dict)
+    bus_load: str = ""  # each bus's computed and measured load, one line
 
 
 def poses_csv_text(poses: Poses, pose_ids: Sequence[int]) -> str:
@@ -132,13 +134,15 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
                 controller_config: ControllerConfig | None = None, progress: bool = True,
                 geometry_source: str = "", on_sample: Callable[[int, str], None] | None = None,
                 live: LiveView | None = None, scene_hz: float = SCENE_RATE_HZ, time_scale: float = 1.0,
-                end_drives: str = "hold") -> RunReport:
+                end_drives: str = "hold", bus_budget_pct: float = DEFAULT_BUDGET_PCT) -> RunReport:
     """Run (or resume) a campaign over `poses` and log it to `output` (and to `live` viewers); returns what was
     done. `scene_hz` 0 logs no /scene; `time_scale`: start-up waits and the drives' watchdog that many times
     longer (the configurations carry their own, ControllerConfig.slowed and CampaignConfig.slowed); `end_drives`:
-    "hold" leaves the drives in HOLD at the end, "disabled" in DISABLED."""
+    "hold" leaves the drives in HOLD at the end, "disabled" in DISABLED; a rate that loads a bus over
+    `bus_budget_pct` (%) is refused with BusBudgetError before anything opens."""
     campaign = campaign or CampaignConfig()
     controller_config = controller_config or ControllerConfig()
+    rig, loads = checked_loads(endpoints.rig, controller_config.rate_hz, bus_budget_pct, endpoints.can_bitrate)
     carried: set[int] = set()
     previous: fmt.LogContents | None = None
     if resume is not None:
@@ -159,7 +163,9 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
             carried = carry_over(previous, writer)
         todo = [i for i, pid in enumerate(pose_ids) if pid not in carried]
         strokes = [(float(lo), float(hi)) for lo, hi in geometry.stroke]
-        with open_hardware(endpoints, campaign.cmm_timeout_s, time_scale, strokes) as (_bus, legs, cmm):
+        meter = BusLoadMeter(loads, rig, log)
+        with open_hardware(endpoints, campaign.cmm_timeout_s, time_scale, strokes) as (_bus, legs, cmm), meter:
+            legs.add_frame_tap(meter.frame)  # after the start-up's SDO exchange: the steady state
             controller = Controller(legs, geometry, log, controller_config)
             bar = tqdm(total=len(pose_ids), initial=len(pose_ids) - len(todo), desc="campaign", unit="pose",
                        disable=not progress, file=sys.stderr, dynamic_ncols=True)
@@ -191,7 +197,8 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
                 _drives_reported(legs, end_drives, 1.0 * time_scale)
             log.event(f"campaign {'interrupted: ' + result.interrupted if result.interrupted else 'complete'}: "
                       f"{len(result.taken) + len(carried)} samples, {len(result.skipped)} skipped")
-    return RunReport(result, output, len(carried), loop)
+            bus_load = meter.summary()
+    return RunReport(result, output, len(carried), loop, bus_load)
 
 
 def _drives_reported(legs: LegNetwork, end_drives: str, timeout_s: float) -> None:

@@ -6,12 +6,35 @@ an EDS) and `drivers.canopen.rig` (the rig file) are public as modules: the sim 
 protocol with them and never uses the driver classes.
 """
 
+from drivers.canopen.bus_load import (
+    DEFAULT_BUDGET_PCT,
+    BusBudgetError,
+    BusLoad,
+    FrameRate,
+    check_budget,
+    describe_loads,
+    rig_bus_loads,
+)
 from drivers.canopen.legs import LegNetwork, LegReadings, NetworkHealth, NodeHealth
 from drivers.canopen.pdo_layout import DeviceFileError
 from drivers.canopen.rig import Rig, RigFileError, load_rig
 from drivers.canopen.startup import StartupCheckError
 
 __all__ = [
-    "DeviceFileError", "LegNetwork", "LegReadings", "NetworkHealth", "NodeHealth", "Rig", "RigFileError",
-    "StartupCheckError", "load_rig",
+    "DEFAULT_BUDGET_PCT",
+    "BusBudgetError",
+    "BusLoad",
+    "DeviceFileError",
+    "FrameRate",
+    "LegNetwork",
+    "LegReadings",
+    "NetworkHealth",
+    "NodeHealth",
+    "Rig",
+    "RigFileError",
+    "StartupCheckError",
+    "check_budget",
+    "describe_loads",
+    "load_rig",
+    "rig_bus_loads",
 ]

@@ -30,7 +30,7 @@ ENCODER_NODE_IDS: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
 DRIVE_NODE_IDS: tuple[int, ...] = (0x11, 0x12, 0x13, 0x14, 0x15, 0x16)
 
 BITRATE = 1_000_000
-CYCLE_HZ = 500.0
+CYCLE_HZ = 400.0  # the default loop rate: within the 70 % bus budget on one bus (docs/can-protocol.md)
 HEARTBEAT_MS = 100
 CONTROLLER_NODE_ID = 0x7F  # the host's own heartbeat producer: highest id, lowest-priority heartbeat (0x77F)
 DRIVE_STATUS_EVERY = 10  # drive status TPDO on every 10th SYNC (transmission type 10: 40 Hz at 400 Hz)

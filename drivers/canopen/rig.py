@@ -19,15 +19,20 @@ geometry TOML or beside it):
     # position_offset_mm = 0.0         # the drive's axis position at sensor reading 0
     # mm_per_count = 0.001             # default: the set-point's SI unit and prefix (0x6600:2/3)
     # transmission_type = 10           # of the status TPDO, written at start-up (1..240: every n-th SYNC)
+    [[rig.bus]]                        # optional: the CAN buses (none: one bus "a" at 1 Mbit/s)
+    name = "a"
+    # bitrate = 1000000                # bit/s (default 1 Mbit/s)
     [[rig.leg]]                        # six of them, legs 1..6 in order
     encoder_node = 1
     drive_node = 0x11
+    # bus = "a"                        # the leg's bus; encoder_bus / drive_bus per node (default: the first bus)
 
 Paths in the file are relative to it. `default_rig()` is the layout of drivers/canopen/eds/ with node ids 1..6, 0x11..0x16.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import tomllib
 from dataclasses import dataclass, field
@@ -48,16 +53,33 @@ from drivers.canopen.pdo_layout import (
 
 SHIPPED = Path(__file__).resolve().parent / "eds"
 IDENTITY_KEYS = {"vendor_id": 1, "product_code": 2, "revision": 3}
-ENCODER_KEYS = {"device", "position", "mm_per_count", "mm_s_per_count", "device_type", "transmission_type",
+ENCODER_KEYS = {"bus", "device", "position", "mm_per_count", "mm_s_per_count", "device_type", "transmission_type",
                 "event_timer_ms", *IDENTITY_KEYS}
-DRIVE_KEYS = {"device", "device_type", "setpoint", "actual", "control_mode", "position_offset_mm", "mm_per_count",
+DRIVE_KEYS = {"bus", "device", "device_type", "setpoint", "actual", "control_mode", "position_offset_mm", "mm_per_count",
               "transmission_type", "event_timer_ms", *IDENTITY_KEYS}
 DEFAULT_DEVICES = {"encoder": "leg_encoder.eds", "drive": "leg_drive.eds"}  # for a rig file that leaves one out
 STATUS_TRANSMISSION_TYPE = 10  # the drives' status TPDO on every 10th SYNC unless the rig file says otherwise
 
 
+BUS_KEYS = {"name", "bitrate"}
+DEFAULT_BUS = "a"
+
+
 class RigFileError(ValueError):
     """A rig file that cannot be used; says which key of which leg and what to write."""
+
+
+@dataclass(frozen=True)
+class RigBus:
+    """One CAN bus of the rig: its name and bit rate (None: not given, `cp.BITRATE` or the command line's)."""
+
+    name: str = DEFAULT_BUS
+    bitrate: int | None = None
+
+    @property
+    def bitrate_bps(self) -> int:
+        """The bit rate in bit/s."""
+        return self.bitrate or cp.BITRATE
 
 
 @dataclass(frozen=True)
@@ -75,6 +97,7 @@ class NodeSpec:
     event_timer_ms: int | None = None  # 0x1800+n:5
     drive: DriveCodec | None = None  # drives only
     control_mode: int = c408.CONTROL_MODE_AXIS_POSITION  # drives only: what to write to 0x6043
+    bus: str = DEFAULT_BUS  # the name of the CAN bus the node is on
 
 
 @dataclass(frozen=True)
@@ -85,6 +108,16 @@ class Rig:
     encoders: tuple[NodeSpec, ...]
     drives: tuple[NodeSpec, ...]
     source: str = ""
+    buses: tuple[RigBus, ...] = (RigBus(),)  # in the file's order; a file without [[rig.bus]] has one, "a"
+
+    @property
+    def nodes(self) -> tuple[NodeSpec, ...]:
+        """The twelve nodes: encoders of legs 1..6, then drives."""
+        return self.encoders + self.drives
+
+    def bus_nodes(self, bus: str) -> tuple[NodeSpec, ...]:
+        """The nodes on the bus named `bus`."""
+        return tuple(n for n in self.nodes if n.bus == bus)
 
     @property
     def encoder_ids(self) -> tuple[int, ...]:
@@ -177,12 +210,16 @@ def build_rig(table: dict[str, Any], folder: Path, source: str = "") -> Rig:
     if not isinstance(legs, list) or len(legs) != cp.LEGS:
         raise RigFileError(f"rig file needs {cp.LEGS} [[rig.leg]] tables (legs 1..6 in order), "
                            f"found {len(legs) if isinstance(legs, list) else 0}")
+    file = f"rig file {source}" if source else "rig file"
+    buses = _buses(table.get("bus"), file)
     cache: dict[tuple[Path, int], DeviceFile] = {}
     encoders: list[NodeSpec] = []
     drives: list[NodeSpec] = []
     for leg, entry in enumerate(legs, 1):
         for role, keys, out in (("encoder", ENCODER_KEYS, encoders), ("drive", DRIVE_KEYS, drives)):
             settings = dict(defaults[role])
+            if "bus" in entry:
+                settings["bus"] = entry["bus"]
             settings.update({k[len(role) + 1:]: v for k, v in entry.items() if k.startswith(role + "_")})
             node_key = "node"
             if node_key not in settings:
@@ -192,11 +229,64 @@ def build_rig(table: dict[str, Any], folder: Path, source: str = "") -> Rig:
             if unknown:
                 raise RigFileError(f"rig file, leg {leg} {role}: unknown keys {', '.join(sorted(unknown))}; "
                                    f"known: {', '.join(sorted(keys))}")
-            out.append(_node(settings, role, leg, node_id, folder, cache))
+            bus = _node_bus(settings.pop("bus", buses[0].name), buses, file, _bus_key(entry, role, leg, defaults))
+            out.append(dataclasses.replace(_node(settings, role, leg, node_id, folder, cache), bus=bus))
     ids = [n.node_id for n in encoders + drives]
     if len(set(ids)) != len(ids) or not all(1 <= i <= 0x7E for i in ids):
         raise RigFileError(f"rig file: node ids {ids} must be distinct and within 1..126 (0x7F is the controller)")
-    return Rig(str(table.get("name", "")), tuple(encoders), tuple(drives), source)
+    used = {n.bus for n in encoders + drives}
+    for number, bus in enumerate(buses, 1):
+        if bus.name not in used:
+            raise RigFileError(f"{file}: [[rig.bus]] {number} (name = \"{bus.name}\") has no nodes. Fix: put legs "
+                               f"on it with bus = \"{bus.name}\" in their [[rig.leg]] tables, or remove it")
+    return Rig(str(table.get("name", "")), tuple(encoders), tuple(drives), source, buses)
+
+
+def _buses(entries: Any, file: str) -> tuple[RigBus, ...]:
+    """The [[rig.bus]] tables (none: one bus "a"); RigFileError naming the table and key to fix."""
+    if entries is None:
+        return (RigBus(),)
+    if not isinstance(entries, list) or not entries:
+        raise RigFileError(f"{file}: rig.bus must be an array of tables. Fix: write each bus as [[rig.bus]] with "
+                           f"name = \"a\" (and bitrate = 1000000)")
+    out: list[RigBus] = []
+    for number, entry in enumerate(entries, 1):
+        where = f"{file}: [[rig.bus]] {number}"
+        unknown = set(entry) - BUS_KEYS
+        if unknown:
+            raise RigFileError(f"{where}: unknown keys {', '.join(sorted(unknown))}. Fix: use "
+                               f"{', '.join(sorted(BUS_KEYS))}")
+        name = entry.get("name")
+        if not isinstance(name, str) or not name.strip():
+            raise RigFileError(f"{where}: no name. Fix: give it one, e.g. name = \"{chr(ord('a') + number - 1)}\"")
+        if name in (b.name for b in out):
+            raise RigFileError(f"{where}: name = \"{name}\" is taken by an earlier bus. Fix: give each bus its own "
+                               "name")
+        bitrate = entry.get("bitrate")
+        if bitrate is not None:
+            bitrate = _int(bitrate, f"{where}: bitrate")
+            if not 10_000 <= bitrate <= cp.BITRATE:
+                raise RigFileError(f"{where}: bitrate = {bitrate} is not a classic CAN bit rate. Fix: give bit/s "
+                                   "within 10000..1000000, e.g. 1000000")
+        out.append(RigBus(name, bitrate))
+    return tuple(out)
+
+
+def _bus_key(entry: dict[str, Any], role: str, leg: int, defaults: dict[str, dict[str, Any]]) -> str:
+    """Where the bus of a node was given, for an error message."""
+    if f"{role}_bus" in entry:
+        return f"[[rig.leg]] {leg} {role}_bus"
+    if "bus" in entry:
+        return f"[[rig.leg]] {leg} bus"
+    return f"[rig.{role}] bus" if "bus" in defaults[role] else f"leg {leg} {role}"
+
+
+def _node_bus(name: Any, buses: tuple[RigBus, ...], file: str, key: str) -> str:
+    names = [b.name for b in buses]
+    if name not in names:
+        raise RigFileError(f"{file}: {key} = {name!r} is not a bus of the file (buses: {', '.join(names)}). Fix: "
+                           f"add [[rig.bus]] name = \"{name}\", or give one of {', '.join(names)}")
+    return str(name)
 
 
 def load_rig(path: str | Path) -> Rig:

@@ -117,3 +117,12 @@ def ipp_settings(args: argparse.Namespace, parser_error: Any) -> IppSettings:
         parser_error("--cmm-ball-radius must be a positive number of mm")
     return IppSettings(tool=args.cmm_tool, home=args.cmm_home, points=args.cmm_points,
                        ball_radius_mm=args.cmm_ball_radius)
+
+
+def add_bus_budget(parser: argparse.ArgumentParser) -> None:
+    """`--bus-budget PCT`: the highest worst-case load a CAN bus may have at the loop rate."""
+    from drivers.canopen import DEFAULT_BUDGET_PCT
+
+    parser.add_argument("--bus-budget", type=float, default=DEFAULT_BUDGET_PCT, metavar="PCT",
+                        help=f"refuse a rate that loads any CAN bus above PCT %% worst case (default "
+                             f"{DEFAULT_BUDGET_PCT:g}; docs/can-protocol.md, 'Bus load')")

@@ -22,10 +22,13 @@ from typing import Any
 import numpy as np
 
 from calibration.accuracy import accuracy_summary, predict_accuracy
+from drivers.canopen import check_budget, describe_loads
 from drivers.canopen import protocol as cp
 from drivers.cmm import is_ipp, read_balls_file
+from hil.bus_load import planned_loads
 from hil.campaign import CampaignConfig
 from hil.cli.options import (
+    add_bus_budget,
     add_force,
     add_geometry,
     add_ipp,
@@ -72,7 +75,10 @@ def add_subparser(subparsers: Any) -> None:
     target.add_argument("--rig", help="rig file: each leg's encoder and drive node id and device file (EDS/DCF), "
                                       "checked at start-up; with --sim the simulator impersonates those devices "
                                       "(default: our own legs)")
-    parser.add_argument("--rate", type=float, default=500.0, help="loop rate in Hz (default 500, up to 1000)")
+    parser.add_argument("--rate", type=float, default=ControllerConfig.rate_hz,
+                        help=f"loop rate in Hz (default {ControllerConfig.rate_hz:g}, up to 1000; refused if it loads a "
+                             "CAN bus over --bus-budget)")
+    add_bus_budget(parser)
     parser.add_argument("--speed", type=float, default=1.0, metavar="FRACTION",
                         help="moves at this fraction of the motion limits (velocities; accelerations by its square), "
                              "e.g. 0.2 for the first run on a new rig (default 1)")
@@ -150,6 +156,8 @@ def run_command(args: argparse.Namespace) -> int:
         parser_error("--time-scale must be within 1..100")
     if not 0.0 < args.max_stalled_fraction <= 1.0:
         parser_error("--max-stalled-fraction must be within (0, 1]")
+    if not 0.0 < args.bus_budget <= 100.0:
+        parser_error("--bus-budget must be within (0, 100] %")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     ipp = ipp_settings(args, parser_error)
     guess = cmm_guess(args.cmm_frame, parser_error)
@@ -169,6 +177,10 @@ def run_command(args: argparse.Namespace) -> int:
         poses, pose_ids = plan_from_log(fmt.read_log(resume, [fmt.TOPIC_SAMPLES]), str(resume))
     else:
         poses, pose_ids = load_plan(DEFAULT_POSES)
+    rig, loads = planned_loads(args.rig, args.rate, None if args.sim else args.can_bitrate)
+    for line in describe_loads(loads, rig):
+        print(line)
+    check_budget(loads, args.bus_budget, rig)  # before the simulator or any bus opens, let alone a drive
     scheduling = enable_realtime(args.realtime)
     with contextlib.ExitStack() as stack:
         live = stack.enter_context(open_live_view(args.live_host, args.live))
@@ -192,12 +204,15 @@ def run_command(args: argparse.Namespace) -> int:
                                               max_stalls_per_min=args.max_stalls_per_min,
                                               tracking_error_mm=args.tracking_error).slowed(args.time_scale).at_speed(args.speed),
                              progress=not args.no_progress, geometry_source=args.geometry, live=live,
-                             scene_hz=args.scene_rate, time_scale=args.time_scale, end_drives=args.end_drives)
+                             scene_hz=args.scene_rate, time_scale=args.time_scale, end_drives=args.end_drives,
+                             bus_budget_pct=args.bus_budget)
     result = report.result
     print(f"scheduling: {scheduling}")
     print(f"{output}: {len(result.taken) + report.carried_over} samples "
           f"({report.carried_over} carried over), {len(result.skipped)} skipped, "
           f"{time.monotonic() - start:.1f} s")
+    if report.bus_load:
+        print(report.bus_load)
     loop = report.loop
     if loop.get("stalls"):
         print(f"host stalls ridden through: {loop['stalls']} (longest {loop['longest_stall_ms']:.1f} ms), "

@@ -44,6 +44,7 @@ TOPIC_SAMPLES = "/calibration/sample"
 TOPIC_EVENTS = "/events"
 TOPIC_STATE = "/controller/state"
 TOPIC_SCENE = "/scene"
+TOPIC_BUS_LOAD = "/can/bus_load"
 
 LOG_DEBUG, LOG_INFO, LOG_WARNING, LOG_ERROR, LOG_FATAL = 1, 2, 3, 4, 5
 
@@ -96,6 +97,14 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "frames": {"type": "array", "items": _object("stewart.CanFrame", {
             "t_ns": {"type": "integer"}, "id": {"type": "integer"},
             "data": {"type": "string", "description": "payload as hex"}})}}),
+    "stewart.BusLoad": _object("stewart.BusLoad", {
+        "t_ns": {"type": "integer"},
+        "buses": {"type": "array", "minItems": 1, "items": _object("stewart.BusLoadOfBus", {
+            "bus": {"type": "string"},
+            "computed_pct": {"type": "number", "minimum": 0, "description": "worst-case stuffing, at the loop rate"},
+            "measured_pct": {"type": "number", "minimum": 0,
+                             "description": "the frames the host saw and sent in the last second, same stuffing"}})}},
+        ["buses"]),
     "stewart.LegReadings": _object("stewart.LegReadings", {
         "t_ns": {"type": "integer"}, "readings_mm": _NUMBERS6,
         "age_ns": {"type": "array", "items": {"type": "integer"}}}),
@@ -147,6 +156,7 @@ TOPIC_SCHEMAS: dict[str, str] = {
     TOPIC_CMM_POSE: "foxglove.PoseInFrame",
     TOPIC_SAMPLES: "stewart.CalibrationSample", TOPIC_EVENTS: "foxglove.Log",
     TOPIC_STATE: "stewart.ControllerState", TOPIC_SCENE: "foxglove.SceneUpdate",
+    TOPIC_BUS_LOAD: "stewart.BusLoad",
 }
 
 # Metadata record names.

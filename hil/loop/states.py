@@ -43,7 +43,7 @@ class ControllerError(Exception):
 class ControllerConfig:
     """Loop rate, fault thresholds and settle criteria (mm, s)."""
 
-    rate_hz: float = 500.0
+    rate_hz: float = 400.0  # one 1 Mbit/s bus of CiA 408 frames stays within 70 % (docs/can-protocol.md)
     stale_cycles: int = 5  # controlled stop after this many cycles in a row without fresh readings
     heartbeat_timeout_s: float = 0.35
     health_every: int = 5  # cycles between node-health checks

@@ -1,0 +1,141 @@
+"""The bus budget of a run: each bus's computed load, checked before anything moves, and its measured load
+logged on /can/bus_load once a second.
+
+`planned_loads` computes the load of each bus of the rig at the loop rate (drivers.canopen.bus_load: the frames
+the devices send after the start-up, worst-case stuffing); `check_budget` refuses a rate that puts a bus over
+the budget. `BusLoadMeter` is a frame tap of the leg network (on its receive thread and under its send lock,
+never on the loop's): it adds each frame's worst-case bits to its bus's counter, and its own thread logs the
+last second's figures. A frame goes to the bus of its CAN id (a node's PDOs, heartbeat, SDO and EMCY: the
+node's bus); SYNC, NMT, the controller's heartbeat and ids of no node of the rig count on every bus (they go
+out on each; with one transport for all, that is exact for one bus).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from drivers.canopen import BusLoad, check_budget, rig_bus_loads
+from drivers.canopen import protocol as cp
+from drivers.canopen.rig import Rig, default_rig, load_rig
+from hil.log import format as fmt
+from hil.session import CONTROLLER_HEARTBEAT_S
+
+logger = logging.getLogger(__name__)
+PERIOD_S = 1.0
+CAN_IDS = 0x800
+
+
+def planned_loads(rig_path: str | Path | None, rate_hz: float, can_bitrate: int | None = None,
+                  ) -> tuple[Rig, tuple[BusLoad, ...]]:
+    """The rig (None: our own legs) and each bus's load at `rate_hz`; `can_bitrate` is the bit rate of a
+    one-bus rig whose file gives none (the command line's)."""
+    rig = load_rig(rig_path) if rig_path else default_rig()
+    bitrates = {}
+    if can_bitrate and len(rig.buses) == 1 and rig.buses[0].bitrate is None:
+        bitrates = {rig.buses[0].name: int(can_bitrate)}
+    return rig, rig_bus_loads(rig, rate_hz, round(CONTROLLER_HEARTBEAT_S * 1000), bitrates)
+
+
+def checked_loads(rig_path: str | Path | None, rate_hz: float, budget_pct: float,
+                  can_bitrate: int | None = None) -> tuple[Rig, tuple[BusLoad, ...]]:
+    """`planned_loads`, and BusBudgetError (one line, the fixes) if a bus is over `budget_pct`."""
+    rig, loads = planned_loads(rig_path, rate_hz, can_bitrate)
+    check_budget(loads, budget_pct, rig)
+    return rig, loads
+
+
+def routes(loads: Sequence[BusLoad], rig: Rig) -> list[tuple[int, ...]]:
+    """For each 11-bit CAN id, the indices of the buses that carry it."""
+    every = tuple(range(len(loads)))
+    index = {load.bus: k for k, load in enumerate(loads)}
+    out: list[set[int]] = [set() for _ in range(CAN_IDS)]
+    for k, load in enumerate(loads):
+        for frame in load.frames:
+            out[frame.can_id].add(k)
+    nodes = {n.node_id: index[n.bus] for n in rig.nodes}
+    for can_id in range(CAN_IDS):
+        node = can_id & 0x7F
+        if not out[can_id]:
+            out[can_id] = {nodes[node]} if can_id not in (cp.NMT_ID, cp.SYNC_ID) and node in nodes else set(every)
+    return [tuple(sorted(r)) for r in out]
+
+
+class BusLoadMeter:
+    """A frame tap that counts each bus's bits (worst-case stuffing), and a thread that logs /can/bus_load."""
+
+    def __init__(self, loads: Sequence[BusLoad], rig: Rig, log: Any = None, period_s: float = PERIOD_S) -> None:
+        self.loads = tuple(loads)
+        self.log = log
+        self.period_s = period_s
+        self._route = routes(self.loads, rig)
+        self._dlc_bits = [cp.frame_bits(min(n, 8)) for n in range(65)]
+        # one writer each: the receive thread counts rx, the senders (under the send lock) tx
+        self._rx = [0] * len(self.loads)
+        self._tx = [0] * len(self.loads)
+        self._start_ns = 0
+        self._start_bits = [0] * len(self.loads)
+        self.peak_pct = [0.0] * len(self.loads)
+        self.published = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="stewart-bus-load", daemon=True)
+
+    def frame(self, direction: str, can_id: int, data: bytes, t_ns: int) -> None:
+        """The frame tap: one received ("rx") or sent ("tx") frame."""
+        counters = self._rx if direction == "rx" else self._tx
+        bits = self._dlc_bits[len(data)]
+        for k in self._route[can_id & 0x7FF]:
+            counters[k] += bits
+
+    def bits(self) -> list[int]:
+        """Bits counted per bus so far (both directions)."""
+        return [rx + tx for rx, tx in zip(self._rx, self._tx, strict=True)]
+
+    def message(self, measured_pct: Sequence[float]) -> dict[str, Any]:
+        """A /can/bus_load payload (stewart.BusLoad)."""
+        return {"t_ns": time.monotonic_ns(), "buses": [
+            {"bus": load.bus, "computed_pct": round(load.percent, 2), "measured_pct": round(pct, 2)}
+            for load, pct in zip(self.loads, measured_pct, strict=True)]}
+
+    def mean_pct(self) -> list[float]:
+        """Measured load per bus since the meter started, in %."""
+        elapsed = (time.monotonic_ns() - self._start_ns) / 1e9 if self._start_ns else 0.0
+        if elapsed <= 0:
+            return [0.0] * len(self.loads)
+        return [100.0 * (b - b0) / elapsed / load.bitrate
+                for b, b0, load in zip(self.bits(), self._start_bits, self.loads, strict=True)]
+
+    def summary(self) -> str:
+        """One line: each bus's computed and measured load."""
+        return "bus load (worst-case stuffing): " + "; ".join(
+            f"bus {load.bus} {load.percent:.1f} % computed, {mean:.1f} % measured (peak {peak:.1f} %)"
+            for load, mean, peak in zip(self.loads, self.mean_pct(), self.peak_pct, strict=True))
+
+    def __enter__(self) -> BusLoadMeter:
+        self._start_ns = time.monotonic_ns()
+        self._start_bits = self.bits()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+    def _run(self) -> None:
+        last_ns, last = time.monotonic_ns(), self.bits()
+        while not self._stop.wait(self.period_s):
+            now_ns, now = time.monotonic_ns(), self.bits()
+            elapsed = (now_ns - last_ns) / 1e9
+            pct = [100.0 * (b - b0) / elapsed / load.bitrate for b, b0, load in zip(now, last, self.loads, strict=True)]
+            last_ns, last = now_ns, now
+            self.peak_pct = [max(p, q) for p, q in zip(self.peak_pct, pct, strict=True)]
+            try:
+                if self.log is not None:
+                    self.log.log(fmt.TOPIC_BUS_LOAD, self.message(pct))
+                self.published += 1
+            except Exception:  # the figure must never stop the platform
+                logger.exception("bus load meter: logging failed")
