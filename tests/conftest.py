@@ -28,6 +28,8 @@ pytest_plugins = ["tests.socketcan_plugin"]  # socketcan tests on vcan0 here or 
 # node ids (or their prefixes) of the slow tier; keep it to the tests that take seconds, and add new ones here
 SLOW_TESTS = (
     "tests/hil/test_hil_cli.py::test_demo_writes_every_promised_file",
+    "tests/hil/test_hil_rig_cli.py::",
+    "tests/hil/test_hil_bus_load.py::test_a_run_logs_the_computed_and_the_measured_load_of_its_bus",
     "tests/hil/test_hil_cli.py::test_run_export_and_calibrate_from_the_log",
     "tests/hil/test_hil_cli.py::test_sigint_stops_the_platform_and_closes_the_log",
     "tests/hil/test_hil_cli.py::test_run_refuses_missing_targets_and_bad_poses",

@@ -129,20 +129,17 @@ def node_frames(node: NodeSpec) -> list[FrameRate]:
     """The steady-state frames of one node: its configured PDOs, its other valid TPDOs, its heartbeat."""
     name = f"leg {node.leg} {node.role}"
     out: list[FrameRate] = []
-    if node.codec is not None:
-        main: Tpdo | None = node.codec.tpdo
-        ttype = main.transmission_type if node.transmission_type is None else node.transmission_type
-        timer = main.event_timer_ms if node.event_timer_ms is None else node.event_timer_ms
-        out.append(_tpdo("encoder", name, main, ttype, timer))
-    elif node.drive is not None:
+    main: Tpdo | None = None
+    if node.drive is not None:
         for rx in node.drive.rx:
             out.append(FrameRate(f"drive RPDO{rx.pdo.number}", name, rx.pdo.cob_id, rx.pdo.size, 1.0))
         main = node.drive.tpdo
+    elif node.codec is not None:
+        main = node.codec.tpdo
+    if main is not None:
         ttype = main.transmission_type if node.transmission_type is None else node.transmission_type
         timer = main.event_timer_ms if node.event_timer_ms is None else node.event_timer_ms
-        out.append(_tpdo("drive status", name, main, ttype, timer))
-    else:
-        main = None
+        out.append(_tpdo("drive status" if node.drive is not None else "encoder", name, main, ttype, timer))
     for pdo in node.device.tpdos:
         if main is None or pdo.number != main.number:
             out.append(_tpdo(node.role, name, pdo, pdo.transmission_type, pdo.event_timer_ms))
@@ -196,8 +193,8 @@ def check_budget(loads: Sequence[BusLoad], budget_pct: float = DEFAULT_BUDGET_PC
     rate = min(b.max_rate_hz(budget_pct) for b in over)
     status = ""
     if rig is not None:
-        types = sorted({n.transmission_type for n in rig.bus_nodes(worst.bus) if n.role == "drive"
-                        and n.transmission_type in SYNC_TYPES})
+        types = sorted({n.transmission_type for n in rig.bus_nodes(worst.bus)
+                        if n.role == "drive" and n.transmission_type is not None and n.transmission_type in SYNC_TYPES})
         if types:
             status = f" (rig.drive.transmission_type above {types[-1]})"
     raise BusBudgetError(

@@ -229,16 +229,16 @@ def build_rig(table: dict[str, Any], folder: Path, source: str = "") -> Rig:
             if unknown:
                 raise RigFileError(f"rig file, leg {leg} {role}: unknown keys {', '.join(sorted(unknown))}; "
                                    f"known: {', '.join(sorted(keys))}")
-            bus = _node_bus(settings.pop("bus", buses[0].name), buses, file, _bus_key(entry, role, leg, defaults))
-            out.append(dataclasses.replace(_node(settings, role, leg, node_id, folder, cache), bus=bus))
+            bus_name = _node_bus(settings.pop("bus", buses[0].name), buses, file, _bus_key(entry, role, leg, defaults))
+            out.append(dataclasses.replace(_node(settings, role, leg, node_id, folder, cache), bus=bus_name))
     ids = [n.node_id for n in encoders + drives]
     if len(set(ids)) != len(ids) or not all(1 <= i <= 0x7E for i in ids):
         raise RigFileError(f"rig file: node ids {ids} must be distinct and within 1..126 (0x7F is the controller)")
     used = {n.bus for n in encoders + drives}
-    for number, bus in enumerate(buses, 1):
-        if bus.name not in used:
-            raise RigFileError(f"{file}: [[rig.bus]] {number} (name = \"{bus.name}\") has no nodes. Fix: put legs "
-                               f"on it with bus = \"{bus.name}\" in their [[rig.leg]] tables, or remove it")
+    for number, rig_bus in enumerate(buses, 1):
+        if rig_bus.name not in used:
+            raise RigFileError(f"{file}: [[rig.bus]] {number} (name = \"{rig_bus.name}\") has no nodes. Fix: put "
+                               f"legs on it with bus = \"{rig_bus.name}\" in their [[rig.leg]] tables, or remove it")
     return Rig(str(table.get("name", "")), tuple(encoders), tuple(drives), source, buses)
 
 

@@ -41,7 +41,7 @@ FOUR = [[0, 0, 1800, 0, 0, 0], [100, -50, 1750, 3, -2, 5], [-120, 80, 1880, -4, 
 def test_help_of_every_hil_command() -> None:
     top = stewart("--help")
     assert top.returncode == 0 and all(c in top.stdout for c in ("run", "demo", "export", "calibrate", "sim"))
-    for command in ("run", "demo", "export"):
+    for command in ("run", "demo", "export", "rig"):
         result = stewart(command, "--help")
         assert result.returncode == 0 and "usage: stewart " + command in result.stdout
 
@@ -53,6 +53,12 @@ def test_run_export_and_calibrate_from_the_log(tmp_path: Path) -> None:
     assert run.returncode == 0, run.stderr
     assert "4 samples (0 carried over), 0 skipped" in run.stdout
     assert fmt.read_log(log).complete
+    # the bus budget of our own legs at the default 400 Hz, before the run and in its summary
+    assert "bus a (1000 kbit/s, legs 1, 2, 3, 4, 5, 6): 58.6 % worst case" in run.stdout
+    assert "bus load (worst-case stuffing): bus a 58.6 % computed, " in run.stdout
+    loads = [m.payload["buses"] for m in fmt.read_log(log, [fmt.TOPIC_BUS_LOAD]).topic(fmt.TOPIC_BUS_LOAD)]
+    assert loads and all(b[0]["bus"] == "a" and b[0]["computed_pct"] == 58.6 for b in loads)
+    assert 0.5 * 58.6 < max(b[0]["measured_pct"] for b in loads) < 1.05 * 58.6
     export = stewart("export", str(log), "--csv", str(tmp_path / "samples.csv"))
     assert export.returncode == 0, export.stderr
     with open(tmp_path / "samples.csv") as handle:

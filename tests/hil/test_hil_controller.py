@@ -154,7 +154,8 @@ def test_stuck_leg_trips_the_tracking_bound_or_the_drive(rig: Rig, session: tupl
 # --- the controller cycle by cycle: `update(now)` with the test's own clock, no loop thread -----------------
 
 def test_stalls_older_than_a_minute_leave_the_budget() -> None:
-    supervisor = Supervisor(ControllerConfig(max_stalled_fraction=0.005, max_stalls_per_min=2))  # 0.3 s, 2
+    supervisor = Supervisor(ControllerConfig(rate_hz=500.0, max_stalled_fraction=0.005,
+                                             max_stalls_per_min=2))  # 0.3 s, 2; 60 periods = 0.12 s
     period = supervisor.config.period_ns
     for cycle, start_s in enumerate((0, 30, 61, 92, 123, 154)):  # 0.12 s each; never more than two in a minute
         assert supervisor.timing(cycle, 60 * period, start_s * 1_000_000_000) is None, start_s

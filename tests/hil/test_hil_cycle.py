@@ -19,6 +19,7 @@ from tests.transports import VirtualRig
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
 PERIOD_NS = ControllerConfig().period_ns
+STALL_NS = round(ControllerConfig().stall_periods * PERIOD_NS)  # the shortest gap that is a host stall
 ALL_LEGS = {1, 2, 3, 4, 5, 6}
 
 
@@ -247,10 +248,10 @@ def test_cycle_by_cycle_more_stalls_than_the_budget_stop_and_say_what_to_try(
     stepper = enabled(cycle_rig[1], ControllerConfig(max_stalls_per_min=2))
     core = stepper.core
     for _ in range(2):
-        stepper.step(gap_ns=10_000_000)
+        stepper.step(gap_ns=STALL_NS)
         stepper.step(20)
     assert core.state == State.ENABLED and core.stalls == 2  # within the budget: ridden through
-    stepper.step(gap_ns=10_000_000)
+    stepper.step(gap_ns=STALL_NS)
     assert core.state == State.FAULT and core.host_fault
     assert "3 stalls of the control loop in the last minute (budget 2" in core.fault_reason
     assert "--rate" in core.fault_reason and "--realtime" in core.fault_reason
