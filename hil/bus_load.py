@@ -7,7 +7,8 @@ the budget. `BusLoadMeter` is a frame tap of the leg network (on its receive thr
 never on the loop's): it adds each frame's worst-case bits to its bus's counter, and its own thread logs the
 last second's figures. A frame goes to the bus of its CAN id (a node's PDOs, heartbeat, SDO and EMCY: the
 node's bus); SYNC, NMT, the controller's heartbeat and ids of no node of the rig count on every bus (they go
-out on each; with one transport for all, that is exact for one bus).
+out on each; with one transport for all, that is exact for one bus). With one transport per bus, `tap_for(bus)`
+is the tap of that bus's network.
 """
 
 from __future__ import annotations
@@ -91,6 +92,16 @@ class BusLoadMeter:
         for k in self._route[can_id & 0x7FF]:
             counters[k] += bits
 
+    def tap_for(self, bus: str) -> Any:
+        """A frame tap for a transport that carries only the bus named `bus` (one python-can Bus per bus): every
+        frame it sees counts on that bus. Each bus's counters then have one writer per direction, as here."""
+        k = [load.bus for load in self.loads].index(bus)
+        dlc_bits = self._dlc_bits
+
+        def tap(direction: str, can_id: int, data: bytes, t_ns: int) -> None:
+            (self._rx if direction == "rx" else self._tx)[k] += dlc_bits[len(data)]
+        return tap
+
     def bits(self) -> list[int]:
         """Bits counted per bus so far (both directions)."""
         return [rx + tx for rx, tx in zip(self._rx, self._tx, strict=True)]
@@ -110,7 +121,8 @@ class BusLoadMeter:
                 for b, b0, load in zip(self.bits(), self._start_bits, self.loads, strict=True)]
 
     def summary(self) -> str:
-        """One line: each bus's computed and measured load."""
+        """One line: each bus's computed load and its measured one, the mean since the start and the busiest
+        window."""
         return "bus load (worst-case stuffing): " + "; ".join(
             f"bus {load.bus} {load.percent:.1f} % computed, {mean:.1f} % measured (peak {peak:.1f} %)"
             for load, mean, peak in zip(self.loads, self.mean_pct(), self.peak_pct, strict=True))
@@ -127,9 +139,13 @@ class BusLoadMeter:
 
     def _run(self) -> None:
         last_ns, last = time.monotonic_ns(), self.bits()
-        while not self._stop.wait(self.period_s):
+        stopping = False
+        while not stopping:
+            stopping = self._stop.wait(self.period_s)
             now_ns, now = time.monotonic_ns(), self.bits()
             elapsed = (now_ns - last_ns) / 1e9
+            if stopping and elapsed < 0.5 * self.period_s:
+                break  # the last window too short to say much
             pct = [100.0 * (b - b0) / elapsed / load.bitrate for b, b0, load in zip(now, last, self.loads, strict=True)]
             last_ns, last = now_ns, now
             self.peak_pct = [max(p, q) for p, q in zip(self.peak_pct, pct, strict=True)]

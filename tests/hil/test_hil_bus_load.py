@@ -46,6 +46,11 @@ def test_each_frame_counts_on_its_nodes_bus_and_broadcasts_on_every_bus(tmp_path
         meter.frame(direction, can_id, data, 0)
     both = cp.frame_bits(0) + cp.frame_bits(2) + cp.frame_bits(8) + cp.frame_bits(1)  # SYNC, NMT, foreign, 0x77F
     assert meter.bits() == [both + cp.frame_bits(5), both + cp.frame_bits(6) + cp.frame_bits(1) + cp.frame_bits(8)]
+    # one transport per bus: its tap counts what it carries on its own bus only
+    before = meter.bits()
+    meter.tap_for("b")("tx", 0x080, b"", 0)
+    meter.tap_for("b")("rx", 0x181, bytes(5), 0)
+    assert meter.bits() == [before[0], before[1] + cp.frame_bits(0) + cp.frame_bits(5)]
 
 
 def test_the_meter_logs_the_schema_once_a_period(tmp_path: Path) -> None:
