@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -293,12 +294,43 @@ def load_rig(path: str | Path) -> Rig:
     """The rig described by the `[rig]` table of a TOML file; RigFileError (or DeviceFileError) saying what to fix."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
+        data = tomllib.loads(text)
     except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise RigFileError(f"cannot read rig file {path}: {exc}") from exc
     if "rig" not in data:
         raise RigFileError(f"{path} has no [rig] table; see docs/can-protocol.md, 'Bringing your own devices'")
-    return build_rig(data["rig"], path.resolve().parent, str(path))
+    try:
+        return build_rig(data["rig"], path.resolve().parent, str(path))
+    except RigFileError as exc:
+        raise RigFileError(with_line(str(exc), str(path), text)) from None
+
+
+_WHERE = re.compile(r"(\[\[rig\.(?:leg|bus)\]\] (\d+)|\[rig\.(?:encoder|drive)\])(?: (\w+) =)?")
+
+
+def with_line(message: str, source: str, text: str) -> str:
+    """`message` with the line of the table (and key) it names after the file's name: "rig file R.toml, line 12:"."""
+    head = f"rig file {source}: "
+    match = _WHERE.search(message)
+    if not message.startswith(head) or match is None:
+        return message
+    header = match.group(1).rsplit(" ", 1)[0] if match.group(2) else match.group(1)
+    lines = text.splitlines()
+    starts = [k for k, line in enumerate(lines) if line.strip().split("#")[0].strip() == header]
+    nth = int(match.group(2)) - 1 if match.group(2) else 0
+    if nth >= len(starts):
+        return message
+    line = starts[nth]
+    key = match.group(3)
+    for k in range(line + 1, len(lines)):
+        stripped = lines[k].strip()
+        if stripped.startswith("["):
+            break
+        if key and stripped.split("=")[0].strip() == key:
+            line = k
+            break
+    return f"rig file {source}, line {line + 1}: {message[len(head):]}"
 
 
 @functools.cache

@@ -35,17 +35,19 @@ def test_legs_and_nodes_name_their_bus(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(("text", "expected"), [
     (rig_text(["a", "a", "a", "c", "c", "c"], ["a", "b"]),
-     r'bad\.toml: \[\[rig\.leg\]\] 4 bus = \'c\' is not a bus of the file \(buses: a, b\)\. Fix: add \[\[rig\.bus\]\] '
-     r'name = "c", or give one of a, b'),
+     r'bad\.toml, line 26: \[\[rig\.leg\]\] 4 bus = \'c\' is not a bus of the file \(buses: a, b\)\. Fix: add '
+     r'\[\[rig\.bus\]\] name = "c", or give one of a, b'),
     (rig_text(["a"] * 6, ["a", "b"]),
-     r'bad\.toml: \[\[rig\.bus\]\] 2 \(name = "b"\) has no nodes\. Fix: put legs on it with bus = "b"'),
+     r'bad\.toml, line 9: \[\[rig\.bus\]\] 2 \(name = "b"\) has no nodes\. Fix: put legs on it with bus = "b"'),
     (rig_text(["a"] * 6, ["a", "a"]), r'\[\[rig\.bus\]\] 2: name = "a" is taken by an earlier bus'),
     (rig_text(["a"] * 6, ["a"], {"a": 5_000_000}), r"\[\[rig\.bus\]\] 1: bitrate = 5000000 is not a classic CAN"),
     (rig_text() + "[[rig.bus]]\nbitrate = 1000000\n", r"\[\[rig\.bus\]\] 1: no name\. Fix: give it one"),
     (rig_text() + '[[rig.bus]]\nname = "a"\nchannel = "can0"\n', r"\[\[rig\.bus\]\] 1: unknown keys channel"),
     (rig_text() + '[rig.bus]\nname = "a"\n', r"rig\.bus must be an array of tables\. Fix: write each bus as"),
-    (rig_text(extra_drive='bus = "z"'), r"bad\.toml: \[rig\.drive\] bus = 'z' is not a bus of the file \(buses: a\)"),
-])
+    (rig_text(extra_drive='bus = "z"'),
+     r"bad\.toml, line 7: \[rig\.drive\] bus = 'z' is not a bus of the file \(buses: a\)"),
+], ids=["unknown bus", "bus without nodes", "two of one name", "bit rate", "no name", "unknown key", "not an array",
+        "unknown bus in a default table"])
 def test_a_bad_bus_is_one_line_naming_the_file_the_key_and_the_fix(tmp_path: Path, text: str, expected: str) -> None:
     with pytest.raises(RigFileError, match=expected) as error:
         load_rig(write_rig(tmp_path, "bad.toml", text))
