@@ -13,6 +13,7 @@ is the tap of that bus's network.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -20,7 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from drivers.canopen import BusLoad, check_budget, rig_bus_loads
+from drivers.canopen import BusBudgetError, BusLoad, check_budget, rig_bus_loads
 from drivers.canopen import protocol as cp
 from drivers.canopen.rig import Rig, default_rig, load_rig
 from hil.log import format as fmt
@@ -43,11 +44,33 @@ def planned_loads(rig_path: str | Path | None, rate_hz: float, can_bitrate: int 
 
 
 def checked_loads(rig_path: str | Path | None, rate_hz: float, budget_pct: float,
-                  can_bitrate: int | None = None) -> tuple[Rig, tuple[BusLoad, ...]]:
-    """`planned_loads`, and BusBudgetError (one line, the fixes) if a bus is over `budget_pct`."""
+                  can_bitrate: int | None = None, channels: int = 1) -> tuple[Rig, tuple[BusLoad, ...]]:
+    """`planned_loads`, and BusBudgetError (one line, the fixes) if a bus is over `budget_pct`; a rig of more buses
+    than the run has CAN channels is checked as one bus too (they share the wire)."""
     rig, loads = planned_loads(rig_path, rate_hz, can_bitrate)
     check_budget(loads, budget_pct, rig)
+    check_shared(rig, rate_hz, budget_pct, channels, can_bitrate)
     return rig, loads
+
+
+def check_shared(rig: Rig, rate_hz: float, budget_pct: float, channels: int, can_bitrate: int | None = None) -> None:
+    """BusBudgetError if the rig's buses, all on fewer CAN channels than it names (one, until there is a
+    transport per bus), load that one channel over `budget_pct`."""
+    if len(rig.buses) <= channels:
+        return
+    first = rig.buses[0]
+    shared = dataclasses.replace(rig, buses=(first,), encoders=tuple(dataclasses.replace(n, bus=first.name)
+                                                                     for n in rig.encoders),
+                                 drives=tuple(dataclasses.replace(n, bus=first.name) for n in rig.drives))
+    bitrates = {first.name: can_bitrate or first.bitrate_bps}
+    (load,) = rig_bus_loads(shared, rate_hz, round(CONTROLLER_HEARTBEAT_S * 1000), bitrates)
+    if load.percent > budget_pct:
+        names = ", ".join(b.name for b in rig.buses)
+        raise BusBudgetError(f"the rig's buses {names} share this run's {channels} CAN channel"
+                             f"{'s' * (channels > 1)}: {load.percent:.1f} % loaded at {rate_hz:g} Hz (worst-case "
+                             f"stuffing), over the {budget_pct:g} % budget. Fix: a lower rate (--rate "
+                             f"{int(load.max_rate_hz(budget_pct))} or less) until each bus has a CAN channel of its "
+                             "own (issue 27, part 2)")
 
 
 def routes(loads: Sequence[BusLoad], rig: Rig) -> list[tuple[int, ...]]:

@@ -25,7 +25,7 @@ from calibration.accuracy import accuracy_summary, predict_accuracy
 from drivers.canopen import check_budget, describe_loads
 from drivers.canopen import protocol as cp
 from drivers.cmm import is_ipp, read_balls_file
-from hil.bus_load import planned_loads
+from hil.bus_load import check_shared, planned_loads
 from hil.campaign import CampaignConfig
 from hil.cli.options import (
     add_bus_budget,
@@ -181,6 +181,7 @@ def run_command(args: argparse.Namespace) -> int:
     for line in describe_loads(loads, rig):
         print(line)
     check_budget(loads, args.bus_budget, rig)  # before the simulator or any bus opens, let alone a drive
+    check_shared(rig, args.rate, args.bus_budget, 1, None if args.sim else args.can_bitrate)
     scheduling = enable_realtime(args.realtime)
     with contextlib.ExitStack() as stack:
         live = stack.enter_context(open_live_view(args.live_host, args.live))

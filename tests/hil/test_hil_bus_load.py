@@ -10,8 +10,9 @@ import jsonschema
 import numpy as np
 import pytest
 
+from drivers.canopen import BusBudgetError
 from drivers.canopen import protocol as cp
-from hil.bus_load import BusLoadMeter, planned_loads
+from hil.bus_load import BusLoadMeter, checked_loads, planned_loads
 from hil.campaign import CampaignConfig
 from hil.demo import calibration_poses
 from hil.log import format as fmt
@@ -20,7 +21,7 @@ from hil.session import Endpoints
 from kinematics import load_geometry
 from sim_backend.plant import PlantConfig
 from sim_backend.simulator import SimConfig, Simulator
-from tests.drivers.rig_files import TWO_BUSES, write_rig
+from tests.drivers.rig_files import THREE_BUSES, TWO_BUSES, write_rig
 from tests.helpers import DEFAULT_GEOMETRY, wait_for
 
 SCHEMA = jsonschema.validators.validator_for(fmt.SCHEMAS["stewart.BusLoad"])(fmt.SCHEMAS["stewart.BusLoad"])
@@ -89,3 +90,13 @@ def test_a_run_logs_the_computed_and_the_measured_load_of_its_bus(tmp_path: Path
     assert measured.max() <= 1.05 * computed.percent and measured.max() >= 0.5 * computed.percent
     assert report.bus_load.startswith(f"bus load (worst-case stuffing): bus a {computed.percent:.1f} % computed, ")
 
+
+
+def test_buses_that_share_one_channel_are_checked_as_the_one_bus_they_are(tmp_path: Path) -> None:
+    three = write_rig(tmp_path, "three.toml", THREE_BUSES)
+    _, loads = checked_loads(three, 1000.0, 70.0, channels=3)  # 52.1 % each on its own channel
+    assert [round(b.percent, 1) for b in loads] == [52.1] * 3
+    with pytest.raises(BusBudgetError, match=r"the rig's buses a, b, c share this run's 1 CAN channel: 145\.2 % "
+                                             r"loaded at 1000 Hz .* Fix: a lower rate \(--rate 478 or less\)"):
+        checked_loads(three, 1000.0, 70.0)
+    checked_loads(three, 400.0, 70.0)  # 58.6 % on the one channel
