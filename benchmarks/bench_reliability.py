@@ -326,8 +326,8 @@ def soak() -> dict[str, float]:
         try:
             with open_hardware(endpoints) as (_bus, legs, _cmm), \
                     ProcessLogWriter(Path(folder) / "soak.mcap") as log:  # as `stewart run` writes
-                config = ControllerConfig(stale_cycles=10**9, tracking_error_mm=1e9, max_stalls_per_min=10**9,
-                                          max_stalled_fraction=1.0)
+                config = ControllerConfig(rate_hz=500.0, stale_cycles=10**9, tracking_error_mm=1e9,  # the figures' rate
+                                          max_stalls_per_min=10**9, max_stalled_fraction=1.0)
                 with Controller(legs, geometry, log, config, keep_timing=True) as controller:
                     controller.enable()
                     start = time.monotonic()

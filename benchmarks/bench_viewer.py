@@ -38,7 +38,7 @@ CLIENT = ("import asyncio, sys; from tests.hil.test_hil_live import watch; "
 def one_mode(mode: str, legs: LegNetwork, folder: Path) -> dict[str, float]:
     """SECONDS of the loop, moving, logging, in `mode`; lateness p99 (µs), overrun %, messages a viewer got."""
     geometry = load_geometry(default_geometry_path())
-    config = ControllerConfig(stale_cycles=10**9, tracking_error_mm=1e9, heartbeat_timeout_s=math.inf,
+    config = ControllerConfig(rate_hz=500.0, stale_cycles=10**9, tracking_error_mm=1e9, heartbeat_timeout_s=math.inf,
                               max_stalls_per_min=10**9, max_stalled_fraction=1.0, max_stall_s=math.inf)
     live = LiveView("127.0.0.1", 0) if mode == "live" else None
     client = subprocess.Popen([sys.executable, "-c", CLIENT, live.url, str(SECONDS + 2)], stdout=subprocess.PIPE,

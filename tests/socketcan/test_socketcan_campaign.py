@@ -46,7 +46,7 @@ EMCY_NODE = 0x03  # encoder of leg 3: EMCY id 0x083
 EMCY_DATA = "0010010000000000"  # code 0x1000 (generic error, little-endian), register 0x01
 
 
-CONFIG = scaled_config(ControllerConfig())  # 500 Hz, or in the guest the rate and bounds of its timing factor
+CONFIG = scaled_config(ControllerConfig())  # 400 Hz, or in the guest the rate and bounds of its timing factor
 
 
 # A measurement lasts long enough for the campaign's 10 averaged readings at the loop's rate, three times over:
@@ -56,7 +56,7 @@ CMM_TIME_S = max(0.1, 30 / CONFIG.rate_hz)
 
 
 def rate_hz() -> int:
-    """The loop rate: 500 Hz, scaled down by the timing factor under emulation."""
+    """The loop rate: 400 Hz (the default), scaled down by the timing factor under emulation."""
     return round(CONFIG.rate_hz)
 
 
