@@ -21,6 +21,7 @@ from hil.cli import main
 from hil.log import format as fmt
 from kinematics import inverse_kinematics, load_geometry
 from kinematics.pose import pose_from_display
+from tests.drivers.rig_files import rig_text
 from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, samples_logged, stewart, wait_for
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
@@ -142,6 +143,7 @@ def bad_inputs(tmp: Path, samples_csv: Path) -> dict[str, list[str]]:
     (tmp / "metres.csv").write_text("x,y,z,roll,pitch,yaw\n0,0,1.8,0,0,0\n")
     (tmp / "balls.toml").write_text('[[ball]]\nid = "B1"\ncentre_mm = [0, 0, 0]\nradius_mm = 10\n')
     (tmp / "no-radius.toml").write_text('[[ball]]\nid = "B1"\ncentre_mm = [0, 0, 0]\n')
+    (tmp / "bus-c.toml").write_text(rig_text(["a", "a", "a", "c", "c", "c"], ["a", "b"]))
     out = str(tmp / "out.toml")
     return {
         "ik, bad geometry": ["ik", "--geometry", str(tmp / "bad.toml"), "--pose", "0,0,1800,0,0,0"],
@@ -172,6 +174,10 @@ def bad_inputs(tmp: Path, samples_csv: Path) -> dict[str, list[str]]:
         "run, unreachable I++ CMM": ["run", "--can-interface", "virtual", "--can-channel", "nobody-here-ipp",
                                      "--cmm", "ipp://127.0.0.1:9", "--cmm-frame", "0,0,0,0,0,0", "-o",
                                      str(tmp / "r.mcap"), "--realtime", "0", "--no-progress"],
+        "run, a rate over the bus budget": ["run", "--sim", "--rate", "1000", "-o", str(tmp / "r.mcap"), "--realtime",
+                                            "0", "--no-progress"],
+        "rig check, a rate over the bus budget": ["rig", "check", "--rate", "1000"],
+        "rig check, an unknown bus": ["rig", "check", str(tmp / "bus-c.toml")],
         "cmm measure, unreachable": ["cmm", "measure", "--cmm", "ipp://127.0.0.1:9", "--balls",
                                      str(tmp / "balls.toml"), "-o", str(tmp / "c.csv"), "--no-progress"],
         "cmm measure, a ball without radius": ["cmm", "measure", "--cmm", "ipp://127.0.0.1:9", "--balls",
