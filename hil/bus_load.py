@@ -69,8 +69,8 @@ def check_shared(rig: Rig, rate_hz: float, budget_pct: float, channels: int, can
         raise BusBudgetError(f"the rig's buses {names} share this run's {channels} CAN channel"
                              f"{'s' * (channels > 1)}: {load.percent:.1f} % loaded at {rate_hz:g} Hz (worst-case "
                              f"stuffing), over the {budget_pct:g} % budget. Fix: a lower rate (--rate "
-                             f"{int(load.max_rate_hz(budget_pct))} or less) until each bus has a CAN channel of its "
-                             "own (issue 27, part 2)")
+                             f"{int(load.max_rate_hz(budget_pct))} or less): this version runs all buses of a rig over "
+                             "one CAN channel")
 
 
 def routes(loads: Sequence[BusLoad], rig: Rig) -> list[tuple[int, ...]]:
