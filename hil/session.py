@@ -76,6 +76,16 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0, time_scale: 
     `time_scale`: the start-up waits (NMT states, SDO answers) and the drives' watchdog that many times
     longer (a slow machine). `strokes_mm`: per leg (lowest, highest) reading, the drives' position limits.
     """
+    # retries=0: the campaign retries a failed measurement itself (CampaignConfig.cmm_tries)
+    with open_legs(endpoints, time_scale, strokes_mm) as (bus, legs), \
+            open_cmm(endpoints.cmm_port, cmm_timeout_s, 0, endpoints.ipp) as cmm:
+        yield bus, legs, cmm
+
+
+@contextlib.contextmanager
+def open_legs(endpoints: Endpoints, time_scale: float = 1.0, strokes_mm: Sequence[tuple[float, float]] | None = None,
+              ) -> Iterator[tuple[can.BusABC, LegNetwork]]:
+    """Open the bus and start the leg network (nodes OPERATIONAL), without a CMM (open_hardware has one)."""
     rig = load_rig(endpoints.rig) if endpoints.rig else None  # a bad rig or device file: before the bus opens
     # Same wire protocol and arguments; python-can's own slcan reader costs ~0.3 ms of CPU per SYNC.
     interface = FAST_INTERFACES.get(endpoints.can_interface, endpoints.can_interface)
@@ -91,8 +101,7 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0, time_scale: 
                            "adapter and its driver") from error
     enlarge_receive_buffer(bus)  # SocketCAN: frames wait through a host pause instead of being dropped
     try:
-        # retries=0: the campaign retries a failed measurement itself (CampaignConfig.cmm_tries)
-        with LegNetwork(bus, rig=rig) as legs, open_cmm(endpoints.cmm_port, cmm_timeout_s, 0, endpoints.ipp) as cmm:
+        with LegNetwork(bus, rig=rig) as legs:
             # PDO layouts are configured and checked by SDO before any PDO flows (docs/can-protocol.md,
             # "Bringing your own devices"): a mismatch stops here with one line per object.
             legs.record_startup()  # the start-up's frames go to the log with the first cycle's
@@ -109,7 +118,7 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0, time_scale: 
             legs.start_heartbeat(CONTROLLER_HEARTBEAT_S)
             legs.reset_watchdog_faults()  # left by a previous session's end: its heartbeat stopped
             legs.configure_drive_watchdog(min(round(DRIVE_WATCHDOG_MS * time_scale), 0xFFFF))
-            yield bus, legs, cmm
+            yield bus, legs
     finally:
         try:
             bus.shutdown()

@@ -15,9 +15,10 @@ import can
 from calibration.errors import CalibrationError
 from drivers.errors import DriverError
 from hil.campaign import CampaignError
-from hil.cli import accuracy, calibrate, cmm, demo, export, ik_fk, poses, run, sim, study
+from hil.cli import accuracy, calibrate, cmm, demo, export, follow, ik_fk, poses, run, sim, study
 from hil.cli.options import join_negative_values, value_options
 from hil.cli.outputs import OutputError
+from hil.follow import FollowError
 from hil.log import CanExportError
 from hil.log.format import LogFormatError
 from hil.loop import ControllerError
@@ -25,10 +26,10 @@ from hil.session import SessionError
 from hil.view import LiveViewError
 from kinematics import KinematicsError
 
-COMMAND_MODULES = (ik_fk, sim, run, cmm, calibrate, accuracy, export, poses, study, demo)
+COMMAND_MODULES = (ik_fk, sim, run, follow, cmm, calibrate, accuracy, export, poses, study, demo)
 # The errors a user can cause (a file, a device, a setting): one line with the fix. Anything else is a bug.
 EXPECTED_ERRORS = (KinematicsError, CalibrationError, DriverError, LogFormatError, SessionError, CampaignError,
-                   ControllerError, OutputError, CanExportError, LiveViewError, can.CanError, OSError, ValueError)
+                   ControllerError, OutputError, CanExportError, FollowError, LiveViewError, can.CanError, OSError, ValueError)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.canopen import protocol as cp
 from drivers.cmm import IppSettings
 from kinematics import default_geometry_path
 
@@ -91,6 +92,20 @@ def join_negative_values(argv: Sequence[str], options: set[str]) -> list[str]:
             out.append(items[i])
             i += 1
     return out
+
+
+def add_can(group: Any) -> None:
+    """The CAN side of the platform: python-can interface, channel and bit rate, and the rig file."""
+    group.add_argument("--can-interface", help="python-can interface (slcan, socketcan, pcan, kvaser, ...)")
+    group.add_argument("--can-channel", help="python-can channel (/dev/ttyACM0, can0, ...)")
+    group.add_argument("--can-bitrate", type=int, default=cp.BITRATE, help="CAN bit rate (default 1000000)")
+
+
+def add_rig(group: Any) -> None:
+    """--rig: the devices on the bus (node ids, device files); with --sim the simulator impersonates them."""
+    group.add_argument("--rig", help="rig file: each leg's encoder and drive node id and device file (EDS/DCF), "
+                                     "checked at start-up; with --sim the simulator impersonates those devices "
+                                     "(default: our own legs)")
 
 
 def add_ipp(parser: argparse.ArgumentParser) -> None:

@@ -22,15 +22,16 @@ from typing import Any
 import numpy as np
 
 from calibration.accuracy import accuracy_summary, predict_accuracy
-from drivers.canopen import protocol as cp
 from drivers.cmm import is_ipp, read_balls_file
 from hil.campaign import CampaignConfig
 from hil.cli.options import (
+    add_can,
     add_force,
     add_geometry,
     add_ipp,
     add_live,
     add_progress,
+    add_rig,
     ipp_settings,
     six_numbers,
 )
@@ -58,9 +59,7 @@ def add_subparser(subparsers: Any) -> None:
     target.add_argument("--sim", action="store_true", help="the embedded simulator in its own process (slcan-pty)")
     target.add_argument("--sim-seed", type=int, default=0, help="seed of the simulator's true geometry")
     target.add_argument("--sim-truth", help="with --sim: write the simulator's true geometry here (evaluation only)")
-    target.add_argument("--can-interface", help="python-can interface (slcan, socketcan, pcan, kvaser, ...)")
-    target.add_argument("--can-channel", help="python-can channel (/dev/ttyACM0, can0, ...)")
-    target.add_argument("--can-bitrate", type=int, default=cp.BITRATE, help="CAN bit rate (default 1000000)")
+    add_can(target)
     target.add_argument("--cmm", help="CMM port or pyserial URL (/dev/ttyUSB0, socket://host:port, spy://...), or "
                                       "an I++ DME server: ipp://HOST:PORT (?log=WIRE.txt writes the wire transcript)")
     target.add_argument("--sim-cmm", choices=CMM_KINDS, default="serial",
@@ -69,9 +68,7 @@ def add_subparser(subparsers: Any) -> None:
                         help="I++ CMM: where the base is, roughly (a few mm): the base frame in the CMM frame in mm "
                              "and degrees, or a balls file of the base balls' rough CMM-frame centres (ids B1..); "
                              "with --sim the simulator's own rough guess is the default")
-    target.add_argument("--rig", help="rig file: each leg's encoder and drive node id and device file (EDS/DCF), "
-                                      "checked at start-up; with --sim the simulator impersonates those devices "
-                                      "(default: our own legs)")
+    add_rig(target)
     parser.add_argument("--rate", type=float, default=500.0, help="loop rate in Hz (default 500, up to 1000)")
     parser.add_argument("--speed", type=float, default=1.0, metavar="FRACTION",
                         help="moves at this fraction of the motion limits (velocities; accelerations by its square), "

@@ -44,6 +44,8 @@ TOPIC_SAMPLES = "/calibration/sample"
 TOPIC_EVENTS = "/events"
 TOPIC_STATE = "/controller/state"
 TOPIC_SCENE = "/scene"
+TOPIC_FOLLOW = "/follow/cycle"
+TOPIC_FOLLOW_STREAM = "/follow/stream"
 
 LOG_DEBUG, LOG_INFO, LOG_WARNING, LOG_ERROR, LOG_FATAL = 1, 2, 3, 4, 5
 
@@ -136,6 +138,18 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                                                   "description": "6x6 row-major, mm and rad"},
         "fit_rms_mm": {"type": "number"}, "commanded_mm_deg": _NUMBERS6,
         "balls_base_mm": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}}}),
+    "stewart.FollowCycle": _object("stewart.FollowCycle", {
+        "t_ns": {"type": "integer", "description": "cycle deadline"},
+        "sequence": {"type": "integer", "description": "of the sample followed; -1 before the first"},
+        "mode": {"type": "string", "enum": ["WAITING", "FOLLOWING", "BRAKING", "HELD"]},
+        "streamed_mm_deg": {"type": ["array", "null"], "items": {"type": "number"},
+                            "description": "the pose aimed at: the sample (extrapolated with --predict)"},
+        "limited_mm_deg": _NUMBERS6, "measured_mm_deg": {"type": ["array", "null"], "items": {"type": "number"}},
+        "error_mm_deg": {"type": ["array", "null"], "items": {"type": "number"},
+                         "description": "tracking error: streamed - measured"},
+        "latency_ns": {"type": "integer", "description": "arrival to set-point sent of a sample followed for "
+                                                         "the first time this cycle; -1 otherwise"},
+        "refused": {"type": "string", "description": "why this cycle's new sample was refused, or empty"}}),
 }
 
 TOPIC_SCHEMAS: dict[str, str] = {
@@ -147,6 +161,7 @@ TOPIC_SCHEMAS: dict[str, str] = {
     TOPIC_CMM_POSE: "foxglove.PoseInFrame",
     TOPIC_SAMPLES: "stewart.CalibrationSample", TOPIC_EVENTS: "foxglove.Log",
     TOPIC_STATE: "stewart.ControllerState", TOPIC_SCENE: "foxglove.SceneUpdate",
+    TOPIC_FOLLOW: "stewart.FollowCycle", TOPIC_FOLLOW_STREAM: "foxglove.PoseInFrame",
 }
 
 # Metadata record names.

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import deque
 
 import numpy as np
@@ -25,6 +26,7 @@ from hil.loop.states import (
     Readings,
     State,
 )
+from hil.loop.streaming import FollowStep, StreamFollower
 from hil.loop.supervisor import Supervisor
 from hil.loop.trajectory import PoseMove, plan_move
 from kinematics import Geometry, Pose, pose_to_display
@@ -66,6 +68,9 @@ class StateMachine:
         self._last_deadline_ns = 0
         self._resync_cycle: int | None = None  # after a host stall: hold (or brake), then re-plan (hil.loop.cycle)
         self._host_fault = False  # the latched fault is the host's timing, not a device's
+        self._follower: StreamFollower | None = None  # a stream to follow (hil.loop.streaming), once attached
+        self._following = False  # whether it gives the set-points now (state MOVING)
+        self.follow_step: FollowStep | None = None  # what the last cycle of following did
 
     # --- what the commands and the waits read ------------------------------------------------------------
 
@@ -158,6 +163,21 @@ class StateMachine:
                                           f"in {move.duration:.2f} s")
         return move
 
+    def follow(self, follower: StreamFollower) -> None:
+        """ENABLED or HOLDING → MOVING, the set-point following `follower`'s stream from the commanded pose."""
+        with self.lock:
+            if self._state not in (State.ENABLED, State.HOLDING):
+                raise ControllerError(f"follow() needs ENABLED or HOLDING, not {self._state.value}")
+            follower.start(self._commanded, time.monotonic_ns())
+            self._follower, self._following = follower, True
+            self._settled_since_ns = None
+            self._set_state(State.MOVING, "following the stream")
+
+    @property
+    def following(self) -> bool:
+        """Whether the set-points follow a stream now."""
+        return self._following
+
     def begin_average(self, max_cycles: int = 100_000) -> None:
         """Start collecting the fresh readings of every cycle (at most `max_cycles`) while holding."""
         with self.lock:
@@ -188,6 +208,7 @@ class StateMachine:
                     self._stop_fault, self._fault_reason = True, reason
                 return
             self._move = None
+            self._following = False
             self._setpoints = None
             self._resync_cycle = None
             if self._measured is not None:

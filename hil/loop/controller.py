@@ -23,6 +23,7 @@ from hil.loop.states import (
     Readings,
     State,
 )
+from hil.loop.streaming import StreamFollower
 from hil.loop.trajectory import PoseMove
 from kinematics import Geometry, Pose
 
@@ -124,6 +125,21 @@ class Controller:
     def move_to(self, target: Pose) -> PoseMove:
         """Start a move to `target` (mm, rad); LimitError (nothing sent) if it is unreachable."""
         return self.core.move_to(target)
+
+    def follow(self, follower: StreamFollower) -> None:
+        """ENABLED or HOLDING → MOVING: the set-points follow the stream of `follower` (hil.loop.streaming)."""
+        self.core.follow(follower)
+
+    @property
+    def following(self) -> bool:
+        """Whether the set-points follow a stream now."""
+        return self.core.following
+
+    @property
+    def follow_target(self) -> Pose | None:
+        """The pose the last cycle of following aimed at (mm, rad), or None."""
+        step = self.core.follow_step
+        return None if step is None or step.target is None else step.target.copy()
 
     def wait_settled(self, timeout_s: float) -> int:
         """Wait until the move is done and the legs settled for the dwell time; ControllerError on fault/timeout.

@@ -10,6 +10,7 @@ clock), the commands from any.
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -65,6 +66,8 @@ class CycleController(StateMachine):
             self._timing(now_ns, late_ns)
             self._update(now_ns)
             self._stall_ended()
+            if self._follower is not None:  # feedback every cycle, whatever the state
+                self._follower.cycle_end(self._cycle, now_ns, self._measured, self._state.value, self._following)
         except Exception as error:  # never let the loop die
             self._cycle_failed(error)
         self._last_deadline_ns = now_ns
@@ -246,6 +249,8 @@ class CycleController(StateMachine):
         braking = isinstance(self._move, BrakingMove)  # a brake is followed to its stop, and held there
         if self._resync_cycle is not None and not braking:  # after a stall the drives keep the set-point they hold
             held = self._setpoints  # read once: a command on another thread may clear it meanwhile
+            if self._following and self._follower is not None:  # at rest at the held pose, then following again
+                self._follower.halt(self._commanded, deadline_ns)
             if held is not None:
                 self.legs.send_setpoints(held)
                 self._setpoint_deadline_ns = deadline_ns
@@ -260,7 +265,11 @@ class CycleController(StateMachine):
                 self._commanded = move.pose_at(elapsed)
                 if elapsed >= move.duration and not isinstance(move, BrakingMove):  # a brake's stop: still MOVING
                     self._move = None
+            elif self._following and self._follower is not None:
+                followed = self._follower.step(deadline_ns)
+                self.follow_step, self._commanded = followed, followed.setpoint
             commanded = self._commanded
+            follower = self._follower if self._following else None
         setpoints, inside = readings_for_pose(self.geometry, commanded)
         if not inside:
             self.stop(f"set-point outside the stroke at {pose_to_display(commanded).round(3).tolist()}; not sent")
@@ -275,9 +284,14 @@ class CycleController(StateMachine):
                           "not sent")
                 return
         self.legs.send_setpoints(setpoints)
+        if follower is not None:
+            follower.sent(time.monotonic_ns())
         self._setpoints = setpoints
         self._setpoint_deadline_ns = deadline_ns
         self.recorder.setpoints(deadline_ns, setpoints, commanded)
+        if follower is not None and self.follow_step is not None:
+            latency = follower.stats.latency_ns[-1] if follower.latency_taken else -1
+            self.recorder.follow(deadline_ns, self.follow_step, self._measured, latency)
         if move is not None and self._move is None:
             self._set_state(State.HOLDING, "move done", only_from=(State.MOVING,))
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from hil.log import format as fmt
 from hil.loop.states import Logger, Readings
-from kinematics import Pose
+from kinematics import Pose, pose_to_display
 
 Frame = tuple[int, int, bytes]  # (time.monotonic_ns(), CAN id, data)
 
@@ -74,6 +74,26 @@ class Recorder:
         now = time.time_ns()
         log.log(fmt.TOPIC_SETPOINTS, {"t_ns": deadline_ns, "setpoints_mm": setpoints.tolist()}, now)
         log.log(fmt.TOPIC_POSE_SETPOINT, fmt.pose_in_frame(commanded, now), now)
+
+    def follow(self, deadline_ns: int, step: Any, measured: Pose | None, latency_ns: int) -> None:
+        """One cycle of following (hil.loop.streaming.FollowStep): streamed, limited and measured poses, the
+        tracking error (streamed - measured) and, for a sample followed for the first time, its latency."""
+        log = self.log
+        if log is None:
+            return
+        now = time.time_ns()
+        target = step.target
+        shown = None if target is None else pose_to_display(target)
+        message = {"t_ns": deadline_ns, "sequence": step.sequence, "mode": step.mode,
+                   "streamed_mm_deg": None if shown is None else shown.tolist(),
+                   "limited_mm_deg": pose_to_display(step.setpoint).tolist(),
+                   "measured_mm_deg": None if measured is None else pose_to_display(measured).tolist(),
+                   "error_mm_deg": None if shown is None or measured is None
+                   else (shown - pose_to_display(measured)).tolist(),
+                   "latency_ns": latency_ns, "refused": step.refused}
+        log.log(fmt.TOPIC_FOLLOW, message, now)
+        if target is not None:
+            log.log(fmt.TOPIC_FOLLOW_STREAM, fmt.pose_in_frame(target, now), now)
 
     def cycle(self, deadline_ns: int, index: int, lateness_ns: int, work_ns: int, overruns_in_a_row: int) -> None:
         """End of a cycle: the frames since the last one (one message per direction) and the cycle's timing."""

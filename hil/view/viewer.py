@@ -182,11 +182,13 @@ class LogFanout:
 
 
 class ScenePublisher:
-    """A thread that logs the rig's scene and the commanded frame at `rate_hz`, from the controller's state."""
+    """A thread that logs the rig's scene and the commanded frame at `rate_hz`, from the controller's state;
+    `ghost` gives the pose of the ghost platform instead of the commanded one (the streamed pose, when following)."""
 
     def __init__(self, log: LogFanout, geometry: Geometry, controller: Any, drive_states: Callable[[], list[Any]],
-                 rate_hz: float = SCENE_RATE_HZ) -> None:
+                 rate_hz: float = SCENE_RATE_HZ, ghost: Callable[[], Any] | None = None) -> None:
         self.log, self.controller = log, controller
+        self.ghost = ghost or (lambda: controller.commanded_pose)  # the ghost platform: the commanded pose
         self.encoder = SceneEncoder(geometry)
         self.drive_states = drive_states
         self.period_s = 1.0 / rate_hz
@@ -205,7 +207,7 @@ class ScenePublisher:
     def snapshot(self) -> RigSnapshot:
         """What the scene shows now."""
         states = [getattr(s, "name", None) for s in self.drive_states()]
-        commanded = self.controller.commanded_pose
+        commanded = self.ghost()
         return RigSnapshot(time.time_ns(), self.controller.measured_pose,
                            None if commanded is None else np.asarray(commanded), states, self.log.balls_base_mm,
                            self.log.sample_readings_mm, self.log.probe_points_mm)
