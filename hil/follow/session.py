@@ -21,7 +21,7 @@ from hil.follow.trajectory_file import FileSource
 from hil.follow.udp import FeedbackSender, UdpStream
 from hil.log import ProcessLogWriter, software_version
 from hil.log import format as fmt
-from hil.loop import STATE_CODES, Controller, ControllerConfig, ControllerError, StreamFollower
+from hil.loop import STATE_CODES, Controller, ControllerConfig, ControllerError, StreamFollower, refusal
 from hil.run import stop_on_signals
 from hil.session import Endpoints, open_legs
 from hil.view import SCENE_RATE_HZ, LiveView, LogFanout, ScenePublisher
@@ -98,10 +98,12 @@ def run_follow(endpoints: Endpoints, geometry: Geometry, settings: FollowSetting
     feedback = FeedbackSender(settings.feedback) if settings.feedback is not None else None
     with ProcessLogWriter(output, metadata=metadata) as writer, contextlib.ExitStack() as stack:
         log = LogFanout(writer, live)
-        stream = UdpStream(settings.sock, log) if settings.sock is not None else None
+        limits = config.limits
+        stream = (UdpStream(settings.sock, log, lambda pose: refusal(geometry, limits, pose))
+                  if settings.sock is not None else None)
         source = stream if stream is not None else file_source
         assert source is not None, "give a socket or a trajectory"
-        follower = StreamFollower(geometry, config.limits, source, config.rate_hz, settings.stream_timeout_s,
+        follower = StreamFollower(geometry, limits, source, config.rate_hz, settings.stream_timeout_s,
                                   settings.predict_s, feedback)
         if feedback is not None:
             stack.callback(feedback.close)
@@ -145,7 +147,9 @@ def run_follow(endpoints: Endpoints, geometry: Geometry, settings: FollowSetting
         report.followed, report.outside, report.stream_losses = stats.followed, stats.outside, stats.stream_losses
         report.latency_ms = [n / 1e6 for n in stats.latency_ns]
         if stream is not None:
-            report.received, report.bad, report.late = stream.counts.received, stream.counts.bad, stream.counts.late
+            counts = stream.counts
+            report.received, report.bad, report.late = counts.received, counts.bad, counts.late
+            report.outside += counts.outside
         else:
             report.received = stats.followed + stats.outside
         report.feedback_sent = feedback.sent if feedback is not None else 0

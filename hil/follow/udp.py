@@ -1,8 +1,9 @@
 """The UDP side of following: a receiver thread that keeps the newest sample, and the feedback sender.
 
-The receiver decodes each datagram on its own thread, counts what is bad (size, magic, a value not finite) and
-what is late (a sequence not after the newest: out of order or repeated), and keeps only the newest good
-sample, converted to mm and rad, as one reference that the cycle reads without a lock (hil.loop.streaming).
+The receiver decodes each datagram on its own thread, counts what is bad (size, magic, a value not finite),
+what is late (a sequence not after the newest: out of order or repeated) and what is outside the workspace or
+the stroke (every such sample, with `check`), and keeps only the newest sample, converted to mm and rad, as one
+reference that the cycle reads without a lock (hil.loop.streaming); a refused one is marked so.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import math
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -58,18 +60,19 @@ def bind_udp(host: str, port: int, what: str) -> socket.socket:
 
 @dataclass
 class StreamCounts:
-    """What the receiver saw: datagrams received, bad ones, late (out of order or repeated) ones."""
+    """What the receiver saw: datagrams received, bad ones, late (out of order or repeated) ones, refused ones."""
 
     received: int = 0
     bad: int = 0
     late: int = 0
+    outside: int = 0  # good samples outside the workspace or the stroke (with a check)
 
 
 class UdpStream:
     """Receives samples on `sock` in a thread; `newest()` is the newest good sample (a SampleSource)."""
 
-    def __init__(self, sock: socket.socket, log: Any = None) -> None:
-        self.sock, self.log = sock, log
+    def __init__(self, sock: socket.socket, log: Any = None, check: Callable[[Pose], str] | None = None) -> None:
+        self.sock, self.log, self.check = sock, log, check
         self.counts = StreamCounts()
         self._newest: StreamSample | None = None
         self._last_sequence: int | None = None
@@ -111,7 +114,13 @@ class UdpStream:
             return
         self._last_sequence = sample.sequence
         pose: Pose = pose_from_display(np.array(sample.pose_mm_deg, dtype=np.float64))
-        self._newest = StreamSample(sample.sequence, sample.sender_time_s, pose, arrival_ns)
+        refused = self.check(pose) if self.check is not None else ""
+        if refused:
+            counts.outside += 1
+            self._event(f"sample {sample.sequence} refused, held at the last reachable pose: {refused}",
+                        counts.outside)
+        self._newest = StreamSample(sample.sequence, sample.sender_time_s, pose, arrival_ns, self.check is not None,
+                                    refused)
 
     def _event(self, text: str, count: int) -> None:
         if self.log is None or count > LOGGED_BAD:

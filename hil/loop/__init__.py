@@ -4,10 +4,10 @@ supervisor, the states, the trajectory, the streamed set-point (streaming) and t
 
 from hil.loop.controller import Controller
 from hil.loop.states import ControllerConfig, ControllerError, Logger, State
-from hil.loop.streaming import STATE_CODES, FollowStats, SampleSource, StreamFollower, StreamSample
+from hil.loop.streaming import STATE_CODES, FollowStats, SampleSource, StreamFollower, StreamSample, refusal
 from hil.loop.trajectory import MotionLimits, check_target
 
 __all__ = [
     "STATE_CODES", "Controller", "ControllerConfig", "ControllerError", "FollowStats", "Logger", "MotionLimits",
-    "SampleSource", "State", "StreamFollower", "StreamSample", "check_target",
+    "SampleSource", "State", "StreamFollower", "StreamSample", "check_target", "refusal",
 ]

@@ -39,10 +39,13 @@ class StreamSample:
     sender_time_s: float
     pose: Pose
     arrival_ns: int
+    checked: bool = False  # the source checked it (and counted it when refused): `refused` says the outcome
+    refused: str = ""  # why it is not reachable ("" when it is)
 
 
 class SampleSource(Protocol):
-    """What the follower reads every cycle: the newest sample so far (a plain read, no lock, never blocks)."""
+    """What the follower reads every cycle: the newest sample so far (a plain read, no lock, never blocks); a
+    source that checks each sample itself (hil.follow.UdpStream: every one, not only the newest) marks it."""
 
     def newest(self) -> StreamSample | None: ...
 
@@ -52,7 +55,7 @@ class FollowStats:
     """Counts of the follower (the source counts what it received, bad and late datagrams)."""
 
     followed: int = 0  # samples taken as the target
-    outside: int = 0  # samples refused: outside the workspace or the stroke
+    outside: int = 0  # samples it refused itself (outside the workspace or the stroke; a source may count its own)
     stream_losses: int = 0  # watchdog brakes
     latency_ns: list[int] = field(default_factory=list)  # per followed sample: arrival to set-point sent
 
@@ -132,27 +135,17 @@ class StreamFollower:
 
     def reachable(self, pose: Pose) -> str:
         """'' when `pose` (mm, rad) lies in the workspace and its legs within the stroke (with margin), else why."""
-        try:
-            check_target(self.geometry, pose)
-        except LimitError as error:
-            return str(error)
-        legs = readings_for_pose(self.geometry, pose)[0]
-        bad = np.flatnonzero((legs < self._lo) | (legs > self._hi))
-        if len(bad):
-            leg = int(bad[0])
-            return (f"leg {leg + 1} at {legs[leg]:.2f} mm, outside its stroke [{self._lo[leg]:g}, "
-                    f"{self._hi[leg]:g}] (with margin)")
-        return ""
+        return refusal(self.geometry, self.limits, pose)
 
     def step(self, now_ns: int) -> FollowStep:
         """This cycle's set-point (mm, rad) at cycle time `now_ns`: take the newest sample, limit, return."""
         dt = min(max((now_ns - self._last_ns) / 1e9, 0.2 * self.period_s), 5 * self.period_s) if self._last_ns \
             else self.period_s
-        self._last_ns = now_ns
+        previous_ns, self._last_ns = self._last_ns or now_ns - round(dt * 1e9), now_ns
         refused = "" if self._finishing else self._take(self.source.newest(), now_ns)
         lost = now_ns - self._fresh_ns > self.timeout_ns or self._finishing
         if self.mode in (FOLLOWING, WAITING) and lost and self._target is not None:
-            self._begin_brake(now_ns)
+            self._begin_brake(previous_ns)  # from the last set-point, at its time
         target: Pose | None = None
         if self.mode in (BRAKING, HELD):
             target = self._braked(now_ns)
@@ -184,9 +177,9 @@ class StreamFollower:
             return ""
         self._sequence = sample.sequence
         self._fresh_ns = now_ns
-        why = self.reachable(sample.pose)
+        why = sample.refused if sample.checked else self.reachable(sample.pose)
         if why:
-            self.stats.outside += 1
+            self.stats.outside += not sample.checked
             self.last_refused = why
             if self._target is not None:
                 self._target_velocity = np.zeros(6)  # held at the last reachable pose
@@ -216,13 +209,14 @@ class StreamFollower:
         predicted = target + self._target_velocity * ahead
         return predicted if not self.reachable(predicted) else target
 
-    def _begin_brake(self, now_ns: int) -> None:
-        """Stream lost: to rest on the path at the axes' deceleration, all of them in proportion."""
+    def _begin_brake(self, since_ns: int) -> None:
+        """Stream lost: from the last set-point (made at `since_ns`) to rest on its path, every axis slowing in
+        proportion, the one with the least room at its own deceleration."""
         self.stats.stream_losses += not self._finishing
         velocity = self._velocity.copy()
         duration = float(np.max(np.abs(velocity) / self.limits.acceleration))
-        self._brake = (self._pose.copy(), velocity, now_ns, duration)
-        self._set_mode(BRAKING, now_ns)
+        self._brake = (self._pose.copy(), velocity, since_ns, duration)
+        self._set_mode(BRAKING, since_ns)
         self._target_velocity = np.zeros(6)
 
     def _braked(self, now_ns: int) -> Pose:
@@ -279,6 +273,22 @@ class StreamFollower:
         fastest = float(np.max(np.abs(legs_kept)))  # no step keeps both: slow down to the leg rate at least
         scaled: Vector6 = velocity * min(1.0, top / fastest) if fastest > 0 else velocity
         return scaled
+
+
+def refusal(geometry: Geometry, limits: MotionLimits, pose: Pose) -> str:
+    """'' when `pose` (mm, rad) lies in the workspace and its legs within the stroke (with the limits' margin),
+    else why not."""
+    try:
+        check_target(geometry, pose)
+    except LimitError as error:
+        return str(error)
+    legs = readings_for_pose(geometry, pose)[0]
+    lo, hi = geometry.stroke[:, 0] + limits.stroke_margin, geometry.stroke[:, 1] - limits.stroke_margin
+    bad = np.flatnonzero((legs < lo) | (legs > hi))
+    if len(bad):
+        leg = int(bad[0])
+        return f"leg {leg + 1} at {legs[leg]:.2f} mm, outside its stroke [{lo[leg]:g}, {hi[leg]:g}] (with margin)"
+    return ""
 
 
 def _within(leg_velocity: Vector6, previous: Vector6, top: float, change: float) -> bool:

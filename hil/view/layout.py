@@ -1,4 +1,5 @@
-"""The Foxglove layout for a run: the rig in 3D, leg readings against set-points, loop lateness, state and events.
+"""The Foxglove layout for a run: the rig in 3D, leg readings against set-points, loop lateness, the tracking error
+of `stewart follow`, state and events.
 
 The panels are built with foxglove-sdk's layout API (so their settings use the app's own keys) and written in
 the file format the app's "Import from file..." takes (`configById` and a split tree, like the example layouts
@@ -38,11 +39,22 @@ def _timing_plot() -> fl.PlotPanel:
                                                                           y_axis_label="ns"))
 
 
+def _tracking_plot() -> fl.PlotPanel:
+    """`stewart follow`: the tracking error, streamed - measured pose, per axis (mm and degrees)."""
+    axes = ("x, mm", "y, mm", "z, mm", "roll, deg", "pitch, deg", "yaw, deg")
+    series = [fl.PlotSeries(value=f"{fmt.TOPIC_FOLLOW}.error_mm_deg[{k}]", label=axis, color=colour, enabled=True,
+                            timestamp_method="receiveTime") for k, (axis, colour) in enumerate(zip(axes, LEG_COLOURS,
+                                                                                                  strict=True))]
+    return fl.PlotPanel(title="follow: tracking error, streamed - measured (mm, deg)",
+                        config=fl.PlotConfig(paths=series, show_legend=True, y_axis_label="mm, deg"))
+
+
 def _scene() -> fl.ThreeDeePanel:
     topics: dict[str, fl.BaseRendererTopicSettings] = {
         fmt.TOPIC_SCENE: fl.BaseRendererSceneUpdateTopicSettings(visible=True),
         fmt.TOPIC_POSE: fl.BaseRendererPoseTopicSettings(visible=True),
         fmt.TOPIC_POSE_SETPOINT: fl.BaseRendererPoseTopicSettings(visible=False),
+        fmt.TOPIC_FOLLOW_STREAM: fl.BaseRendererPoseTopicSettings(visible=True),
     }
     return fl.ThreeDeePanel(title="the rig (frame base, metres)",
                             config=fl.ThreeDeeConfig(fixed_frame=fmt.BASE_FRAME, follow_tf=fmt.BASE_FRAME,
@@ -50,10 +62,11 @@ def _scene() -> fl.ThreeDeePanel:
 
 
 def foxglove_layout() -> fl.Layout:
-    """The layout: 3D on the left; legs, timing, controller state and events on the right."""
+    """The layout: 3D on the left; legs, timing, tracking error (follow), controller state and events on the right."""
     right = fl.SplitContainer(direction="column", items=[
         fl.SplitItem(proportion=2, content=_legs_plot()),
         fl.SplitItem(proportion=1, content=_timing_plot()),
+        fl.SplitItem(proportion=1, content=_tracking_plot()),
         fl.SplitItem(proportion=1, content=fl.StateTransitionsPanel(
             title="controller state", config=fl.StateTransitionsConfig(
                 paths=[fl.StateTransitionsSeries(value=f"{fmt.TOPIC_STATE}.state", label="state")]))),

@@ -5,7 +5,7 @@ Drawn from the geometry in use (a calibrated geometry draws the calibrated rig):
 - six legs from base joint to platform joint, coloured by CiA 408 drive state (ACTIVE, HOLD, a FAULT_* state, INIT or DISABLED, at a stroke limit);
 - the tooling balls of the last CMM sample: measured, and predicted by the geometry from that sample's leg
   readings (FK), side by side; their gap is the geometry's error at that pose;
-- the commanded pose as a translucent ghost platform;
+- the commanded pose as a translucent ghost platform (in `stewart follow`, the streamed pose);
 - when the geometry carries a covariance (a calibrated geometry), the predicted 1σ pose error at the current
   pose as a label on the platform (`calibration.accuracy`), or "outside" where it would be extrapolated.
 """

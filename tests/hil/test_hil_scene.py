@@ -114,7 +114,7 @@ def test_the_shipped_layout_is_the_generated_one_and_names_only_logged_fields() 
     document = json.loads(shipped)
     assert {k.split("!")[0] for k in document["configById"]} == {"3D", "Plot", "StateTransitions", "RosOut"}
     paths = [p["value"] for c in document["configById"].values() for p in c.get("paths", [])]
-    assert len(paths) == 12 + 2 + 1
+    assert len(paths) == 12 + 2 + 6 + 1
     for path in paths:
         topic, _, field = path.partition(".")
         schema = fmt.SCHEMAS[fmt.TOPIC_SCHEMAS[topic]]
