@@ -73,6 +73,7 @@ SLOW_TESTS = (
     "tests/cmm/test_cmm_cli.py::test_stewart_sim_cmm_ipp_serves_the_hidden_truth_to_stewart_cmm_measure",
     "tests/cmm/test_ipp_campaign.py::",
     "tests/calibration/test_design_accuracy.py::test_poses_criterion_on_the_command_line",
+    "tests/follow/test_follow_cli.py::",
 )
 RIG_MODULES = ("tests/sim/test_sim_hardware.py", "tests/hil/test_hil_cycle.py", "tests/hil/test_hil_controller.py",
                "tests/hil/test_hil_campaign.py", "tests/drivers/test_devices_campaign.py", "tests/sim/test_sim_cli.py",
