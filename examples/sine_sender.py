@@ -41,7 +41,7 @@ def main():
         back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         back.bind(args.listen)
         back.setblocking(False)
-    feedbacks, last = 0, None
+    feedbacks, last, first_cycle = 0, None, None
     start = time.monotonic()
     count = int(args.duration * args.rate)
     for sequence in range(count):
@@ -61,11 +61,16 @@ def main():
                 break
             if len(data) == FEEDBACK.size and data[:4] == b"STWM":
                 feedbacks, last = feedbacks + 1, FEEDBACK.unpack(data)
+                first_cycle = last[1] if first_cycle is None else first_cycle
         if back is not None and last is not None and sequence % int(args.rate) == 0:
             _, cycle, _, x, _, z, roll, _, _, state, followed = last
             print(f"t {t:5.1f} s  cycle {cycle}  state {state}  followed {followed}  measured x {x:8.3f} "
                   f"z {z:8.3f} mm  roll {roll:7.4f} deg")
-    print(f"sent {count} samples" + (f", {feedbacks} feedbacks received" if back is not None else ""))
+    text = f"sent {count} samples"
+    if back is not None and last is not None:
+        cycles = last[1] - first_cycle + 1
+        text += f"; {feedbacks} feedbacks received for {cycles} cycles ({100.0 * feedbacks / cycles:.1f} %)"
+    print(text)
 
 
 if __name__ == "__main__":

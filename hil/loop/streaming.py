@@ -211,7 +211,7 @@ class StreamFollower:
 
     def _begin_brake(self, since_ns: int) -> None:
         """Stream lost: from the last set-point (made at `since_ns`) to rest on its path, every axis slowing in
-        proportion, the one with the least room at its own deceleration."""
+        proportion, the one that takes longest to stop at its own deceleration."""
         self.stats.stream_losses += not self._finishing
         velocity = self._velocity.copy()
         duration = float(np.max(np.abs(velocity) / self.limits.acceleration))

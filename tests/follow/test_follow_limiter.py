@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil.loop import MotionLimits, StreamFollower, StreamSample
-from kinematics import load_geometry, readings_for_pose
+from kinematics import Geometry, load_geometry, readings_for_pose
 from tests.helpers import DEFAULT_GEOMETRY
 
 GEOMETRY = load_geometry(DEFAULT_GEOMETRY)
@@ -34,8 +34,9 @@ class Source:
         return self.sample
 
 
-def follower(source: Source, geometry=GEOMETRY, **options: float) -> StreamFollower:
-    out = StreamFollower(geometry, LIMITS, source, 500.0, **options)
+def follower(source: Source, geometry: Geometry = GEOMETRY, timeout_s: float = 0.05,
+             predict_s: float = 0.0) -> StreamFollower:
+    out = StreamFollower(geometry, LIMITS, source, 500.0, timeout_s, predict_s)
     out.start(HOME, 0)
     return out
 
