@@ -76,9 +76,12 @@ def open_hardware(endpoints: Endpoints, cmm_timeout_s: float = 5.0, time_scale: 
     `time_scale`: the start-up waits (NMT states, SDO answers) and the drives' watchdog that many times
     longer (a slow machine). `strokes_mm`: per leg (lowest, highest) reading, the drives' position limits.
     """
+    if endpoints.rig:
+        load_rig(endpoints.rig)  # a bad rig or device file first, as open_legs does
+    # The CMM before the bus: an unreachable one is said at once, not after the legs' start-up.
     # retries=0: the campaign retries a failed measurement itself (CampaignConfig.cmm_tries)
-    with open_legs(endpoints, time_scale, strokes_mm) as (bus, legs), \
-            open_cmm(endpoints.cmm_port, cmm_timeout_s, 0, endpoints.ipp) as cmm:
+    with open_cmm(endpoints.cmm_port, cmm_timeout_s, 0, endpoints.ipp) as cmm, \
+            open_legs(endpoints, time_scale, strokes_mm) as (bus, legs):
         yield bus, legs, cmm
 
 

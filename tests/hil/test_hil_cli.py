@@ -41,7 +41,7 @@ FOUR = [[0, 0, 1800, 0, 0, 0], [100, -50, 1750, 3, -2, 5], [-120, 80, 1880, -4, 
 def test_help_of_every_hil_command() -> None:
     top = stewart("--help")
     assert top.returncode == 0 and all(c in top.stdout for c in ("run", "demo", "export", "calibrate", "sim"))
-    for command in ("run", "demo", "export"):
+    for command in ("run", "follow", "demo", "export"):
         result = stewart(command, "--help")
         assert result.returncode == 0 and "usage: stewart " + command in result.stdout
 

@@ -140,6 +140,7 @@ def bad_inputs(tmp: Path, samples_csv: Path) -> dict[str, list[str]]:
     one = simulate_samples(GEOMETRY, random_poses(GEOMETRY, 1, rng), 0.005, rng)
     write_samples_csv(tmp / "one-pose.csv", SampleSet(np.repeat(one.readings, 100, 0), np.repeat(one.poses, 100, 0)))
     (tmp / "metres.csv").write_text("x,y,z,roll,pitch,yaw\n0,0,1.8,0,0,0\n")
+    (tmp / "back.csv").write_text("t_s,x_mm,y_mm,z_mm,roll_deg,pitch_deg,yaw_deg\n1,0,0,1800,0,0,0\n0,0,0,1800,0,0,0\n")
     (tmp / "balls.toml").write_text('[[ball]]\nid = "B1"\ncentre_mm = [0, 0, 0]\nradius_mm = 10\n')
     (tmp / "no-radius.toml").write_text('[[ball]]\nid = "B1"\ncentre_mm = [0, 0, 0]\n')
     out = str(tmp / "out.toml")
@@ -172,6 +173,9 @@ def bad_inputs(tmp: Path, samples_csv: Path) -> dict[str, list[str]]:
         "run, unreachable I++ CMM": ["run", "--can-interface", "virtual", "--can-channel", "nobody-here-ipp",
                                      "--cmm", "ipp://127.0.0.1:9", "--cmm-frame", "0,0,0,0,0,0", "-o",
                                      str(tmp / "r.mcap"), "--realtime", "0", "--no-progress"],
+        "follow, times going back": ["follow", "--sim", "--file", str(tmp / "back.csv"), "-o", str(tmp / "f.mcap")],
+        "follow, unreachable CAN": ["follow", "--can-interface", "no-such-interface", "--can-channel", "x",
+                                    "--udp", "127.0.0.1:0", "-o", str(tmp / "f.mcap"), "--realtime", "0"],
         "cmm measure, unreachable": ["cmm", "measure", "--cmm", "ipp://127.0.0.1:9", "--balls",
                                      str(tmp / "balls.toml"), "-o", str(tmp / "c.csv"), "--no-progress"],
         "cmm measure, a ball without radius": ["cmm", "measure", "--cmm", "ipp://127.0.0.1:9", "--balls",
