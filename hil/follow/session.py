@@ -110,6 +110,7 @@ def run_follow(endpoints: Endpoints, geometry: Geometry, settings: FollowSetting
         strokes = [(float(lo), float(hi)) for lo, hi in geometry.stroke]
         _bus, legs = stack.enter_context(open_legs(endpoints, time_scale, strokes))
         controller = Controller(legs, geometry, log, config)
+        controller.attach(follower)  # feedback from the first cycle on
 
         def on_signal(why: str) -> None:
             report.stopped_by = why

@@ -163,6 +163,11 @@ class StateMachine:
                                           f"in {move.duration:.2f} s")
         return move
 
+    def attach(self, follower: StreamFollower) -> None:
+        """Give the follower every cycle's end (its feedback) from now on, following or not."""
+        with self.lock:
+            self._follower = follower
+
     def follow(self, follower: StreamFollower) -> None:
         """ENABLED or HOLDING → MOVING, the set-point following `follower`'s stream from the commanded pose."""
         with self.lock:

@@ -126,6 +126,10 @@ class Controller:
         """Start a move to `target` (mm, rad); LimitError (nothing sent) if it is unreachable."""
         return self.core.move_to(target)
 
+    def attach(self, follower: StreamFollower) -> None:
+        """Let `follower` send its feedback every cycle from now on, before following too (state codes 0-5)."""
+        self.core.attach(follower)
+
     def follow(self, follower: StreamFollower) -> None:
         """ENABLED or HOLDING → MOVING: the set-points follow the stream of `follower` (hil.loop.streaming)."""
         self.core.follow(follower)

@@ -123,7 +123,7 @@ def test_a_streamed_sine_sweep_is_followed_fed_back_and_logged(tmp_path: Path) -
     assert summary, stdout
     received, followed, outside, bad, late = (int(summary.group(k)) for k in range(1, 6))
     assert (received, outside, bad, late) == (sent, OUTSIDE, 3, 1)
-    assert 0.9 * len(poses) < followed <= len(poses) - OUTSIDE
+    assert 0.5 * len(poses) < followed <= len(poses) - OUTSIDE  # two arriving within one cycle: the newest is taken
     assert float(summary.group(7)) <= 3 * 1e3 / RATE_HZ  # latency p99 within three cycles
     cycles = int(re.search(r"(\d+) cycles", stdout).group(1))  # type: ignore[union-attr]
     assert len(feedbacks) >= 0.95 * cycles
@@ -145,6 +145,7 @@ def test_a_streamed_sine_sweep_is_followed_fed_back_and_logged(tmp_path: Path) -
     after = np.flatnonzero((state == 16) & (sequence >= SINE_S * RATE_HZ))
     assert len(after) and after[0] > held[-1] and sequence[sequence != 0xFFFFFFFF].max() == max(poses)
     assert np.all(state[(sequence > BAD_AT + 5) & (sequence < OUTSIDE_AT)] == 16)  # bad datagrams: it went on
+    assert state[0] == 0 and {17, 16, 19} <= set(state.tolist())  # from the first cycle: IDLE, waiting, ...
 
     contents = fmt.read_log(log, [fmt.TOPIC_FOLLOW, fmt.TOPIC_EVENTS])
     assert contents.complete
