@@ -77,7 +77,8 @@ SLOW_TESTS = (
 )
 RIG_MODULES = ("tests/sim/test_sim_hardware.py", "tests/hil/test_hil_cycle.py", "tests/hil/test_hil_controller.py",
                "tests/hil/test_hil_campaign.py", "tests/drivers/test_devices_campaign.py", "tests/sim/test_sim_cli.py",
-               "tests/reliability/test_reliability_faults.py", "tests/reliability/test_reliability_resume.py")
+               "tests/reliability/test_reliability_faults.py", "tests/reliability/test_reliability_resume.py",
+               "tests/follow/test_follow_cycle.py")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
