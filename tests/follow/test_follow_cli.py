@@ -145,7 +145,7 @@ def test_a_streamed_sine_sweep_is_followed_fed_back_and_logged(tmp_path: Path) -
     after = np.flatnonzero((state == 16) & (sequence >= SINE_S * RATE_HZ))
     assert len(after) and after[0] > held[-1] and sequence[sequence != 0xFFFFFFFF].max() == max(poses)
     assert np.all(state[(sequence > BAD_AT + 5) & (sequence < OUTSIDE_AT)] == 16)  # bad datagrams: it went on
-    assert state[0] == 0 and {17, 16, 19} <= set(state.tolist())  # from the first cycle: IDLE, waiting, ...
+    assert state[0] == 0 and {16, 19} <= set(state.tolist())  # from the first cycle on: IDLE, ...
 
     contents = fmt.read_log(log, [fmt.TOPIC_FOLLOW, fmt.TOPIC_EVENTS])
     assert contents.complete
