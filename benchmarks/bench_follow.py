@@ -13,6 +13,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -45,16 +46,31 @@ def follow_sweep() -> dict[str, float]:
         share = re.search(r"\(([\d.]+) %\)", sender.stdout)
         rows = [m.payload for m in fmt.read_log(log, [fmt.TOPIC_FOLLOW]).topic(fmt.TOPIC_FOLLOW)
                 if m.payload["mode"] == "FOLLOWING" and m.payload["measured_mm_deg"]]
-    streamed = np.array([r["streamed_mm_deg"] for r in rows])[500:]
-    measured = np.array([r["measured_mm_deg"] for r in rows])[500:]
-    shifts = [np.sqrt(np.mean((measured[d:] - streamed[:len(streamed) - d]) ** 2, axis=0)) for d in range(40)]
-    best = int(np.argmin([rms[0] + rms[2] for rms in shifts]))
-    rms = shifts[best]
+    rms, best, stalls = tracking(rows)
     return {"follow_rms_position_mm": float(rms[:3].max()), "follow_rms_orientation_deg": float(rms[3:].max()),
-            "follow_latency_removed_cycles": float(best),
+            "follow_latency_removed_cycles": float(best), "follow_host_stalls": float(stalls),
             "follow_latency_p50_ms": float(summary.group(6)), "follow_latency_p99_ms": float(summary.group(7)),
             "follow_feedback_percent": float(share.group(1)) if share else float("nan"),
             "follow_received": float(summary.group(1)), "follow_followed": float(summary.group(2))}
+
+
+def tracking(rows: list[dict[str, Any]], period_ns: int = 2_000_000, settle_s: float = 0.5
+             ) -> tuple[np.ndarray, int, int]:
+    """RMS (mm, deg per axis) of measured - streamed with the best shift of whole cycles, that shift, and the host
+    stalls; pairs of cycles that a stall separates, and the `settle_s` after a stall or the start, left out."""
+    t = np.array([r["t_ns"] for r in rows], dtype=np.int64)
+    streamed = np.array([r["streamed_mm_deg"] for r in rows])
+    measured = np.array([r["measured_mm_deg"] for r in rows])
+    gaps = np.flatnonzero(np.diff(t) > 3 * period_ns)
+    since = np.maximum.accumulate(np.where(np.isin(np.arange(len(t)), gaps + 1), t, t[0]))  # last restart
+    steady = t - since >= settle_s * 1e9
+    results = []
+    for d in range(40):
+        pair = steady[d:] & (np.abs(t[d:] - t[:len(t) - d] - d * period_ns) < period_ns // 4)
+        error = measured[d:][pair] - streamed[:len(t) - d][pair]
+        results.append(np.sqrt(np.mean(error**2, axis=0)))
+    best = int(np.argmin([r[0] + r[2] for r in results]))
+    return results[best], best, len(gaps)
 
 
 BENCHMARKS = {"follow_sweep": follow_sweep}
