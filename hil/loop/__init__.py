@@ -1,5 +1,6 @@
 """The hot path only: the real-time loop (thread, timer), the cycle, the controller and its commands, the
-supervisor, the states, the trajectory, the streamed set-point (streaming) and the recorder. Imports nothing of hil.view or hil.cli.
+supervisor, the states, the trajectory, the streamed set-point (streaming) and the recorder. Imports nothing
+of hil.view or hil.cli.
 """
 
 from hil.loop.controller import Controller

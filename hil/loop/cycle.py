@@ -1,8 +1,9 @@
 """The controller proper: `update(now_ns)` runs one cycle; it owns no thread and never sleeps.
 
 Each cycle, pipelined on the SYNC: take the six readings sampled on the previous cycle's SYNC (waiting at
-most `readings_wait_fraction` of a period for late ones) → SYNC → trajectory set-point at `now_ns` → IK →
-guarded leg set-points → FK (warm start) → measured pose → supervision, settle detection → recorder.
+most `readings_wait_fraction` of a period for late ones) → SYNC → set-point at `now_ns` (the trajectory, or
+the streamed pose while following: hil.loop.streaming) → IK → guarded leg set-points → FK (warm start) →
+measured pose → supervision, settle detection → recorder; and the follower's feedback, once one is attached.
 The states and commands are hil.loop.commands; `update` comes from one thread (hil.loop.realtime_loop, or a test with its own
 clock), the commands from any.
 """
