@@ -186,3 +186,29 @@ def assert_limited(cycle: list[dict[str, object]]) -> None:
     acceleration = np.diff(velocity, axis=0)[regular] / dt[1:][regular][:, None]
     assert np.all(np.abs(velocity) <= limits.velocity * 1.01)
     assert np.all(np.abs(acceleration) <= limits.acceleration * 1.05)
+
+
+def test_a_trajectory_file_is_played_after_a_move_to_its_first_sample(tmp_path: Path) -> None:
+    trajectory = tmp_path / "traj.csv"
+    rows = ["t_s,x_mm,y_mm,z_mm,roll_deg,pitch_deg,yaw_deg"]
+    rows += [f"{2 + t:.3f},{15 * math.sin(math.pi * t):.6f},10,1810,0,{0.5 * math.sin(math.pi * t):.6f},0"
+             for t in np.arange(0.0, 1.0001, 0.01)]  # 1 s, starting at t = 2 s (times need not start at 0)
+    trajectory.write_text("\n".join(rows) + "\n")
+    log = tmp_path / "file.mcap"
+    env = {**os.environ, "PYTHONPATH": checkout_pythonpath()}
+    result = subprocess.run([sys.executable, "-m", "hil.cli", "follow", "--sim", "--file", str(trajectory), "-o",
+                             str(log), "--scene-rate", "0"], capture_output=True, text=True, timeout=120,
+                            cwd=REPO_ROOT, env=env)
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = SUMMARY.search(result.stdout)
+    assert summary and int(summary.group(3)) == int(summary.group(4)) == int(summary.group(5)) == 0, result.stdout
+    assert int(summary.group(2)) > 0.9 * RATE_HZ  # about a sample a cycle for the file's second
+    contents = fmt.read_log(log, [fmt.TOPIC_FOLLOW, fmt.TOPIC_EVENTS, fmt.TOPIC_STATE])
+    events = [m.payload["message"] for m in contents.topic(fmt.TOPIC_EVENTS)]
+    assert any(e.startswith("moving to the trajectory's first sample [0.0, 10.0, 1810.0") for e in events)
+    states = [m.payload["state"] for m in contents.topic(fmt.TOPIC_STATE)]
+    assert states[:4] == ["ENABLED", "MOVING", "HOLDING", "MOVING"]  # the move, then following
+    cycle = [m.payload for m in contents.topic(fmt.TOPIC_FOLLOW)]
+    peak = max(c["streamed_mm_deg"][0] for c in cycle if c["streamed_mm_deg"])
+    assert 14.9 < peak <= 15.0  # the file's own crest, interpolated
+    assert_limited(cycle)

@@ -6,6 +6,7 @@ import dataclasses
 import functools
 import json
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import jsonschema
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 
 from hil.log import format as fmt
+from hil.view import LogFanout, ScenePublisher
 from hil.view.layout import layout_json
 from hil.view.scene import COLOURS, RigSnapshot, leg_states, platform_points, scene_update
 from kinematics import load_geometry, readings_from_poses
@@ -121,3 +123,18 @@ def test_the_shipped_layout_is_the_generated_one_and_names_only_logged_fields() 
         assert field.split("[")[0] in schema["properties"], path
     scene_topics = document["configById"]["3D!0000001"]["topics"]
     assert fmt.TOPIC_SCENE in scene_topics and all(t in fmt.TOPIC_SCHEMAS for t in scene_topics)
+
+
+def test_the_ghost_is_the_pose_the_publisher_is_given_the_streamed_one_when_following() -> None:
+    measured = np.array(GEOMETRY.home, dtype=np.float64)
+    streamed = measured + np.array([12.0, 0, 0, 0, 0, 0])
+    controller = SimpleNamespace(measured_pose=measured, commanded_pose=measured)
+    log = LogFanout(SimpleNamespace(log=lambda *a: True, error=None))
+    default = ScenePublisher(log, GEOMETRY, controller, lambda: [None] * 6).snapshot()
+    following = ScenePublisher(log, GEOMETRY, controller, lambda: [None] * 6, ghost=lambda: streamed).snapshot()
+    assert default.commanded is not None and following.commanded is not None
+    np.testing.assert_allclose(default.commanded, measured)
+    np.testing.assert_allclose(following.commanded, streamed)
+    ghost = next(e for e in scene_update(GEOMETRY, following)["entities"] if e["id"] == "commanded")
+    loop = np.array([[p["x"], p["y"], p["z"]] for p in ghost["lines"][0]["points"]]) * 1000.0
+    np.testing.assert_allclose(loop, platform_points(GEOMETRY.platform, streamed), atol=1e-3)
