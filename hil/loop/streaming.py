@@ -5,13 +5,16 @@ newest one; `StreamFollower.step(now_ns)` runs in the cycle and never blocks. A 
 the stroke is refused and counted: the target stays at the last reachable pose. The set-point moves toward the
 target within the per-axis and per-leg velocity and acceleration limits of `MotionLimits` (a jump is never
 followed raw), with the target's own velocity (from the last two samples) as feed-forward. `predict_s` > 0
-extrapolates the sample to the cycle's time, at most that far. No sample for `timeout_s` (the watchdog): the
+extrapolates the sample to the cycle's time, at most that far; the sample's age is taken on the sender's
+clock (its time stamp plus the least offset seen between the clocks), so that the jitter of arrival times and
+samples arriving in bunches do not shake the prediction. No sample for `timeout_s` (the watchdog): the
 set-point brakes to rest on its path (every axis slowing in proportion), and holds there until samples come
 again; it then follows from the held pose, through the limits.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -25,6 +28,7 @@ from kinematics import Geometry, LimitError, Pose, readings_for_pose
 WAITING, FOLLOWING, BRAKING, HELD = "WAITING", "FOLLOWING", "BRAKING", "HELD"
 MODES = (WAITING, FOLLOWING, BRAKING, HELD)
 MAX_SAMPLE_GAP_S = 0.2  # two samples further apart (sender time) give no velocity
+OFFSET_DRIFT_NS = 200.0  # per sample, the clock offset's estimate may rise (100 µs/s at 500 Hz: clock drift)
 # The state in the feedback (docs/follow.md): the controller's state, or while following the follower's mode.
 STATE_CODES = {"IDLE": 0, "ENABLED": 1, "MOVING": 2, "HOLDING": 3, "STOPPING": 4, "FAULT": 5,
                FOLLOWING: 16, WAITING: 17, BRAKING: 18, HELD: 19}
@@ -99,6 +103,7 @@ class StreamFollower:
         self._pending_arrival_ns = 0
         self._brake: tuple[Pose, Vector6, int, float] | None = None  # start pose, velocity, start ns, duration s
         self._finishing = False  # set from another thread: brake to rest, take no more samples
+        self._offset_ns = math.inf  # the least (arrival - sender time) seen: the clocks' offset plus the least delay
         self.changes: deque[tuple[int, str]] = deque(maxlen=1000)  # (cycle time ns, new mode), for the log
 
     def start(self, pose: Pose, now_ns: int) -> None:
@@ -197,6 +202,8 @@ class StreamFollower:
         self._brake = None
         self.stats.followed += 1
         self._pending_arrival_ns = sample.arrival_ns
+        offset = sample.arrival_ns - sample.sender_time_s * 1e9  # this clock - the sender's, plus the delay
+        self._offset_ns = min(self._offset_ns + OFFSET_DRIFT_NS, offset)
         return ""
 
     def _predicted(self, now_ns: int) -> Pose:
@@ -205,7 +212,8 @@ class StreamFollower:
         sample = self._sample
         if self.predict_s <= 0.0 or sample is None or not np.any(self._target_velocity):
             return target
-        ahead = min(max((now_ns - sample.arrival_ns) / 1e9, 0.0), self.predict_s)
+        sent_ns = sample.sender_time_s * 1e9 + self._offset_ns  # when it left, on this clock (least delay)
+        ahead = min(max((now_ns - sent_ns) / 1e9, 0.0), self.predict_s)
         predicted = target + self._target_velocity * ahead
         return predicted if not self.reachable(predicted) else target
 
