@@ -172,3 +172,24 @@ def test_a_finish_brakes_and_takes_no_more_samples() -> None:
     held = run(f, source, [HOME + np.array([100.0, 0, 0, 0, 0, 0])] * 100, first=101)
     assert f.at_rest and f.stats.followed == 100 and f.stats.stream_losses == 0
     assert held[-1][0] < 11.0  # it stopped near where it was, not at the new sample
+
+
+def test_prediction_counts_the_age_on_the_senders_clock_so_arrival_jitter_does_not_shake_it() -> None:
+    source = Source()
+    f = follower(source, predict_s=0.01)
+    velocity = np.array([50.0, 0, 0, 0, 0, 0])
+    rng = np.random.default_rng(3)
+    targets = []
+    for k in range(1, 400):
+        now = k * PERIOD_NS
+        sender_s = (k - 1) * DT  # the sender's clock runs 2 ms behind this one, less the delay
+        delay_ns = 300_000 + int(rng.uniform(0, 900_000))  # 0.3 to 1.2 ms on the way
+        if k % 7:  # and every seventh sample comes late, with the next one
+            source.sample = StreamSample(k, sender_s, HOME + velocity * sender_s, now - PERIOD_NS + delay_ns)
+        targets.append(f.step(now).target)
+    # after the least delay has been seen, every target is the stream at (cycle time - clock offset - least delay)
+    late = np.array([t for t in targets[200:] if t is not None])
+    times = (np.arange(201, 400) * PERIOD_NS - PERIOD_NS + 300_000) / 1e9 - DT  # on the sender's clock, roughly
+    assert len(late) == len(times)
+    spread = late[:, 0] - (HOME[0] + velocity[0] * times)
+    assert np.ptp(spread) < 0.005  # mm: the same offset every cycle (the least delay seen, 0.3 ms and a bit)
