@@ -1,7 +1,8 @@
 """The UDP side of following: a receiver thread that keeps the newest sample, and the feedback sender.
 
 The receiver decodes each datagram on its own thread, counts what is bad (size, magic, a value not finite),
-what is late (a sequence not after the newest: out of order or repeated) and what is outside the workspace or
+what is late (a sequence not after the newest: out of order or repeated; but after `restart_s` without a newer
+one, a lower sequence is a sender that started again, and is followed) and what is outside the workspace or
 the stroke (every such sample, with `check`), and keeps only the newest sample, converted to mm and rad, as one
 reference that the cycle reads without a lock (hil.loop.streaming); a refused one is marked so.
 """
@@ -28,6 +29,7 @@ from kinematics import Pose, pose_from_display, pose_to_display
 logger = logging.getLogger(__name__)
 LOGGED_BAD = 20  # bad datagrams logged one by one; after that counted only
 RECEIVE_BUFFER = 1 << 20
+RESTART_S = 1.0  # a sequence that is not newer, after this long without a newer one: the sender started again
 
 
 class FollowError(Exception):
@@ -66,13 +68,17 @@ class StreamCounts:
     bad: int = 0
     late: int = 0
     outside: int = 0  # good samples outside the workspace or the stroke (with a check)
+    restarts: int = 0  # times the sender's sequence started again (a lower one after `restart_s` without a newer)
 
 
 class UdpStream:
     """Receives samples on `sock` in a thread; `newest()` is the newest good sample (a SampleSource)."""
 
-    def __init__(self, sock: socket.socket, log: Any = None, check: Callable[[Pose], str] | None = None) -> None:
+    def __init__(self, sock: socket.socket, log: Any = None, check: Callable[[Pose], str] | None = None,
+                 restart_s: float = RESTART_S) -> None:
         self.sock, self.log, self.check = sock, log, check
+        self.restart_ns = round(restart_s * 1e9)
+        self._accepted_ns = 0  # arrival of the newest sample taken
         self.counts = StreamCounts()
         self._newest: StreamSample | None = None
         self._last_sequence: int | None = None
@@ -110,9 +116,13 @@ class UdpStream:
             self._event(f"bad datagram {counts.bad} refused: {error}", counts.bad)
             return
         if not is_newer(sample.sequence, self._last_sequence):
-            counts.late += 1
-            return
-        self._last_sequence = sample.sequence
+            if arrival_ns - self._accepted_ns <= self.restart_ns:
+                counts.late += 1
+                return
+            counts.restarts += 1  # nothing newer for so long: the sender started again from a lower sequence
+            self._event(f"the sender's sequence started again at {sample.sequence} (it was at "
+                        f"{self._last_sequence}); following it", counts.restarts)
+        self._last_sequence, self._accepted_ns = sample.sequence, arrival_ns
         pose: Pose = pose_from_display(np.array(sample.pose_mm_deg, dtype=np.float64))
         refused = self.check(pose) if self.check is not None else ""
         if refused:

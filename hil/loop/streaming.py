@@ -203,7 +203,8 @@ class StreamFollower:
         self.stats.followed += 1
         self._pending_arrival_ns = sample.arrival_ns
         offset = sample.arrival_ns - sample.sender_time_s * 1e9  # this clock - the sender's, plus the delay
-        self._offset_ns = min(self._offset_ns + OFFSET_DRIFT_NS, offset)
+        restarted = previous is not None and sample.sender_time_s <= previous.sender_time_s  # a new sender clock
+        self._offset_ns = offset if restarted else min(self._offset_ns + OFFSET_DRIFT_NS, offset)
         return ""
 
     def _predicted(self, now_ns: int) -> Pose:

@@ -98,3 +98,14 @@ def test_every_sample_outside_the_workspace_or_stroke_is_counted_and_marked() ->
     receiver.handle(sample_bytes(4, 0.0, [0.0, 0, 1800, 0, 0, 20.0]), 4)
     newest = receiver.newest()
     assert newest is not None and "workspace" in newest.refused and receiver.counts.outside == 3
+
+
+def test_a_sender_that_starts_again_from_a_lower_sequence_is_followed_after_a_second_without_newer() -> None:
+    receiver = stream()
+    receiver.handle(sample_bytes(5000, 10.0, HOME), 1_000_000_000)
+    receiver.handle(sample_bytes(0, 0.0, HOME), 1_500_000_000)  # within a second: late
+    receiver.handle(sample_bytes(1, 0.002, HOME), 2_100_000_000)  # over a second since 5000: a new start
+    receiver.handle(sample_bytes(2, 0.004, HOME), 2_102_000_000)
+    newest = receiver.newest()
+    assert newest is not None and newest.sequence == 2
+    assert (receiver.counts.late, receiver.counts.restarts) == (1, 1)
