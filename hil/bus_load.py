@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from drivers.canopen import BusBudgetError, BusLoad, check_budget, rig_bus_loads
+from drivers.canopen import BusBudgetError, BusLoad, check_budget, describe_loads, rig_bus_loads
 from drivers.canopen import protocol as cp
 from drivers.canopen.rig import Rig, default_rig, load_rig
 from hil.log import format as fmt
@@ -51,6 +51,17 @@ def checked_loads(rig_path: str | Path | None, rate_hz: float, budget_pct: float
     check_budget(loads, budget_pct, rig)
     check_shared(rig, rate_hz, budget_pct, channels, can_bitrate)
     return rig, loads
+
+
+def announce_and_check(rig_path: str | Path | None, rate_hz: float, budget_pct: float, can_bitrate: int | None,
+                       say: Any = print) -> None:
+    """At a run's start: each bus's planned load, one line each through `say`, then BusBudgetError if a bus (or
+    the one channel they share) is over `budget_pct`, before the simulator or any bus opens."""
+    rig, loads = planned_loads(rig_path, rate_hz, can_bitrate)
+    for line in describe_loads(loads, rig):
+        say(line)
+    check_budget(loads, budget_pct, rig)
+    check_shared(rig, rate_hz, budget_pct, 1, can_bitrate)
 
 
 def check_shared(rig: Rig, rate_hz: float, budget_pct: float, channels: int, can_bitrate: int | None = None) -> None:

@@ -84,6 +84,7 @@ SLOW_TESTS = (
     "tests/calibration/test_calibration_identify.py::test_robust_loss_names_and_down_weights_the_outliers",
     "tests/drivers/test_drivers_cia408_startup.py::test_bad_drive_input_gets_one_line_that_names_the_object",
     "tests/drivers/test_drivers_cia408_startup.py::test_a_drive_that_does_not_reach_active_names_the_leg_its_state",
+    "tests/follow/test_follow_cli.py::",
 )
 # The controller and the simulated hardware against a simulator that runs in real time (legs that move at their
 # speed, waits for settling): seconds of wall clock per module, so the slow tier's. The fast tier keeps the
@@ -91,7 +92,8 @@ SLOW_TESTS = (
 REAL_TIME_RIG_MODULES = ("tests/hil/test_hil_controller.py", "tests/sim/test_sim_hardware.py")
 RIG_MODULES = ("tests/sim/test_sim_hardware.py", "tests/hil/test_hil_cycle.py", "tests/hil/test_hil_controller.py",
                "tests/hil/test_hil_campaign.py", "tests/drivers/test_devices_campaign.py", "tests/sim/test_sim_cli.py",
-               "tests/reliability/test_reliability_faults.py", "tests/reliability/test_reliability_resume.py")
+               "tests/reliability/test_reliability_faults.py", "tests/reliability/test_reliability_resume.py",
+               "tests/follow/test_follow_cycle.py")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

@@ -22,18 +22,18 @@ from typing import Any
 import numpy as np
 
 from calibration.accuracy import accuracy_summary, predict_accuracy
-from drivers.canopen import check_budget, describe_loads
-from drivers.canopen import protocol as cp
 from drivers.cmm import is_ipp, read_balls_file
-from hil.bus_load import check_shared, planned_loads
+from hil.bus_load import announce_and_check
 from hil.campaign import CampaignConfig
 from hil.cli.options import (
     add_bus_budget,
+    add_can,
     add_force,
     add_geometry,
     add_ipp,
     add_live,
     add_progress,
+    add_rig,
     ipp_settings,
     six_numbers,
 )
@@ -61,9 +61,7 @@ def add_subparser(subparsers: Any) -> None:
     target.add_argument("--sim", action="store_true", help="the embedded simulator in its own process (slcan-pty)")
     target.add_argument("--sim-seed", type=int, default=0, help="seed of the simulator's true geometry")
     target.add_argument("--sim-truth", help="with --sim: write the simulator's true geometry here (evaluation only)")
-    target.add_argument("--can-interface", help="python-can interface (slcan, socketcan, pcan, kvaser, ...)")
-    target.add_argument("--can-channel", help="python-can channel (/dev/ttyACM0, can0, ...)")
-    target.add_argument("--can-bitrate", type=int, default=cp.BITRATE, help="CAN bit rate (default 1000000)")
+    add_can(target)
     target.add_argument("--cmm", help="CMM port or pyserial URL (/dev/ttyUSB0, socket://host:port, spy://...), or "
                                       "an I++ DME server: ipp://HOST:PORT (?log=WIRE.txt writes the wire transcript)")
     target.add_argument("--sim-cmm", choices=CMM_KINDS, default="serial",
@@ -72,9 +70,7 @@ def add_subparser(subparsers: Any) -> None:
                         help="I++ CMM: where the base is, roughly (a few mm): the base frame in the CMM frame in mm "
                              "and degrees, or a balls file of the base balls' rough CMM-frame centres (ids B1..); "
                              "with --sim the simulator's own rough guess is the default")
-    target.add_argument("--rig", help="rig file: each leg's encoder and drive node id and device file (EDS/DCF), "
-                                      "checked at start-up; with --sim the simulator impersonates those devices "
-                                      "(default: our own legs)")
+    add_rig(target)
     parser.add_argument("--rate", type=float, default=ControllerConfig.rate_hz,
                         help=f"loop rate in Hz (default {ControllerConfig.rate_hz:g}, up to 1000; refused if it loads a "
                              "CAN bus over --bus-budget)")
@@ -177,11 +173,7 @@ def run_command(args: argparse.Namespace) -> int:
         poses, pose_ids = plan_from_log(fmt.read_log(resume, [fmt.TOPIC_SAMPLES]), str(resume))
     else:
         poses, pose_ids = load_plan(DEFAULT_POSES)
-    rig, loads = planned_loads(args.rig, args.rate, None if args.sim else args.can_bitrate)
-    for line in describe_loads(loads, rig):
-        print(line)
-    check_budget(loads, args.bus_budget, rig)  # before the simulator or any bus opens, let alone a drive
-    check_shared(rig, args.rate, args.bus_budget, 1, None if args.sim else args.can_bitrate)
+    announce_and_check(args.rig, args.rate, args.bus_budget, None if args.sim else args.can_bitrate)  # before any bus
     scheduling = enable_realtime(args.realtime)
     with contextlib.ExitStack() as stack:
         live = stack.enter_context(open_live_view(args.live_host, args.live))
