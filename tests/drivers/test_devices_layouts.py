@@ -237,14 +237,14 @@ def test_each_layout_reads_the_true_legs_after_the_hosts_start_up(layout: str) -
             legs.enable()
             for setpoints in LAYOUT_SETPOINTS_MM:
                 deadline = time.monotonic() + 5.0
-                while time.monotonic() < deadline:  # the drives follow set-points that come every cycle
+                arrived = False  # the drives took the host's set-points, and the legs are at rest there
+                while not arrived and time.monotonic() < deadline:  # set-points come every cycle, as the loop's
                     legs.send_setpoints(setpoints)
-                    readings = legs.sync_and_wait(0.05).readings_mm
-                    if sim.plant.settled():
-                        break
+                    legs.sync_and_wait(0.05)
+                    arrived = sim.plant.settled() and np.allclose(sim.plant.true_readings(), setpoints, atol=1e-6)
                     time.sleep(0.002)
+                assert arrived, (layout, sim.plant.true_readings(), setpoints)
                 true = sim.plant.true_readings()
                 readings = legs.sync_and_wait(0.05).readings_mm
-                np.testing.assert_allclose(true, setpoints, atol=1e-6)  # the drives took the host's set-points
                 assert np.all(np.abs(readings - true) <= tolerance), (layout, readings - true)
             legs.disable()
