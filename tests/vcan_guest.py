@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tests.guest_kernels import guest_numba_env, warm_guest_kernels
 from tests.guest_timing import (
     ENV_HOST_WORKLOAD,
     ENV_INSIDE,
@@ -52,10 +53,6 @@ RUNS_KEPT = 5
 GUEST_TMP = "/run/guest-tmp"
 # No AVX under emulation: with TCG's AVX (`-cpu max`, qemu 7.2) `stewart calibrate` segfaults in numpy.
 TCG_CPU = "Nehalem"
-# numba keys its cache by CPU, and a kernel compiled under emulation costs each process of the guest ~45 s (a cold
-# `warm_up` took 64 s there, a cached one 18 s). Generic x86-64 code on both sides shares one cache, which the
-# host fills before the boot (`warm_guest_kernels`).
-GUEST_NUMBA_CPU = "generic"
 
 
 class GuestError(RuntimeError):
@@ -305,54 +302,9 @@ class PytestRun:
     tests_s: float
 
 
-def guest_numba_env() -> dict[str, str]:
-    """Where the guest's compiled kernels live, and the CPU they are compiled for."""
-    return {"NUMBA_CACHE_DIR": str(cache_dir() / "numba"), "NUMBA_CPU_NAME": GUEST_NUMBA_CPU}
-
-
-def warm_guest_kernels(timeout_s: float = 300.0) -> None:
-    """Compile, on the host and into the guest's cache, the kernels that the guest's simulator and controller use.
-    A failure is only said: the guest then compiles them itself, slowly."""
-    env = dict(os.environ, PYTHONPATH=checkout_pythonpath(), **guest_numba_env())
-    try:
-        done = subprocess.run([sys.executable, "-m", "tests.vcan_guest", "--warm-kernels"], env=env, cwd=REPO_ROOT,
-                              capture_output=True, text=True, timeout=timeout_s)
-        failed = done.returncode != 0 and f"exit {done.returncode}: {done.stderr.strip()[-2000:]}"
-    except subprocess.TimeoutExpired:
-        failed = f"not done within {timeout_s:.0f} s"
-    if failed:
-        print(f"socketcan guest: the kernels were not compiled ahead ({failed}); the guest compiles them",
-              file=sys.stderr)
-
-
-def _move_the_simulator_once() -> None:
-    """The simulator and the controller in this process on a virtual bus, through one move: every kernel that
-    their processes use is compiled once (into NUMBA_CACHE_DIR, for NUMBA_CPU_NAME)."""
-    import numpy as np
-
-    from hil.loop.controller import Controller
-    from hil.session import Endpoints, open_hardware
-    from kinematics import default_geometry_path, forward_kinematics, load_geometry, readings_for_pose
-    from sim_backend import SimConfig, Simulator
-
-    geometry = load_geometry(default_geometry_path())
-    readings, _ = readings_for_pose(geometry, geometry.home)
-    for writable in ((True, True), (True, False), (False, True), (False, False)):  # FK of logged, read-only arrays
-        arrays = np.array(readings), np.array(geometry.home)
-        for array, flag in zip(arrays, writable, strict=True):
-            array.setflags(write=flag)
-        forward_kinematics(geometry, *arrays)
-    with Simulator(SimConfig(transport="virtual", channel="warm-kernels")) as sim, \
-            open_hardware(Endpoints.from_json(sim.endpoints())) as (_bus, legs, _cmm), \
-            Controller(legs, geometry) as controller:
-        controller.enable()
-        controller.move_to(geometry.home + np.array([0.0, 0.0, 5.0, 0.0, 0.0, 0.01]))
-        controller.wait_settled(10.0)
-
-
 def run_pytest_in_guest(args: list[str], timeout_s: float = 1500.0) -> PytestRun:
     """Run `python -m pytest ARGS` in the guest on this checkout; the guest plugin writes a JSON report."""
-    warm_guest_kernels()
+    warm_guest_kernels(cache_dir())
     host_workload = workload_seconds()
     report_path = None
     folder_env: dict[str, str] = {}
@@ -366,7 +318,7 @@ def run_pytest_in_guest(args: list[str], timeout_s: float = 1500.0) -> PytestRun
         "PYTHONPATH": checkout_pythonpath(),
         ENV_REPORT: str(report_path), ENV_HOST_WORKLOAD: f"{host_workload:.6f}",
         # compiled kernels for the guest kept apart from the host's, and kept between runs
-        **guest_numba_env(),
+        **guest_numba_env(cache_dir()),
         "PYTHONUNBUFFERED": "1",
     }
     argv = [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-p", "tests.socketcan_plugin", "-rA", *args]
@@ -391,16 +343,11 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--shell", help="run this shell command in the guest instead of pytest")
     parser.add_argument("--timeout", type=float, default=1500.0, help="seconds for the whole guest run")
-    parser.add_argument("--warm-kernels", action="store_true",
-                        help="compile the kernels of the simulator and controller here (run by warm_guest_kernels)")
     parser.add_argument("pytest_args", nargs="*", help="pytest arguments (default: -k socketcan)")
     args = parser.parse_args(argv)
-    if args.warm_kernels:
-        _move_the_simulator_once()
-        return 0
     try:
         if args.shell:
-            env = {"PYTHONPATH": str(REPO_ROOT), **guest_numba_env()}
+            env = {"PYTHONPATH": str(REPO_ROOT), **guest_numba_env(cache_dir())}
             guest = run_in_guest(["/bin/sh", "-c", args.shell], env, timeout_s=args.timeout)
             sys.stdout.write(guest.log)
             print(f"[guest: {guest.accel}, vcan0 up after {guest.boot_s:.1f} s, {guest.total_s:.1f} s in all, "

@@ -19,7 +19,7 @@ from hil.demo import calibration_poses
 from hil.log import format as fmt
 from hil.run import run_session, write_default_poses
 from hil.session import Endpoints
-from kinematics import load_geometry
+from kinematics import forward_kinematics, load_geometry
 from sim_backend import PlantConfig, SimConfig, Simulator
 from tests.helpers import DEFAULT_GEOMETRY, stewart
 from tests.hil.test_hil_campaign import pose_error_rms
@@ -84,13 +84,17 @@ def test_an_ipp_campaign_with_faults_completes_and_calibrates(tmp_path: Path) ->
     assert len(shown) == 1 and len(shown[0]["spheres"]) == len(last)
 
 
-def test_stewart_run_sim_cmm_ipp_completes_and_calibrates(tmp_path: Path) -> None:
+def test_stewart_run_sim_cmm_ipp_measures_each_pose_through_the_command_line(tmp_path: Path) -> None:
+    """The command line's I++ path (`--sim-cmm ipp`, `--cmm-tool`): that such a log calibrates is the campaign
+    above; here a few poses, each measured where the platform went (by FK of its readings, within what the
+    nominal geometry is off the truth)."""
     poses, log, truth = tmp_path / "poses.csv", tmp_path / "run.mcap", tmp_path / "truth.toml"
-    write_default_poses(poses, POSES)
+    write_default_poses(poses, POSES[:3])
     done = stewart("run", "--sim", "--sim-cmm", "ipp", "--poses", str(poses), "-o", str(log), "--sim-truth",
                    str(truth), "--realtime", "0", "--no-progress", "--cmm-tool", "Probe1")
     assert done.returncode == 0, done.stderr
-    assert "12 samples (0 carried over), 0 skipped" in done.stdout, done.stdout + done.stderr
-    result = identify(NOMINAL, fmt.read_samples(log), "48")
-    true_geometry = load_geometry(truth)
-    assert pose_error_rms(result.geometry, true_geometry) < 0.01 * pose_error_rms(NOMINAL, true_geometry)
+    assert "3 samples (0 carried over), 0 skipped" in done.stdout, done.stdout + done.stderr
+    samples = fmt.read_samples(log)
+    for readings, pose in zip(samples.readings, samples.poses, strict=True):
+        off = forward_kinematics(NOMINAL, readings, pose) - pose
+        assert np.abs(off[:3]).max() < 10.0 and np.degrees(np.abs(off[3:])).max() < 0.5, off

@@ -1,7 +1,7 @@
-"""The whole job against vendor-style devices, over slcan-pty to `stewart sim --rig` in its own process: a 12-pose
-campaign on the CiA 406 rotary layout identifies the hidden truth within the noise (that every layout reads the
-true legs after the start-up is proven per layout in test_devices_layouts.py), each stale, frozen and alarm
-fault ends in a controlled stop within its bound on each layout, and CiA 408 drives run a campaign."""
+"""Vendor-style devices over slcan-pty to `stewart sim --rig` in its own process: each stale, frozen and alarm
+fault ends in a controlled stop within its bound on each encoder layout, and vendor CiA 408 drives run a 12-pose
+campaign that identifies the hidden truth within the noise. That every encoder layout reads the true legs after
+the start-up is proven per layout in test_devices_layouts.py; that such readings calibrate, by the campaigns."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from hil.log.writer import LogWriter
 from hil.loop.controller import Controller, ControllerConfig, State
 from hil.run import run_session
 from hil.session import Endpoints, SimProcess, open_hardware
-from kinematics import Geometry, load_geometry
+from kinematics import load_geometry
 from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT
 from tests.hil.test_hil_campaign import pose_error_rms
 from tests.reliability.test_reliability_faults import log_messages
@@ -39,35 +39,6 @@ CONFIG = ControllerConfig(stale_cycles=STALE_CYCLES)
 def rig_path(layout: str) -> str:
     """The shipped rig file of a layout."""
     return str(REPO_ROOT / "configs" / LAYOUTS[layout])
-
-
-CAMPAIGN_LAYOUT = "cia406-rotary"  # a vendor layout: bare position, no counter, scale from the mechanics
-
-
-@pytest.fixture
-def platform(tmp_path: Path) -> Iterator[tuple[str, Endpoints, Geometry]]:
-    """`stewart sim --rig` impersonating the layout's devices; endpoints carrying the same rig file; the truth."""
-    truth = tmp_path / "truth.toml"
-    path = rig_path(CAMPAIGN_LAYOUT)
-    with SimProcess(seed=11, truth=truth, extra_args=("--cmm-time", "0.1", "--rig", path)) as endpoints:
-        yield CAMPAIGN_LAYOUT, dataclasses.replace(endpoints, rig=path), load_geometry(truth)
-
-
-def test_twelve_pose_campaign_on_a_vendor_layout_identifies_the_truth(
-        platform: tuple[str, Endpoints, Geometry], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    layout, endpoints, truth = platform
-    log = tmp_path / "run.mcap"
-    report = run_session(endpoints, NOMINAL, POSES, list(range(12)), log, controller_config=ControllerConfig(),
-                         progress=False)
-    assert report.result.taken == list(range(12)) and not report.result.interrupted, report.result.interrupted
-    result = identify(NOMINAL, fmt.read_samples(log), "48")
-    before, after = pose_error_rms(NOMINAL, truth), pose_error_rms(result.geometry, truth)
-    with capsys.disabled():
-        print(f"\n  [{layout}] chi2/dof {result.reduced_chi2:.2f}, pose RMS {before:.3f} -> {after:.4f} mm")
-    # the residuals are the CMM noise, nothing else; 12 poses leave ~24 dof, whose chi2/dof spreads over
-    # about [0.29, 2.25] (99.9 %), the band test_hil_campaign's 12-pose campaign has always used
-    assert 0.3 < result.reduced_chi2 < 3.0
-    assert after < 0.05 * before
 
 
 class DevicesRig(ProcessRig):

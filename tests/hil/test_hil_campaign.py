@@ -1,7 +1,8 @@
-"""Campaigns on the simulator, in-process on the virtual bus and as a separate process over slcan-pty:
-the samples in the log identify the hidden true geometry within the noise; a stall of the loop during a
-measurement is ridden through and that pose measured again. Default thresholds, no fault resets: the
-campaigns complete because the controller rides host stalls through, not because they try again."""
+"""Campaigns on the in-process simulator (virtual bus): the samples in the log identify the hidden true geometry
+within the noise; a stall of the loop during a measurement is ridden through and that pose measured again.
+Default thresholds, no fault resets: the campaigns complete because the controller rides host stalls through,
+not because they try again. The same identification over slcan to a separate simulator process is
+tests/drivers/test_devices_campaign.py's CiA 408 campaign (and the demo's, tests/hil/test_hil_cli.py)."""
 
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ from hil.log.writer import LogWriter
 from hil.loop.controller import Controller, ControllerConfig, State
 from hil.loop.cycle import CycleController
 from hil.run import run_session
-from hil.session import Endpoints, SimProcess, open_hardware
+from hil.session import Endpoints, open_hardware
 from kinematics import Geometry, forward_kinematics_batch, load_geometry, readings_from_poses
 from sim_backend.plant import PlantConfig
 from sim_backend.simulator import SimConfig, Simulator
@@ -37,17 +38,12 @@ CONFIG = ControllerConfig()
 CAMPAIGN = CampaignConfig()
 
 
-@pytest.fixture(params=["virtual", "slcan-process"])
-def platform(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tuple[Endpoints, Geometry]]:
+@pytest.fixture
+def platform() -> Iterator[tuple[Endpoints, Geometry]]:
     """A simulator with a random true geometry, and that truth (for evaluation only)."""
-    if request.param == "virtual":
-        with Simulator(SimConfig(transport="virtual", channel="campaign-test", seed=11,
-                                 plant=PlantConfig(cmm_time_s=0.1))) as sim:
-            yield Endpoints.from_json(sim.endpoints()), sim.true_geometry
-    else:
-        truth = tmp_path / "truth.toml"
-        with SimProcess(seed=11, truth=truth, extra_args=("--cmm-time", "0.1")) as endpoints:
-            yield endpoints, load_geometry(truth)
+    with Simulator(SimConfig(transport="virtual", channel="campaign-test", seed=11,
+                             plant=PlantConfig(cmm_time_s=0.1))) as sim:
+        yield Endpoints.from_json(sim.endpoints()), sim.true_geometry
 
 
 def pose_error_rms(model: Geometry, truth: Geometry) -> float:
