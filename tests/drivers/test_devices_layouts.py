@@ -219,6 +219,7 @@ def test_stewart_sim_impersonates_a_rig_and_refuses_a_device_file_it_cannot_scal
 
 LAYOUT_SETPOINTS_MM = (np.array([540.0, 555.0, 570.0, 585.0, 600.0, 615.0]),  # a different length per leg
                        np.array([610.0, 520.0, 600.0, 530.0, 590.0, 540.0]))  # and a second, to show the scale
+RAMP_CYCLES = 200  # SYNCs from one set of lengths to the next (~0.5 s)
 
 
 @pytest.mark.parametrize("layout", list(LAYOUTS))
@@ -236,15 +237,20 @@ def test_each_layout_reads_the_true_legs_after_the_hosts_start_up(layout: str) -
             legs.sync_and_wait(0.5)
             legs.enable()
             for setpoints in LAYOUT_SETPOINTS_MM:
+                start = legs.sync_and_wait(0.5).readings_mm
+                for k in range(1, RAMP_CYCLES + 1):  # smooth, as the loop's moves: a jump, or a set-point that runs
+                    ramp = (1 - np.cos(np.pi * k / RAMP_CYCLES)) / 2  # ahead of legs at rest, is what the freshness
+                    legs.send_setpoints(start + (setpoints - start) * ramp)  # check calls a frozen measuring chain
+                    legs.sync_and_wait(0.5)
                 deadline = time.monotonic() + 5.0
                 arrived = False  # the drives took the host's set-points, and the legs are at rest there
                 while not arrived and time.monotonic() < deadline:  # set-points come every cycle, as the loop's
                     legs.send_setpoints(setpoints)
-                    legs.sync_and_wait(0.05)
+                    legs.sync_and_wait(0.5)
                     arrived = sim.plant.settled() and np.allclose(sim.plant.true_readings(), setpoints, atol=1e-6)
                     time.sleep(0.002)
                 assert arrived, (layout, sim.plant.true_readings(), setpoints)
                 true = sim.plant.true_readings()
-                readings = legs.sync_and_wait(0.05).readings_mm
+                readings = legs.sync_and_wait(0.5).readings_mm
                 assert np.all(np.abs(readings - true) <= tolerance), (layout, readings - true)
             legs.disable()
