@@ -47,7 +47,7 @@ INSTALL_HINT = ("apt-get install qemu-system-x86 linux-image-amd64 can-utils ini
 GUEST_MODULES = ("virtio_pci", "9p", "9pnet", "9pnet_virtio", "netfs")  # added to the initramfs
 CAN_MODULES = ("vcan", "can_raw", "can_bcm")  # loaded in the guest from the shared /lib/modules
 BOOT_MARK = "stewart-guest: vcan0 up"
-KVM_PROBE_S = 12.0  # a KVM guest boots in ~3 s; one without the mark by then is hung (nested virtualisation)
+KVM_PROBE_S = 8.0  # a KVM guest boots in ~3 s; one without the mark by then is hung (nested virtualisation)
 RUNS_KEPT = 5
 # The guest's own temporary files, in its RAM; the host's /tmp stays shared (a checkout may live there).
 GUEST_TMP = "/run/guest-tmp"

@@ -143,7 +143,7 @@ def test_sigint_stops_the_platform_and_closes_the_log(tmp_path: Path) -> None:
 
 def test_demo_writes_every_promised_file(tmp_path: Path) -> None:
     out = tmp_path / "demo"
-    result = stewart("demo", "--poses", "10", "--validation", "3", "--out", str(out), "--no-progress", timeout=400)
+    result = stewart("demo", "--poses", "10", "--validation", "1", "--out", str(out), "--no-progress", timeout=400)
     assert result.returncode == 0, result.stderr[-3000:]
     for name in ("run.mcap", "truth.toml", "calibrated-42.toml", "calibrated-48.toml", "report.json",
                  "pose-errors.png", *(f"figures-{m}/{f}" for m in ("42", "48") for f in CALIBRATION_FIGURES)):

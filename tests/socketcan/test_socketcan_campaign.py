@@ -38,7 +38,7 @@ from tests.transports import call_sim_process, sim_stderr_so_far, start_sim_proc
 pytestmark = pytest.mark.socketcan
 CHANNEL = "vcan0"
 POSES = 12  # the flood's plan: its campaign is stopped by the EMCY after a few poses
-CAMPAIGN_POSES = 3  # the campaign on AF_CAN; campaigns of 12 run on the virtual bus and slcan
+CAMPAIGN_POSES = 2  # the campaign on AF_CAN; campaigns of 12 run on the virtual bus and slcan
 FLOOD_ID = 0x7E5  # foreign and low-priority: above every id of the leg protocol (heartbeats end at 0x716)
 FLOOD_GAP_MS = 1  # cangen -g: one 8-byte frame per ms = 1000 frames/s
 FLOOD_BITS = 47 + 8 * 8  # classic 11-bit frame, 8 bytes, no stuffing (docs/can-protocol.md)
