@@ -84,6 +84,13 @@ SLOW_TESTS = (
     "tests/calibration/test_calibration_identify.py::test_robust_loss_names_and_down_weights_the_outliers",
     "tests/drivers/test_drivers_cia408_startup.py::test_bad_drive_input_gets_one_line_that_names_the_object",
     "tests/drivers/test_drivers_cia408_startup.py::test_a_drive_that_does_not_reach_active_names_the_leg_its_state",
+    "tests/follow/test_follow_cycle.py::test_cycle_by_cycle_a_host_stall_while_following_holds_then_follows_again",
+    "tests/follow/test_follow_cycle.py::test_cycle_by_cycle_a_jump_in_the_stream_is_followed_within_the_leg_rate",
+    "tests/calibration/test_accuracy_cli.py::test_accuracy_writes_the_map_summary_and_figure",
+    "tests/drivers/test_drivers_cia408_startup.py::test_the_host_configures_a_vendor_drive_and_drives_it_through_its",
+    "tests/drivers/test_drivers_cia408_startup.py::test_a_sensor_whose_tpdo_starts_with_a_dummy_byte_is_read_right",
+    "tests/hil/test_hil_cycle.py::test_cycle_by_cycle_six_silent_encoders_mid_move_brake_it_to_rest_then_it_resumes",
+    "tests/reliability/test_reliability_cmm.py::test_a_silent_instrument_times_out_on_time_and_shows_as_unavailable",
     "tests/follow/test_follow_cli.py::",
 )
 # The controller and the simulated hardware against a simulator that runs in real time (legs that move at their

@@ -2,17 +2,32 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import subprocess
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from hil.log import format as fmt
 
+if TYPE_CHECKING:
+    from kinematics import Poses
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_GEOMETRY = REPO_ROOT / "configs" / "default.toml"
+
+
+@functools.cache
+def campaign_poses() -> Poses:
+    """The tests' 12-pose campaign plan (the demo's pose selection, seed 4; mm, rad): computed once, when first
+    asked for (the D-optimal selection takes ~0.7 s, which collection paid three times over)."""
+    from hil.demo import calibration_poses
+    from kinematics import load_geometry
+
+    return calibration_poses(load_geometry(DEFAULT_GEOMETRY), 12, seed=4)
 
 
 def checkout_pythonpath() -> str:

@@ -15,17 +15,15 @@ from mcap.reader import make_reader
 from calibration.identify import identify
 from drivers.cmm import IppSettings
 from hil.campaign import CampaignConfig
-from hil.demo import calibration_poses
 from hil.log import format as fmt
 from hil.run import run_session, write_default_poses
 from hil.session import Endpoints
 from kinematics import forward_kinematics, load_geometry
 from sim_backend import PlantConfig, SimConfig, Simulator
-from tests.helpers import DEFAULT_GEOMETRY, stewart
+from tests.helpers import DEFAULT_GEOMETRY, campaign_poses, stewart
 from tests.hil.test_hil_campaign import pose_error_rms
 
 NOMINAL = load_geometry(DEFAULT_GEOMETRY)
-POSES = calibration_poses(NOMINAL, 12, seed=4)
 
 
 def test_an_ipp_campaign_with_faults_completes_and_calibrates(tmp_path: Path) -> None:
@@ -46,7 +44,7 @@ def test_an_ipp_campaign_with_faults_completes_and_calibrates(tmp_path: Path) ->
             if done == 8:
                 sim.ipp_fault(surface_not_found=1)  # in a pose's measurement: cleared, the point retried
 
-        report = run_session(endpoints, NOMINAL, POSES, list(range(12)), log, campaign=campaign, progress=False,
+        report = run_session(endpoints, NOMINAL, campaign_poses(), list(range(12)), log, campaign=campaign, progress=False,
                              on_sample=after_sample)
         stats = sim.ipp_stats()
         truth = sim.true_geometry
@@ -89,7 +87,7 @@ def test_stewart_run_sim_cmm_ipp_measures_each_pose_through_the_command_line(tmp
     above; here a few poses, each measured where the platform went (by FK of its readings, within what the
     nominal geometry is off the truth)."""
     poses, log, truth = tmp_path / "poses.csv", tmp_path / "run.mcap", tmp_path / "truth.toml"
-    write_default_poses(poses, POSES[:3])
+    write_default_poses(poses, campaign_poses()[:3])
     done = stewart("run", "--sim", "--sim-cmm", "ipp", "--poses", str(poses), "-o", str(log), "--sim-truth",
                    str(truth), "--realtime", "0", "--no-progress", "--cmm-tool", "Probe1")
     assert done.returncode == 0, done.stderr

@@ -16,20 +16,18 @@ import pytest
 
 from calibration.identify import identify
 from drivers.canopen.encoders import FROZEN_MM
-from hil.demo import calibration_poses
 from hil.log import format as fmt
 from hil.log.writer import LogWriter
 from hil.loop.controller import Controller, ControllerConfig, State
 from hil.run import run_session
 from hil.session import Endpoints, SimProcess, open_hardware
 from kinematics import load_geometry
-from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT
+from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, campaign_poses
 from tests.hil.test_hil_campaign import pose_error_rms
 from tests.reliability.test_reliability_faults import log_messages
 from tests.transports import ProcessRig
 
 NOMINAL = load_geometry(DEFAULT_GEOMETRY)
-POSES = calibration_poses(NOMINAL, 12, seed=4)
 LAYOUTS = {"ours": "rig-ours.toml", "cia406-linear": "rig-cia406-linear.toml",
            "cia406-rotary": "rig-cia406-rotary.toml"}
 STALE_CYCLES = 5
@@ -137,7 +135,7 @@ def test_a_cia408_campaign_at_400_hz_drives_vendor_axes_in_their_own_layout(tmp_
     truth, log = tmp_path / "truth.toml", tmp_path / "run.mcap"
     path = str(REPO_ROOT / "configs" / "rig-cia408.toml")
     with SimProcess(seed=12, truth=truth, extra_args=("--cmm-time", "0.1", "--rig", path)) as endpoints:
-        report = run_session(dataclasses.replace(endpoints, rig=path), NOMINAL, POSES, list(range(12)), log,
+        report = run_session(dataclasses.replace(endpoints, rig=path), NOMINAL, campaign_poses(), list(range(12)), log,
                              controller_config=ControllerConfig(rate_hz=400.0), progress=False)
     assert report.result.taken == list(range(12)) and not report.result.interrupted, report.result.interrupted
     result = identify(NOMINAL, fmt.read_samples(log), "48")

@@ -20,7 +20,6 @@ from mcap.reader import make_reader
 from calibration.identify import identify
 from drivers.cmm.serial_cmm import CMMMeasurement
 from hil.campaign import CampaignConfig, CampaignError, register_cmm, run_campaign
-from hil.demo import calibration_poses
 from hil.log import format as fmt
 from hil.log.writer import LogWriter
 from hil.loop.controller import Controller, ControllerConfig, State
@@ -30,10 +29,9 @@ from hil.session import Endpoints, open_hardware
 from kinematics import Geometry, forward_kinematics_batch, load_geometry, readings_from_poses
 from sim_backend.plant import PlantConfig
 from sim_backend.simulator import SimConfig, Simulator
-from tests.helpers import DEFAULT_GEOMETRY
+from tests.helpers import DEFAULT_GEOMETRY, campaign_poses
 
 NOMINAL = load_geometry(DEFAULT_GEOMETRY)
-POSES = calibration_poses(NOMINAL, 12, seed=4)
 CONFIG = ControllerConfig()
 CAMPAIGN = CampaignConfig()
 
@@ -59,7 +57,7 @@ def test_twelve_pose_campaign_identifies_the_truth_within_the_noise(
         platform: tuple[Endpoints, Geometry], tmp_path: Path) -> None:
     endpoints, truth = platform
     log = tmp_path / "run.mcap"
-    report = run_session(endpoints, NOMINAL, POSES, list(range(12)), log, campaign=CAMPAIGN,
+    report = run_session(endpoints, NOMINAL, campaign_poses(), list(range(12)), log, campaign=CAMPAIGN,
                          controller_config=CONFIG, progress=False)
     assert report.result.taken == list(range(12)) and not report.result.interrupted
     samples = fmt.read_samples(log)
@@ -75,11 +73,11 @@ def test_a_cmm_that_falls_silent_stops_the_campaign_instead_of_skipping_every_po
     with Simulator(SimConfig(transport="virtual", channel="silent-cmm", seed=5,
                              plant=PlantConfig(cmm_time_s=0.05))) as sim:
         endpoints = Endpoints.from_json(sim.endpoints())
-        report = run_session(endpoints, NOMINAL, POSES[:6], list(range(6)), tmp_path / "run.mcap", campaign=quick,
+        report = run_session(endpoints, NOMINAL, campaign_poses()[:6], list(range(6)), tmp_path / "run.mcap", campaign=quick,
                              controller_config=CONFIG, progress=False,
                              on_sample=lambda *_: sim.cmm_fault(delay_s=30.0))  # silent after the first sample
         with pytest.raises(CampaignError, match="the CMM could not register its frame"):
-            run_session(endpoints, NOMINAL, POSES[:6], list(range(6)), tmp_path / "again.mcap", campaign=quick,
+            run_session(endpoints, NOMINAL, campaign_poses()[:6], list(range(6)), tmp_path / "again.mcap", campaign=quick,
                         controller_config=CONFIG, progress=False)
     assert report.result.taken == [0] and list(report.result.skipped) == [1]
     assert "the CMM is unavailable" in report.result.interrupted
@@ -90,7 +88,7 @@ def test_a_cmm_that_falls_silent_stops_the_campaign_instead_of_skipping_every_po
 def test_the_log_opens_in_mcap_and_its_poses_follow_the_foxglove_schema(tmp_path: Path) -> None:
     with Simulator(SimConfig(transport="virtual", channel="schema-test", seed=3,
                              plant=PlantConfig(cmm_time_s=0.05))) as sim:
-        run_session(Endpoints.from_json(sim.endpoints()), NOMINAL, POSES[:2], [0, 1], tmp_path / "run.mcap",
+        run_session(Endpoints.from_json(sim.endpoints()), NOMINAL, campaign_poses()[:2], [0, 1], tmp_path / "run.mcap",
                     campaign=CAMPAIGN, controller_config=CONFIG, progress=False)
     with open(tmp_path / "run.mcap", "rb") as handle:
         reader = make_reader(handle)
@@ -170,7 +168,7 @@ def test_a_loop_stall_during_a_measurement_is_ridden_through_and_the_pose_measur
             controller.enable()
             registration = register_cmm(cmm, NOMINAL, CAMPAIGN, log)
             stalling = StallDuringMeasurement(cmm, cycle, stall_at=2)  # the first measurement of pose 1
-            result = run_campaign(controller, stalling, registration, POSES[:3], [0, 1, 2], log, CAMPAIGN)  # type: ignore[arg-type]
+            result = run_campaign(controller, stalling, registration, campaign_poses()[:3], [0, 1, 2], log, CAMPAIGN)  # type: ignore[arg-type]
             assert controller.state == State.HOLDING and controller.stalls >= 1
     assert result.taken == [0, 1, 2] and not result.interrupted and not result.skipped
     assert result.repeated >= 1 and stalling.calls == 3 + result.repeated  # pose 1 measured again, at least
