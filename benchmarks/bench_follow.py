@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from hil.log import format as fmt
+from hil.loop import ControllerConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 SWEEP_S = 20.0
@@ -33,8 +34,11 @@ def follow_sweep() -> dict[str, float]:
                                    "--feedback", "127.0.0.1:25001", "-o", str(log)], cwd=ROOT, text=True,
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         assert follow.stdout is not None
-        first = follow.stdout.readline()
-        assert first.startswith("follow: listening"), first + (follow.stderr.read() if follow.stderr else "")
+        line = follow.stdout.readline()  # the bus-load lines come first, then where it listens
+        while line and not line.startswith("follow: listening"):
+            line = follow.stdout.readline()
+        if not line:
+            raise RuntimeError("stewart follow did not start: " + (follow.stderr.read() if follow.stderr else ""))
         sender = subprocess.run([sys.executable, str(ROOT / "examples" / "sine_sender.py"), "--to", "127.0.0.1:25000",
                                  "--listen", "127.0.0.1:25001", "--duration", str(SWEEP_S)],
                                 capture_output=True, text=True, check=True)
@@ -46,7 +50,7 @@ def follow_sweep() -> dict[str, float]:
         share = re.search(r"\(([\d.]+) %\)", sender.stdout)
         rows = [m.payload for m in fmt.read_log(log, [fmt.TOPIC_FOLLOW]).topic(fmt.TOPIC_FOLLOW)
                 if m.payload["mode"] == "FOLLOWING" and m.payload["measured_mm_deg"]]
-    rms, best, stalls = tracking(rows)
+    rms, best, stalls = tracking(rows, ControllerConfig().period_ns)
     return {"follow_rms_position_mm": float(rms[:3].max()), "follow_rms_orientation_deg": float(rms[3:].max()),
             "follow_latency_removed_cycles": float(best), "follow_host_stalls": float(stalls),
             "follow_latency_p50_ms": float(summary.group(6)), "follow_latency_p99_ms": float(summary.group(7)),
@@ -54,7 +58,7 @@ def follow_sweep() -> dict[str, float]:
             "follow_received": float(summary.group(1)), "follow_followed": float(summary.group(2))}
 
 
-def tracking(rows: list[dict[str, Any]], period_ns: int = 2_000_000, settle_s: float = 0.5
+def tracking(rows: list[dict[str, Any]], period_ns: int, settle_s: float = 0.5
              ) -> tuple[np.ndarray, int, int]:
     """RMS (mm, deg per axis) of measured - streamed with the best shift of whole cycles, that shift, and the host
     stalls; pairs of cycles that a stall separates, and the `settle_s` after a stall or the start, left out."""
