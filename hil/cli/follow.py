@@ -20,7 +20,15 @@ from pathlib import Path
 from typing import Any
 
 from hil.bus_load import announce_and_check
-from hil.cli.options import add_bus_budget, add_can, add_force, add_geometry, add_live, add_rig
+from hil.cli.options import (
+    add_bus_budget,
+    add_can,
+    add_force,
+    add_geometry,
+    add_live,
+    add_rig,
+    check_loop_options,
+)
 from hil.cli.outputs import OutputPlan
 from hil.follow import FollowSettings, bind_udp, load_trajectory, parse_address, run_follow
 from hil.loop import ControllerConfig
@@ -87,20 +95,13 @@ def follow_command(args: argparse.Namespace) -> int:
         parser_error("--loop plays a --file again; it needs --file")
     if not args.sim and not (args.can_interface and args.can_channel):
         parser_error("give --sim, or both --can-interface and --can-channel")
-    if not 1.0 <= args.rate <= 1000.0:
-        parser_error("--rate must be within 1..1000 Hz")
-    if not 0.0 < args.speed <= 1.0:
-        parser_error("--speed must be within (0, 1]")
-    if not 0.0 < args.bus_budget <= 100.0:
-        parser_error("--bus-budget must be within (0, 100] %")
+    check_loop_options(args, parser_error)
     if not 0.0 < args.stream_timeout <= 10.0:
         parser_error("--stream-timeout must be within (0, 10] s")
     if not 0.0 <= args.predict <= MAX_PREDICT_S:
         parser_error(f"--predict must be within [0, {MAX_PREDICT_S:g}] s: extrapolation is only safe a little ahead")
     if args.duration is not None and not args.duration > 0:
         parser_error("--duration must be a positive number of seconds")
-    if not 1.0 <= args.time_scale <= 100.0:
-        parser_error("--time-scale must be within 1..100")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     OutputPlan().read(args.geometry, args.file, args.rig).write(args.output, "follow log").check(args.force)
     geometry = load_geometry(args.geometry)

@@ -141,3 +141,15 @@ def add_bus_budget(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bus-budget", type=float, default=DEFAULT_BUDGET_PCT, metavar="PCT",
                         help=f"refuse a rate that loads any CAN bus above PCT %% worst case (default "
                              f"{DEFAULT_BUDGET_PCT:g}; docs/can-protocol.md, 'Bus load')")
+
+
+def check_loop_options(args: argparse.Namespace, parser_error: Any) -> None:
+    """The loop's options that `run` and `follow` share: --rate, --speed, --time-scale and --bus-budget in range."""
+    if not 1.0 <= args.rate <= 1000.0:
+        parser_error("--rate must be within 1..1000 Hz")
+    if not 0.0 < args.speed <= 1.0:
+        parser_error("--speed must be within (0, 1]")
+    if not 1.0 <= args.time_scale <= 100.0:
+        parser_error("--time-scale must be within 1..100")
+    if not 0.0 < args.bus_budget <= 100.0:
+        parser_error("--bus-budget must be within (0, 100] %")

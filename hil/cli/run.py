@@ -34,6 +34,7 @@ from hil.cli.options import (
     add_live,
     add_progress,
     add_rig,
+    check_loop_options,
     ipp_settings,
     six_numbers,
 )
@@ -144,16 +145,9 @@ def run_command(args: argparse.Namespace) -> int:
         parser_error("give -o RUN.mcap (or --resume RUN.mcap)")
     if not args.sim and not (args.can_interface and args.can_channel and args.cmm):
         parser_error("give --sim, or all of --can-interface, --can-channel and --cmm")
-    if not 1.0 <= args.rate <= 1000.0:
-        parser_error("--rate must be within 1..1000 Hz")
-    if not 0.0 < args.speed <= 1.0:
-        parser_error("--speed must be within (0, 1]")
-    if not 1.0 <= args.time_scale <= 100.0:
-        parser_error("--time-scale must be within 1..100")
+    check_loop_options(args, parser_error)
     if not 0.0 < args.max_stalled_fraction <= 1.0:
         parser_error("--max-stalled-fraction must be within (0, 1]")
-    if not 0.0 < args.bus_budget <= 100.0:
-        parser_error("--bus-budget must be within (0, 100] %")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     ipp = ipp_settings(args, parser_error)
     guess = cmm_guess(args.cmm_frame, parser_error)
