@@ -21,11 +21,11 @@ from typing import Any
 
 from hil.bus_load import announce_and_check
 from hil.cli.options import (
-    add_bus_budget,
     add_can,
     add_force,
     add_geometry,
     add_live,
+    add_rate_and_bus_budget,
     add_rig,
     check_loop_options,
 )
@@ -68,10 +68,7 @@ def add_subparser(subparsers: Any) -> None:
     target.add_argument("--sim-seed", type=int, default=0, help="seed of the simulator's true geometry")
     add_can(target)
     add_rig(target)
-    parser.add_argument("--rate", type=float, default=ControllerConfig.rate_hz,
-                        help=f"loop rate in Hz (default {ControllerConfig.rate_hz:g}, up to 1000; refused if it loads a "
-                             "CAN bus over --bus-budget)")
-    add_bus_budget(parser)
+    add_rate_and_bus_budget(parser)
     parser.add_argument("--speed", type=float, default=1.0, metavar="FRACTION",
                         help="the motion limits times this fraction (velocities; accelerations by its square)")
     parser.add_argument("--realtime", type=int, default=DEFAULT_PRIORITY, metavar="PRIO",

@@ -134,10 +134,14 @@ def ipp_settings(args: argparse.Namespace, parser_error: Any) -> IppSettings:
                        ball_radius_mm=args.cmm_ball_radius)
 
 
-def add_bus_budget(parser: argparse.ArgumentParser) -> None:
-    """`--bus-budget PCT`: the highest worst-case load a CAN bus may have at the loop rate."""
+def add_rate_and_bus_budget(parser: argparse.ArgumentParser) -> None:
+    """`--rate HZ` of the loop and `--bus-budget PCT`: the highest worst-case load a CAN bus may have at that rate."""
     from drivers.canopen import DEFAULT_BUDGET_PCT
+    from hil.loop import ControllerConfig
 
+    parser.add_argument("--rate", type=float, default=ControllerConfig.rate_hz,
+                        help=f"loop rate in Hz (default {ControllerConfig.rate_hz:g}, up to 1000; refused if it loads a "
+                             "CAN bus over --bus-budget)")
     parser.add_argument("--bus-budget", type=float, default=DEFAULT_BUDGET_PCT, metavar="PCT",
                         help=f"refuse a rate that loads any CAN bus above PCT %% worst case (default "
                              f"{DEFAULT_BUDGET_PCT:g}; docs/can-protocol.md, 'Bus load')")

@@ -13,8 +13,7 @@ from typing import Any
 
 from drivers.canopen import check_budget, describe_loads
 from hil.bus_load import planned_loads
-from hil.cli.options import add_bus_budget
-from hil.loop import ControllerConfig
+from hil.cli.options import add_rate_and_bus_budget
 
 
 def add_subparser(subparsers: Any) -> None:
@@ -25,9 +24,7 @@ def add_subparser(subparsers: Any) -> None:
     check = commands.add_parser("check", help="the load of each bus at --rate; exit 1 if one is over the budget",
                                 description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     check.add_argument("rig", nargs="?", metavar="RIG.toml", help="rig file (default: our own legs)")
-    check.add_argument("--rate", type=float, default=ControllerConfig.rate_hz,
-                       help=f"loop rate in Hz (default {ControllerConfig.rate_hz:g})")
-    add_bus_budget(check)
+    add_rate_and_bus_budget(check)
     check.set_defaults(run=check_command, error=check.error)
 
 

@@ -26,13 +26,13 @@ from drivers.cmm import is_ipp, read_balls_file
 from hil.bus_load import announce_and_check
 from hil.campaign import CampaignConfig
 from hil.cli.options import (
-    add_bus_budget,
     add_can,
     add_force,
     add_geometry,
     add_ipp,
     add_live,
     add_progress,
+    add_rate_and_bus_budget,
     add_rig,
     check_loop_options,
     ipp_settings,
@@ -72,10 +72,7 @@ def add_subparser(subparsers: Any) -> None:
                              "and degrees, or a balls file of the base balls' rough CMM-frame centres (ids B1..); "
                              "with --sim the simulator's own rough guess is the default")
     add_rig(target)
-    parser.add_argument("--rate", type=float, default=ControllerConfig.rate_hz,
-                        help=f"loop rate in Hz (default {ControllerConfig.rate_hz:g}, up to 1000; refused if it loads a "
-                             "CAN bus over --bus-budget)")
-    add_bus_budget(parser)
+    add_rate_and_bus_budget(parser)
     parser.add_argument("--speed", type=float, default=1.0, metavar="FRACTION",
                         help="moves at this fraction of the motion limits (velocities; accelerations by its square), "
                              "e.g. 0.2 for the first run on a new rig (default 1)")
