@@ -23,9 +23,10 @@ logger = logging.getLogger(__name__)
 class BusNetwork(Network):
     """A `Network` whose frames go to and come from `bus`; `start()`/`close()` run the receive thread."""
 
-    def __init__(self, bus: can.BusABC, poll_s: float = 0.05) -> None:
+    def __init__(self, bus: can.BusABC, poll_s: float = 0.05, name: str = "") -> None:
         super().__init__()
         self.bus = bus
+        self.name = name  # the bus's name in the rig (names the receive thread)
         self._poll_s = poll_s
         self._send_lock = threading.Lock()
         self._send_frames: Callable[[Sequence[tuple[int, bytes]], bool], None] | None = getattr(bus, "send_frames", None)
@@ -86,7 +87,8 @@ class BusNetwork(Network):
         if self._thread is None or not self._thread.is_alive():
             self._stop.clear()
             self._receiver_died = ""
-            self._thread = threading.Thread(target=self._run, name="can-legnetwork-rx", daemon=True)
+            name = f"can-legnetwork-{self.name}-rx" if self.name else "can-legnetwork-rx"
+            self._thread = threading.Thread(target=self._run, name=name, daemon=True)
             self._thread.start()
 
     def stop_receiving(self) -> None:

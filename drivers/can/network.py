@@ -1,8 +1,9 @@
 """The one CAN network shim of the project: a bus plus subscribers, routed by CAN id (canopen `Network` shape).
 
 Protocol-level, like `drivers.canopen.protocol`: it knows no node, encoder or drive. The host's `LegNetwork`
-(through `drivers.can.bus_network.BusNetwork`) and the simulator's `SimNetwork` both subclass it, and canopen's
-`RemoteNode`/`LocalNode`/`NmtMaster` accept either as their network object. The points to override are
+(through `drivers.can.multi_bus.MultiBusNetwork`, a `drivers.can.bus_network.BusNetwork` per bus) and the
+simulator's `SimNetwork` both subclass it, and canopen's `RemoteNode`/`LocalNode`/`NmtMaster` accept either as
+their network object. The points to override are
 `send_message` and `send_periodic` (where frames go) and, for a receiver, who calls `notify`. Frame taps
 (`add_frame_tap`) see every frame received here; a sender hands them what it sent with `_tap("tx", ...)`.
 

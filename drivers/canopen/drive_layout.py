@@ -16,6 +16,7 @@ sensor reading 0: axis counts = (reading + offset) * counts per mm.
 
 from __future__ import annotations
 
+import dataclasses
 import struct
 from dataclasses import dataclass
 
@@ -190,3 +191,11 @@ def _first(device: DeviceFile, comm_base: int, kind: str, pdos: tuple[Tpdo, ...]
     cob = device.value(comm_base, 1)
     ttype = device.value(comm_base, 2)
     return Tpdo(1, (cob or 0) & 0x7FF, 255 if ttype is None else ttype, 0, (), ())
+
+
+def renumbered(codec: DriveCodec, old: int, new: int) -> DriveCodec:
+    """A drive codec for another node id: PDO COB-IDs of the pre-defined set moved with it."""
+    def move(pdo: Tpdo) -> Tpdo:
+        return dataclasses.replace(pdo, cob_id=pdo.cob_id - old + new)
+    rx = tuple(dataclasses.replace(r, pdo=move(r.pdo)) for r in codec.rx)
+    return dataclasses.replace(codec, rx=rx, tpdo=move(codec.tpdo))

@@ -15,7 +15,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 
-from drivers.can import BusNetwork
+from drivers.can import BusNetwork, MultiBusNetwork
 from drivers.canopen import cia408 as c408
 from drivers.canopen import protocol as cp
 from drivers.canopen.drive_layout import DriveCodec
@@ -30,7 +30,7 @@ INF = float("inf")
 class DriveBank:
     """Control words, set-points and the last status of each drive; see the module docstring."""
 
-    def __init__(self, network: BusNetwork, drive_ids: Sequence[int], codecs: Sequence[DriveCodec],
+    def __init__(self, network: BusNetwork | MultiBusNetwork, drive_ids: Sequence[int], codecs: Sequence[DriveCodec],
                  sdo_read: Callable[[int, int, int], bytes] | None = None) -> None:
         self._network = network
         self.drive_ids = tuple(drive_ids)

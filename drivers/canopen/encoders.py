@@ -25,8 +25,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from drivers.can.network import Network
 from drivers.canopen import protocol as cp
-from drivers.canopen.pdo_layout import EncoderCodec
-from drivers.canopen.rig import default_rig
+from drivers.canopen.pdo_layout import ASYNC_TYPES, EncoderCodec
+from drivers.canopen.rig import Rig, default_rig
 from drivers.errors import ProtocolError, StaleReadingError
 
 Readings = NDArray[np.float64]  # (6,) sensor readings, mm
@@ -52,7 +52,7 @@ class EncoderBank:
 
     def __init__(self, network: Network, encoder_ids: Sequence[int], codecs: Sequence[EncoderCodec] | None = None,
                  grace_ns: Sequence[int] | None = None, frozen_mm: float = FROZEN_MM,
-                 frozen_speed_mm_s: float = FROZEN_SPEED_MM_S) -> None:
+                 frozen_speed_mm_s: float = FROZEN_SPEED_MM_S, buses: Sequence[str] | None = None) -> None:
         codecs = default_rig().codecs if codecs is None else codecs  # default: our layout, from drivers/canopen/eds/
         self.encoder_ids = tuple(encoder_ids)
         self._cond = threading.Condition()
@@ -68,6 +68,7 @@ class EncoderBank:
         self._moved_from = [math.nan] * cp.LEGS  # set-point when the raw position last changed
         self.frozen_mm, self.frozen_speed_mm_s = frozen_mm, frozen_speed_mm_s
         self.codecs = tuple(codecs)
+        self.buses = tuple(buses or ())  # each leg's bus, when the rig runs over several: stale errors name it
         # per COB-ID, all the hot path needs in one lookup
         self._fast = {c.tpdo.cob_id: (leg, c.tpdo.size, c.frame.unpack, c.position, c.counts_per_mm, c.status,
                                       c.speed, c.mm_s_per_count) for leg, c in enumerate(self.codecs)}
@@ -174,8 +175,20 @@ class EncoderBank:
             legs.append(i + 1)
             if self._rx_ns[i] + self._grace[i] >= since_ns:
                 why.append(f"leg {i + 1}: frames arrive but {self._reason_locked(i)}")
-        return StaleReadingError(tuple(legs), tuple(all_ages[leg - 1] for leg in legs), "; ".join(why),
-                                 all_ages_s=all_ages)
+        return StaleReadingError(tuple(legs), tuple(all_ages[leg - 1] for leg in legs),
+                                 "; ".join(why + self._buses_of(legs)), all_ages_s=all_ages)
+
+    def _buses_of(self, legs: Sequence[int]) -> list[str]:
+        """Which buses the stale `legs` (1-based) are on, when there are several: a bus whose every encoder is
+        stale is named as such (its adapter, cable or termination)."""
+        out = []
+        for bus in dict.fromkeys(self.buses[leg - 1] for leg in legs) if self.buses else ():
+            on = [k + 1 for k, b in enumerate(self.buses) if b == bus]
+            stale = [leg for leg in legs if leg in on]
+            which = f"leg{'s' * (len(stale) > 1)} {', '.join(str(leg) for leg in stale)}"
+            out.append(f"every encoder of bus {bus} ({which}) is stale: check bus {bus}, its adapter, cable and "
+                       "termination" if stale == on else f"{which} on bus {bus}")
+        return out
 
     def _reason_locked(self, leg: int) -> str:
         why = self._why[leg]
@@ -187,3 +200,15 @@ class EncoderBank:
         if why == _SPEEDING:
             return "the position stays unchanged while its speed says the leg moves (frozen measuring chain)"
         return "measurement counter frozen"
+
+
+def fresh_graces(rig: Rig) -> list[int]:
+    """Per encoder, how long (ns) a reading stays fresh beyond the SYNC: its event timer if asynchronous, else 0."""
+    out = []
+    for node in rig.encoders:
+        assert node.codec is not None
+        tpdo = node.codec.tpdo
+        ttype = tpdo.transmission_type if node.transmission_type is None else node.transmission_type
+        timer = tpdo.event_timer_ms if node.event_timer_ms is None else node.event_timer_ms
+        out.append(timer * 1_000_000 if ttype in ASYNC_TYPES else 0)
+    return out

@@ -8,6 +8,7 @@ import logging
 import threading
 from dataclasses import dataclass
 
+from drivers.can import LinkHealth
 from drivers.can.network import Network
 from drivers.canopen import protocol as cp
 from drivers.canopen.cia408 import DeviceState
@@ -30,11 +31,12 @@ class NodeHealth:
     emcy_count: int
     drive_state: DeviceState | None
     status_word: int | None
+    bus: str = ""  # the node's bus, named when the rig runs over several
 
     @property
     def name(self) -> str:
-        """How messages name the node, e.g. "drive of leg 5 (node 0x15)"."""
-        return f"{self.role} of leg {self.leg} (node 0x{self.node_id:02X})"
+        """How messages name the node, e.g. "drive of leg 5 (node 0x15)" or "... (node 0x15, bus b)"."""
+        return f"{self.role} of leg {self.leg} (node 0x{self.node_id:02X}{', bus ' + self.bus if self.bus else ''})"
 
 
 @dataclass(frozen=True)
@@ -49,6 +51,7 @@ class NetworkHealth:
     last_error: str
     error_frames: int = 0  # CAN error frames reported by the interface
     receiver_alive: bool = True  # False once the receive thread has stopped after start()
+    links: tuple[LinkHealth, ...] = ()  # per bus (one transport each); named in messages when there are several
 
     def node_faults(self, max_heartbeat_age_s: float) -> list[NodeFault]:
         """Every node problem as the error `check_health` raises for it: lost heartbeat, active EMCY, FAULT."""
@@ -67,31 +70,57 @@ class NetworkHealth:
 
     def problems(self, max_heartbeat_age_s: float) -> list[str]:
         """Readable list of everything wrong (receive thread, error frames, then `node_faults`)."""
-        out = [] if self.receiver_alive else ["the CAN receive thread is not running"]
-        if self.error_frames:
-            out.append(f"{self.error_frames} CAN error frames")
+        out: list[str] = []
+        for link in self._links(""):
+            named = len(self.links) > 1
+            out += [] if link.alive else [f"the CAN receive thread{' of bus ' + link.name if named else ''} is not "
+                                          "running"]
+            if link.error_frames:
+                out.append(f"{link.error_frames} CAN error frames{' on bus ' + link.name if named else ''}")
         return out + [str(fault) for fault in self.node_faults(max_heartbeat_age_s)]
+
+    def _links(self, died: str) -> tuple[LinkHealth, ...]:
+        """The buses, or the totals as one for a snapshot made without them."""
+        return self.links or (LinkHealth("", self.frames_received, self.receive_errors, self.callback_errors,
+                                         self.protocol_errors, self.error_frames, self.last_error,
+                                         self.receiver_alive, died),)
 
 
 Counts = tuple[int, int, int]  # error frames, receive errors, callback errors
 
 
-def raise_for(health: NetworkHealth, checked: Counts, max_heartbeat_age_s: float, died: str) -> None:
-    """Raise BusError for link trouble since the counts `checked`, else the first node fault."""
-    counts = (health.error_frames, health.receive_errors, health.callback_errors)
-    new = [now - before for now, before in zip(counts, checked, strict=True)]
-    if not health.receiver_alive:
-        raise BusError(f"the CAN receive thread is not running ({died or 'it stopped'}); "
-                       "no frame is read. Fix: close and reopen the connection (see the log for the traceback)")
-    if new[0]:
-        raise BusError(f"{new[0]} CAN error frames since the last check ({counts[0]} in all; last: "
-                       f"{health.last_error}). Fix: check the bus termination, wiring, bit rate and bus load")
-    if new[1]:
-        raise BusError(f"receiving from the CAN interface failed {new[1]} times since the last check "
-                       f"(last: {health.last_error}). Fix: check the adapter, its cable and its driver")
-    if new[2]:
-        raise BusError(f"{new[2]} frame handlers failed since the last check (last: {health.last_error}); "
-                       "the readings may be incomplete. Fix: see the log for the traceback")
+def link_counts(health: NetworkHealth) -> dict[str, Counts]:
+    """Per bus name, the counts `raise_for` compares with at the next check."""
+    return {link.name: (link.error_frames, link.receive_errors, link.callback_errors) for link in health._links("")}
+
+
+def raise_for(health: NetworkHealth, checked: dict[str, Counts], max_heartbeat_age_s: float, died: str) -> None:
+    """Raise BusError for link trouble since the counts `checked` (per bus, `link_counts`), naming the bus when
+    there are several, else the first node fault."""
+    links = health._links(died)
+    named = len(links) > 1
+    for link in links:
+        if not link.alive:
+            of = f" of bus {link.name}" if named else ""
+            raise BusError(f"the CAN receive thread{of} is not running ({link.died or 'it stopped'}); "
+                           "no frame is read. Fix: close and reopen the connection (see the log for the traceback)")
+    news = [(link, [n - b for n, b in zip((link.error_frames, link.receive_errors, link.callback_errors),
+                                          checked.get(link.name, (0, 0, 0)), strict=True)]) for link in links]
+    for link, new in news:
+        on, of = (f" on bus {link.name}", f" of bus {link.name}") if named else ("", "")
+        if new[0]:
+            raise BusError(f"{new[0]} CAN error frames{on} since the last check ({link.error_frames} in all; last: "
+                           f"{link.last_error}). Fix: check the bus termination, wiring, bit rate and bus load{of}")
+    for link, new in news:
+        on, of = (f" of bus {link.name}", f" of bus {link.name}") if named else ("", "")
+        if new[1]:
+            raise BusError(f"receiving from the CAN interface{on} failed {new[1]} times since the last check "
+                           f"(last: {link.last_error}). Fix: check the adapter{of}, its cable and its driver")
+    for link, new in news:
+        on = f" on bus {link.name}" if named else ""
+        if new[2]:
+            raise BusError(f"{new[2]} frame handlers failed{on} since the last check (last: {link.last_error}); "
+                           "the readings may be incomplete. Fix: see the log for the traceback")
     faults = health.node_faults(max_heartbeat_age_s)
     if faults:
         raise faults[0]
@@ -132,3 +161,13 @@ class EmcyMonitor:
         """(last EMCY, active, count) of every node, copied under the lock."""
         with self._lock:
             return dict(self.last), dict(self.active), dict(self.count)
+
+
+def nmt_state(code: int | None) -> cp.NMTState | None:
+    """The NMT state of a heartbeat's code (None: none yet, or not a state)."""
+    if code is None:
+        return None
+    try:
+        return cp.NMTState(code)
+    except ValueError:
+        return None

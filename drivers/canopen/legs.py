@@ -1,10 +1,11 @@
 """Host side of the leg CAN network: six CiA 406 encoders and six CiA 408 hydraulic axis controllers.
 
-`LegNetwork(bus)` takes a `can.BusABC` that the caller opened and never opens or shuts it. It is the façade
-over five rooms, each with its own lock:
+`LegNetwork(bus)` takes a `can.BusABC` that the caller opened (or one per bus of the rig, in its order) and
+never opens or shuts it. It is the façade over five rooms, each with its own lock:
 
-- the shim and receive thread (`drivers.can.bus_network.BusNetwork`, which LegNetwork *is*: canopen's
-  `RemoteNode`/`NmtMaster` need one network object, and a pushed frame stays one call deep in `notify`);
+- the shim and a receive thread per bus (`drivers.can.multi_bus.MultiBusNetwork`, which LegNetwork *is*:
+  canopen's `RemoteNode`/`NmtMaster` need one network object; a node's frames go on its bus, SYNC, NMT and
+  the controller's heartbeat on every bus);
 - `encoders` (`drivers.canopen.encoders.EncoderBank`): readings, freshness, stale errors;
 - `drives` (`drivers.canopen.drives.DriveBank`): set-points, control words, drive states;
 - `management` (`drivers.canopen.nmt.NodeManager`): NMT, SDO, node heartbeats, the controller's heartbeat, the
@@ -43,16 +44,23 @@ import can
 import canopen
 from numpy.typing import ArrayLike
 
-from drivers.can import BusNetwork
+from drivers.can import MultiBusNetwork
 from drivers.canopen import cia408 as c408
 from drivers.canopen import protocol as cp
-from drivers.canopen.drive_layout import DriveCodec
+from drivers.canopen.drive_layout import renumbered
 from drivers.canopen.drives import DriveBank
-from drivers.canopen.encoders import NEVER, EncoderBank, LegReadings, Readings
-from drivers.canopen.health import Counts, EmcyMonitor, NetworkHealth, NodeHealth, raise_for
+from drivers.canopen.encoders import NEVER, EncoderBank, LegReadings, Readings, fresh_graces
+from drivers.canopen.health import (
+    Counts,
+    EmcyMonitor,
+    NetworkHealth,
+    NodeHealth,
+    link_counts,
+    nmt_state,
+    raise_for,
+)
 from drivers.canopen.nmt import NodeManager
-from drivers.canopen.pdo_layout import ASYNC_TYPES, Tpdo
-from drivers.canopen.rig import Rig, default_rig
+from drivers.canopen.rig import Rig, default_rig, frame_routes
 from drivers.canopen.startup import check_devices
 from drivers.errors import NodeFault, NodeStateError
 
@@ -64,10 +72,10 @@ STARTUP_FRAMES = 20_000  # frames of the start-up kept for the log
 __all__ = ["LegNetwork", "LegReadings", "NetworkHealth", "NodeHealth", "Readings"]
 
 
-class LegNetwork(BusNetwork):
-    """The six encoders and six drives on a bus the caller owns; see the module docstring."""
+class LegNetwork(MultiBusNetwork):
+    """The six encoders and six drives on the bus (or buses) the caller owns; see the module docstring."""
 
-    def __init__(self, bus: can.BusABC, *, encoder_ids: Sequence[int] | None = None,
+    def __init__(self, bus: can.BusABC | Sequence[can.BusABC], *, encoder_ids: Sequence[int] | None = None,
                  drive_ids: Sequence[int] | None = None, poll_s: float = 0.05,
                  use_canopen_nodes: bool = True, rig: Rig | None = None) -> None:
         self.rig = rig or default_rig()
@@ -75,7 +83,14 @@ class LegNetwork(BusNetwork):
         drive_ids = self.rig.drive_ids if drive_ids is None else drive_ids
         if len(encoder_ids) != cp.LEGS or len(drive_ids) != cp.LEGS:
             raise ValueError(f"need {cp.LEGS} encoder and {cp.LEGS} drive node ids")
-        super().__init__(bus, poll_s)
+        buses, names = [bus] if isinstance(bus, can.BusABC) else list(bus), [b.name for b in self.rig.buses]
+        if len(buses) > 1 and len(buses) != len(names):
+            raise ValueError(f"{len(buses)} CAN buses for a rig of {len(names)} ({', '.join(names)}): give one bus, "
+                             "or one per bus of the rig in its order")
+        separate = len(buses) > 1  # else every bus of the rig on the one given (they share its wire)
+        super().__init__(buses, names if separate else ["+".join(names)], poll_s,
+                         frame_routes(self.rig) if separate else None)
+        self._bus_of = {n.node_id: n.bus for n in self.rig.nodes} if separate else {}
         self.encoder_ids = tuple(encoder_ids)
         self.drive_ids = tuple(drive_ids)
         self._roles = {nid: ("encoder", i + 1) for i, nid in enumerate(self.encoder_ids)}
@@ -84,7 +99,8 @@ class LegNetwork(BusNetwork):
         if self.encoder_ids != self.rig.encoder_ids:  # other node ids, same layout: TPDO1 of those ids
             codecs = tuple(dataclasses.replace(c, tpdo=dataclasses.replace(c.tpdo, cob_id=cp.TPDO1_BASE + nid))
                            for c, nid in zip(codecs, self.encoder_ids, strict=True))
-        self.encoders = EncoderBank(self, self.encoder_ids, codecs, _graces(self.rig))
+        self.encoders = EncoderBank(self, self.encoder_ids, codecs, fresh_graces(self.rig),
+                                    buses=[n.bus for n in self.rig.encoders] if separate else None)
         self.emcy = EmcyMonitor(self, self._roles)
         devices = {n.node_id: n.device.od for n in (*self.rig.encoders, *self.rig.drives)}
         self.management = NodeManager(self, {nid: role for nid, (role, _) in self._roles.items()},
@@ -92,11 +108,11 @@ class LegNetwork(BusNetwork):
                                       devices=devices)
         drive_codecs = self.rig.drive_codecs
         if self.drive_ids != self.rig.drive_ids:  # other node ids, same layout: the pre-defined PDO COB-IDs
-            drive_codecs = tuple(_renumbered(c, old, new) for c, old, new in
+            drive_codecs = tuple(renumbered(c, old, new) for c, old, new in
                                  zip(drive_codecs, self.rig.drive_ids, self.drive_ids, strict=True))
         self.drives = DriveBank(self, self.drive_ids, drive_codecs,
                                 self.management.sdo_read if use_canopen_nodes else None)
-        self._checked: Counts = (0, 0, 0)  # error frames, receive errors, callback errors at the last check
+        self._checked: dict[str, Counts] = {}  # per bus: error frames, receive errors, callback errors
 
     @property
     def nmt(self) -> canopen.nmt.NmtMaster:
@@ -349,48 +365,22 @@ class LegNetwork(BusNetwork):
         for nid, (role, leg) in self._roles.items():
             word = words.get(nid)
             nodes.append(NodeHealth(
-                node_id=nid, role=role, leg=leg, nmt_state=_nmt_state(states[nid]),
+                node_id=nid, role=role, leg=leg, nmt_state=nmt_state(states[nid]),
                 heartbeat_age_s=float("inf") if beats[nid] == NEVER else (now - beats[nid]) / 1e9,
                 emcy_active=active[nid], last_emcy=last[nid], emcy_count=count[nid],
-                drive_state=None if word is None else c408.state_of(word), status_word=word))
-        return NetworkHealth(tuple(nodes), self._frames, self._receive_errors, self._callback_errors,
-                             self._protocol_errors, self._last_error, self._error_frames, self.receiver_ok())
+                drive_state=None if word is None else c408.state_of(word), status_word=word,
+                bus=self._bus_of.get(nid, "")))
+        links = self.link_health()
+        return NetworkHealth(tuple(nodes), sum(k.frames for k in links), sum(k.receive_errors for k in links),
+                             sum(k.callback_errors for k in links), sum(k.protocol_errors for k in links),
+                             next((k.last_error for k in links if k.last_error), ""),
+                             sum(k.error_frames for k in links), all(k.alive for k in links), links)
 
     def check_health(self, max_heartbeat_age_s: float = 0.35) -> None:
         """Raise BusError (error frames, receive or handler failures since the last check, receive thread not
         running), else HeartbeatLost or NodeFault for the first node that lost its heartbeat or reports a fault."""
         health = self.health()
-        counts = (health.error_frames, health.receive_errors, health.callback_errors)
         try:
             raise_for(health, self._checked, max_heartbeat_age_s, self.receiver_died)
         finally:
-            self._checked = counts
-
-
-def _nmt_state(code: int | None) -> cp.NMTState | None:
-    if code is None:
-        return None
-    try:
-        return cp.NMTState(code)
-    except ValueError:
-        return None
-
-
-def _renumbered(codec: DriveCodec, old: int, new: int) -> DriveCodec:
-    """A drive codec for another node id: PDO COB-IDs of the pre-defined set moved with it."""
-    def move(pdo: Tpdo) -> Tpdo:
-        return dataclasses.replace(pdo, cob_id=pdo.cob_id - old + new)
-    rx = tuple(dataclasses.replace(r, pdo=move(r.pdo)) for r in codec.rx)
-    return dataclasses.replace(codec, rx=rx, tpdo=move(codec.tpdo))
-
-
-def _graces(rig: Rig) -> list[int]:
-    """Per encoder, how long (ns) a reading stays fresh beyond the SYNC: its event timer if asynchronous, else 0."""
-    out = []
-    for node in rig.encoders:
-        assert node.codec is not None
-        tpdo = node.codec.tpdo
-        ttype = tpdo.transmission_type if node.transmission_type is None else node.transmission_type
-        timer = tpdo.event_timer_ms if node.event_timer_ms is None else node.event_timer_ms
-        out.append(timer * 1_000_000 if ttype in ASYNC_TYPES else 0)
-    return out
+            self._checked = link_counts(health)

@@ -19,7 +19,7 @@ from typing import Any
 
 import canopen
 
-from drivers.can import BusNetwork
+from drivers.can import BusNetwork, MultiBusNetwork
 from drivers.canopen import protocol as cp
 from drivers.canopen.encoders import NEVER
 from drivers.errors import ConfigMismatch, NodeFault, NodeStateError, ProtocolError
@@ -30,8 +30,9 @@ logger = logging.getLogger(__name__)
 class NodeManager:
     """NMT master, SDO client and heartbeat bookkeeping of the nodes `roles` names; see the module docstring."""
 
-    def __init__(self, network: BusNetwork, roles: dict[int, str], *, use_canopen_nodes: bool = True,
-                 on_bootup: Callable[[int], None] | None = None, devices: dict[int, Any] | None = None) -> None:
+    def __init__(self, network: BusNetwork | MultiBusNetwork, roles: dict[int, str], *,
+                 use_canopen_nodes: bool = True, on_bootup: Callable[[int], None] | None = None,
+                 devices: dict[int, Any] | None = None) -> None:
         self._network = network
         self._on_bootup = on_bootup
         self._cond = threading.Condition()

@@ -22,6 +22,8 @@ geometry TOML or beside it):
     [[rig.bus]]                        # optional: the CAN buses (none: one bus "a" at 1 Mbit/s)
     name = "a"
     # bitrate = 1000000                # bit/s (default 1 Mbit/s)
+    # interface = "socketcan"          # python-can interface and channel of this bus (default: the command
+    # channel = "can0"                 #   line's --can-interface / --can-channel, one channel per bus)
     [[rig.leg]]                        # six of them, legs 1..6 in order
     encoder_node = 1
     drive_node = 0x11
@@ -62,7 +64,7 @@ DEFAULT_DEVICES = {"encoder": "leg_encoder.eds", "drive": "leg_drive.eds"}  # fo
 STATUS_TRANSMISSION_TYPE = 10  # the drives' status TPDO on every 10th SYNC unless the rig file says otherwise
 
 
-BUS_KEYS = {"name", "bitrate"}
+BUS_KEYS = {"name", "bitrate", "interface", "channel"}
 DEFAULT_BUS = "a"
 
 
@@ -72,10 +74,13 @@ class RigFileError(ValueError):
 
 @dataclass(frozen=True)
 class RigBus:
-    """One CAN bus of the rig: its name and bit rate (None: not given, `cp.BITRATE` or the command line's)."""
+    """One CAN bus of the rig: its name and bit rate (None: not given, `cp.BITRATE` or the command line's), and
+    the python-can interface and channel that reach it (None: the command line's)."""
 
     name: str = DEFAULT_BUS
     bitrate: int | None = None
+    interface: str | None = None
+    channel: str | None = None
 
     @property
     def bitrate_bps(self) -> int:
@@ -269,7 +274,12 @@ def _buses(entries: Any, file: str) -> tuple[RigBus, ...]:
             if not 10_000 <= bitrate <= cp.BITRATE:
                 raise RigFileError(f"{where}: bitrate = {bitrate} is not a classic CAN bit rate. Fix: give bit/s "
                                    "within 10000..1000000, e.g. 1000000")
-        out.append(RigBus(name, bitrate))
+        reach = {key: entry.get(key) for key in ("interface", "channel")}
+        for key, value in reach.items():
+            if value is not None and (not isinstance(value, str) or not value.strip() or "," in value):
+                raise RigFileError(f"{where}: {key} = {value!r}. Fix: give the python-can {key} as a string without "
+                                   f"commas, e.g. {key} = \"{'socketcan' if key == 'interface' else 'can0'}\"")
+        out.append(RigBus(name, bitrate, reach["interface"], reach["channel"]))
     return tuple(out)
 
 
@@ -288,6 +298,30 @@ def _node_bus(name: Any, buses: tuple[RigBus, ...], file: str, key: str) -> str:
         raise RigFileError(f"{file}: {key} = {name!r} is not a bus of the file (buses: {', '.join(names)}). Fix: "
                            f"add [[rig.bus]] name = \"{name}\", or give one of {', '.join(names)}")
     return str(name)
+
+
+def frame_routes(rig: Rig) -> list[tuple[int, ...]]:
+    """For each 11-bit CAN id, the indices (into `rig.buses`) of the buses it goes out on: a PDO COB-ID of a node on
+    that node's bus; else an id whose low 7 bits are a node's (its SDO, heartbeat, EMCY, pre-defined PDOs) on the
+    node's bus; NMT, SYNC and every other id (the controller's heartbeat 0x77F) on every bus."""
+    index = {b.name: k for k, b in enumerate(rig.buses)}
+    every = tuple(range(len(rig.buses)))
+    nodes = {n.node_id: index[n.bus] for n in rig.nodes}
+    pdos: dict[int, int] = {}
+    for n in rig.nodes:
+        cobs = [n.codec.tpdo.cob_id] if n.codec is not None else []
+        if n.drive is not None:
+            cobs += [n.drive.tpdo.cob_id, *(r.pdo.cob_id for r in n.drive.rx)]
+        pdos.update(dict.fromkeys(cobs, index[n.bus]))
+    out: list[tuple[int, ...]] = []
+    for can_id in range(0x800):
+        if can_id in pdos:
+            out.append((pdos[can_id],))
+        elif can_id not in (cp.NMT_ID, cp.SYNC_ID) and can_id & 0x7F in nodes:
+            out.append((nodes[can_id & 0x7F],))
+        else:
+            out.append(every)
+    return out
 
 
 def load_rig(path: str | Path) -> Rig:

@@ -190,7 +190,8 @@ def test_receive_thread_survives_a_dead_serial_port_and_leaves_the_bus_to_its_ow
         deadline = time.monotonic() + 1.0
         while net.health().receive_errors == 0 and time.monotonic() < deadline:
             time.sleep(0.01)
-        assert net.health().receive_errors >= 1 and net._thread is not None and net._thread.is_alive()
+        thread = net.links[0]._thread  # the bus's receive thread
+        assert net.health().receive_errors >= 1 and thread is not None and thread.is_alive()
         net.close()
         assert not bus._is_shutdown  # LegNetwork never shuts the caller's bus
     finally:
