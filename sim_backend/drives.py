@@ -103,6 +103,7 @@ class Drives:
         self._clock = clock
         self.drives: list[SimDrive] = []
         self._consumed: set[int] = set()
+        self.hearing: set[int] | None = None  # legs whose drives hear the frames being delivered (None: all)
 
     def add(self, drv: SimDrive) -> SimDrive:
         """Take a drive (leg 0-based) and its PDOs from its node."""
@@ -245,8 +246,10 @@ class Drives:
                 self.fault(drv, EMCY_HEARTBEAT, 0x11)
 
     def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        now = self._clock()
+        now, hearing = self._clock(), self.hearing
         for drv in self.drives:
+            if hearing is not None and drv.leg not in hearing:
+                continue  # on another bus
             if drv.heartbeat_ms and cp.HEARTBEAT_BASE + drv.heartbeat_node == can_id:
                 drv.heartbeat_seen_ns = now
 

@@ -6,7 +6,10 @@ network shim). The cyclic traffic (SYNC -> encoder TPDOs, set-point and control-
 TPDOs) is subscribed on the same network and handled by `SimEncoder` and `Drives` (sim_backend.drives: CiA 408,
 from the drive's own device file), answering a SYNC with one batch of frames.
 
-`LegNodes.deliver(frames)` takes frames from the bus hub; everything the nodes send goes to `send(frames)`.
+`LegNodes.deliver(frames)` takes frames from the bus hub; everything the nodes send goes to `send(frames)`. A rig
+of several buses: `deliver(frames, bus)` says which bus they came from, and only the nodes on it hear them (a
+SYNC, an NMT command to all, the controller's heartbeat); the caller routes what they send by CAN id
+(`drivers.canopen.rig.frame_routes`).
 `tick()` (called every few ms by the simulator's timer) advances the plant, runs the drives' following-error
 monitor and heartbeat watchdog, and sends due heartbeats. Thread safe: one lock around node state and plant.
 """
@@ -46,7 +49,12 @@ class LegNodes:
         self._outbox: list[Frame] = []
         self.network = SimNetwork(lambda i, d: self._outbox.append((i, d)), clock)
         self.drive_logic = Drives(plant, self.network, self._outbox.append, clock)
-        self.sync_count = 0
+        self.sync_count = 0  # SYNCs of the first bus
+        self._syncs: dict[str | None, int] = {}  # per bus heard (None: all)
+        self._hearing: str | None = None  # the bus of the frames being delivered (None: every node hears them)
+        self._leg_bus = [n.bus for n in self.rig.encoders], [n.bus for n in self.rig.drives]
+        self._bus_ids = {b.name: [n.node_id for n in self.rig.bus_nodes(b.name)] for b in self.rig.buses}
+        self._drive_legs = {b.name: {n.leg - 1 for n in self.rig.drives if n.bus == b.name} for b in self.rig.buses}
         self.frames_in = 0
         self.frames_out = 0
         self.silent_heartbeats: set[int] = set()
@@ -100,13 +108,23 @@ class LegNodes:
                 self._reboot(node)
             self._flush()
 
-    def deliver(self, frames: list[Frame]) -> None:
-        """Frames from the bus (other stations); answers go to `send`."""
+    def deliver(self, frames: list[Frame], bus: str | None = None) -> None:
+        """Frames from the bus (other stations; `bus`: the one they came from, heard by its nodes only); answers
+        go to `send`."""
         with self.lock:
             stamp = time.time()
-            for can_id, data in frames:
-                self.frames_in += 1
-                self.network.notify(can_id, data, stamp)
+            hearing = self._hearing = bus if len(self.rig.buses) > 1 else None
+            self.drive_logic.hearing = None if hearing is None else self._drive_legs[hearing]
+            try:
+                for can_id, data in frames:
+                    self.frames_in += 1
+                    if hearing is not None and can_id == cp.NMT_ID and len(data) == 2 and data[1] == 0:
+                        for node_id in self._bus_ids[hearing]:  # "all nodes": all nodes of this bus
+                            self.network.notify(can_id, bytes([data[0], node_id]), stamp)
+                    else:
+                        self.network.notify(can_id, data, stamp)
+            finally:
+                self._hearing = self.drive_logic.hearing = None
             self._flush()
 
     def tick(self) -> None:
@@ -158,16 +176,22 @@ class LegNodes:
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         self._advance(self._clock())
-        self.sync_count += 1
+        hearing = self._hearing
+        count = self._syncs[hearing] = self._syncs.get(hearing, 0) + 1
+        if hearing is None or hearing == self.rig.buses[0].name:
+            self.sync_count += 1
         out = self._outbox
+        encoder_bus, drive_bus = self._leg_bus
         for enc in self.encoders:
-            frame = enc.on_sync(self.plant)
-            if frame is not None:
-                out.append(frame)
+            if hearing is None or encoder_bus[enc.leg] == hearing:
+                frame = enc.on_sync(self.plant)
+                if frame is not None:
+                    out.append(frame)
         for drv in self.drives:
-            frame = self.drive_logic.on_sync(drv, self.sync_count)
-            if frame is not None:
-                out.append(frame)
+            if hearing is None or drive_bus[drv.leg] == hearing:
+                frame = self.drive_logic.on_sync(drv, count)
+                if frame is not None:
+                    out.append(frame)
 
     def _on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
         drv = self._drive_of[can_id]

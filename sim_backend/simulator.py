@@ -8,7 +8,9 @@
 
 Transports: "virtual" (python-can virtual bus, same process), "slcan" (pseudo-terminals emulating serial
 CAN adapters, for a sim in its own process), "socketcan" (a vcan interface). `endpoints()` says how a
-controller connects: can_interface, can_channel, can_bitrate, cmm_port (+ extra slcan ports).
+controller connects: can_interface, can_channel, can_bitrate, cmm_port (+ extra slcan ports). A rig of several
+buses gets a `Hub` and a transport per bus (a pty each, or a virtual or vcan channel each: `channels`), and
+`endpoints()["buses"]` says how to reach each; its nodes hear and answer on their own bus only.
 The true geometry goes to `truth_path` (geometry TOML) for evaluation only.
 Threads: sim-timer, one receive thread per link, sim-cmm; all joined by `stop()`.
 """
@@ -16,6 +18,7 @@ Threads: sim-timer, one receive thread per link, sim-cmm; all joined by `stop()`
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -32,13 +35,13 @@ import kinematics
 from drivers.can.network import enlarge_receive_buffer
 from drivers.canopen import protocol as cp
 from drivers.canopen.pdo_layout import DeviceFileError
-from drivers.canopen.rig import RigFileError, default_rig, load_rig
+from drivers.canopen.rig import RigFileError, default_rig, frame_routes, load_rig
 from sim_backend.cmm_server import CMMServer
 from sim_backend.ipp_machine import ProbeConfig
 from sim_backend.ipp_server import IppServer
 from sim_backend.nodes import Frame, LegNodes
 from sim_backend.plant import Plant, PlantConfig
-from sim_backend.transports import BusLink, CallbackStation, Hub, SlcanPtyLink
+from sim_backend.transports import BusLink, CallbackStation, Hub, SlcanPtyLink, bus_channels
 
 TRANSPORTS = ("virtual", "slcan", "socketcan")
 CMM_KINDS = ("serial", "ipp")  # the serial CMM on a pty, or an I++ DME server on a loopback TCP port
@@ -56,6 +59,7 @@ class SimConfig:
 
     transport: str = "virtual"
     channel: str = "stewart-sim"  # virtual channel name, or socketcan interface (e.g. vcan0)
+    channels: tuple[str, ...] = ()  # a rig of several buses: the channel of each (default: derived from channel)
     bitrate: int = cp.BITRATE
     seed: int = 0
     geometry_path: str | None = None  # default: kinematics.default_geometry_path()
@@ -79,22 +83,33 @@ class Simulator:
         path = self.config.geometry_path or kinematics.default_geometry_path()
         self.nominal = kinematics.load_geometry(path)
         self.plant = Plant(self.nominal, self.config.seed, self.config.plant, time.monotonic_ns())
-        self.hub = Hub()
         try:
             rig = load_rig(self.config.rig_path) if self.config.rig_path else default_rig(self.config.encoder_device)
         except (RigFileError, DeviceFileError) as exc:
             raise SimError(str(exc)) from exc
+        self.rig = rig
+        self.bus_names = tuple(b.name for b in rig.buses)
+        self.hubs = {name: Hub() for name in self.bus_names}  # one simulated bus each
+        self.hub = self.hubs[self.bus_names[0]]
         self.nodes = LegNodes(self.plant, self._from_nodes, rig=rig)
-        self._node_station = CallbackStation("nodes", self.nodes.deliver)
-        self.hub.attach(self._node_station)
+        several = len(self.bus_names) > 1
+        self._routes = frame_routes(rig) if several else None
+        self._stations = {name: CallbackStation(f"nodes-{name}" if several else "nodes",
+                                                functools.partial(self.nodes.deliver, bus=name) if several
+                                                else self.nodes.deliver) for name in self.bus_names}
+        self._node_station = self._stations[self.bus_names[0]]
+        for name, hub in self.hubs.items():
+            hub.attach(self._stations[name])
         if self.config.cmm not in CMM_KINDS:
             raise SimError(f"unknown CMM kind {self.config.cmm!r}; choose one of {', '.join(CMM_KINDS)}")
         self.cmm = CMMServer(self._measure_balls, self.config.plant.cmm_time_s, f"SIMCMM,{self.config.seed}")
         self.ipp: IppServer | None = None
         if self.config.cmm == "ipp":
             self.ipp = IppServer(self.true_balls, self.config.probe, self.config.seed)
-        self.bus: can.BusABC | None = None
+        self.bus: can.BusABC | None = None  # the first bus's python-can bus (virtual, socketcan)
+        self.can_buses: list[can.BusABC] = []  # every bus's
         self.links: list[BusLink | SlcanPtyLink] = []
+        self.bus_links: dict[str, list[BusLink | SlcanPtyLink]] = {}  # per bus, the links of its hub
         self._stop = threading.Event()
         self._timer: threading.Thread | None = None
         self._started = False
@@ -110,24 +125,17 @@ class Simulator:
                                      comment=f"TRUE geometry of the simulator (seed {self.config.seed}); "
                                              "for evaluation only, never read by the controller")
         kinematics.warm_up(self.true_geometry)
-        if self.config.transport == "slcan":
-            for k in range(max(1, self.config.slcan_ports)):
-                self.links.append(SlcanPtyLink(self.hub, self.config.bitrate, name=f"slcan{k}"))
-        else:
-            try:
-                if self.config.transport == "virtual":
-                    self.bus = can.Bus(interface="virtual", channel=self.config.channel)
-                else:
-                    self.bus = can.Bus(interface="socketcan", channel=self.config.channel)
-            except (OSError, can.CanError, ValueError) as exc:
-                raise SimError(f"cannot open {self.config.transport} channel {self.config.channel!r}: {exc}; "
-                               "for socketcan create it first: ip link add dev vcan0 type vcan && "
-                               "ip link set up vcan0") from exc
-            enlarge_receive_buffer(self.bus)  # real nodes do not lose a SYNC to a pause of this process
-            self.links.append(BusLink(self.hub, self.bus))
-        for link in self.links:
-            self.hub.attach(link)
-            link.start()
+        try:
+            self._open_links()
+        except SimError:  # the buses opened before the one that did not
+            for bus in self.can_buses:
+                bus.shutdown()
+            self.bus, self.can_buses, self.links, self.bus_links = None, [], [], {}
+            raise
+        for name, links in self.bus_links.items():
+            for link in links:
+                self.hubs[name].attach(link)
+                link.start()
         self.cmm.start()
         if self.ipp is not None:
             self.ipp.start()
@@ -144,17 +152,60 @@ class Simulator:
         if self._timer is not None:
             self._timer.join(timeout=5.0)
             self._timer = None
-        for link in self.links:
-            self.hub.detach(link)
-            link.stop()
-        self.links = []
+        for name, links in self.bus_links.items():
+            for link in links:
+                self.hubs[name].detach(link)
+                link.stop()
+        self.links, self.bus_links = [], {}
         self.cmm.stop()
         if self.ipp is not None:
             self.ipp.stop()
-        if self.bus is not None:
-            self.bus.shutdown()
-            self.bus = None
+        for bus in self.can_buses:
+            bus.shutdown()
+        self.bus, self.can_buses = None, []
         self._started = False
+
+    def _open_links(self) -> None:
+        """The transport of each bus: its slcan ptys, or its python-can bus (virtual, socketcan)."""
+        several = len(self.bus_names) > 1
+        for name, channel, bitrate in zip(self.bus_names, self.channels(), self._bitrates(), strict=True):
+            hub, links = self.hubs[name], self.bus_links.setdefault(name, [])
+            if self.config.transport == "slcan":
+                links += [SlcanPtyLink(hub, bitrate, name=f"slcan-{name}{k}" if several else f"slcan{k}")
+                          for k in range(max(1, self.config.slcan_ports))]
+            else:
+                try:
+                    bus = can.Bus(interface=self.config.transport, channel=channel)
+                except (OSError, can.CanError, ValueError) as exc:
+                    raise SimError(f"cannot open {self.config.transport} channel {channel!r}: {exc}; for socketcan "
+                                   f"create it first: ip link add dev {channel} type vcan && ip link set up "
+                                   f"{channel}") from exc
+                self.can_buses.append(bus)
+                self.bus = self.can_buses[0]
+                enlarge_receive_buffer(bus)  # real nodes do not lose a SYNC to a pause of this process
+                links.append(BusLink(hub, bus, name=f"bus-{name}" if several else "bus"))
+            self.links += links
+
+    def channels(self) -> list[str]:
+        """The virtual or socketcan channel of each bus (sim_backend.transports.bus_channels)."""
+        try:
+            return bus_channels(self.config.transport, self.config.channel, self.config.channels, self.bus_names)
+        except ValueError as exc:
+            raise SimError(str(exc)) from None
+
+    def _bitrates(self) -> list[int]:
+        return [b.bitrate or self.config.bitrate for b in self.rig.buses]
+
+    def disconnect_bus(self, bus: str, on: bool = True) -> None:
+        """Unplug (on=False: plug back) the host's side of bus `bus`: no frame passes either way; its nodes run on."""
+        if bus not in self.hubs:
+            raise ValueError(f"no bus {bus!r}; the rig's buses are {', '.join(self.bus_names)}")
+        hub = self.hubs[bus]
+        for link in self.bus_links.get(bus, []):
+            hub.detach(link)
+            link.hub = Hub() if on else hub  # what the host sends reaches a bus with no one on it
+            if not on:
+                hub.attach(link)
 
     def __enter__(self) -> Simulator:
         return self.start()
@@ -176,7 +227,16 @@ class Simulator:
                 self.nodes.tick()
 
     def _from_nodes(self, frames: list[Frame]) -> None:
-        self.hub.transmit(self._node_station, frames)
+        routes = self._routes
+        if routes is None:
+            self.hub.transmit(self._node_station, frames)
+            return
+        batches: dict[str, list[Frame]] = {}
+        for frame in frames:  # a node's frames on its bus
+            for k in routes[frame[0] & 0x7FF]:
+                batches.setdefault(self.bus_names[k], []).append(frame)
+        for name, batch in batches.items():
+            self.hubs[name].transmit(self._stations[name], batch)
 
     def _measure_balls(self) -> dict[str, NDArray[np.float64]]:
         with self.nodes.lock:
@@ -187,15 +247,20 @@ class Simulator:
 
     def endpoints(self) -> dict[str, Any]:
         """How to reach the sim: can_interface, can_channel, can_bitrate, cmm_port, and extras."""
-        if self.config.transport == "slcan":
-            ports = [link.port for link in self.links if isinstance(link, SlcanPtyLink)]
-            channel = ports[0] if ports else ""
-        else:
-            ports, channel = [], self.config.channel
+        buses = []
+        for name, channel, bitrate in zip(self.bus_names, self.channels(), self._bitrates(), strict=True):
+            ports = [link.port for link in self.bus_links.get(name, []) if isinstance(link, SlcanPtyLink)]
+            if self.config.transport == "slcan":
+                channel = ports[0] if ports else ""
+            buses.append({"bus": name, "can_interface": self.config.transport, "can_channel": channel,
+                          "can_bitrate": bitrate, "can_channels": ports or [channel]})
+        first = buses[0]
         return {
-            "can_interface": self.config.transport, "can_channel": channel, "can_bitrate": self.config.bitrate,
-            "cmm_port": self.ipp.url if self.ipp is not None else self.cmm.port,
-            "cmm_frame_guess": self.cmm_frame_guess(), "can_channels": ports or [channel],
+            "can_interface": self.config.transport, "can_bitrate": first["can_bitrate"],
+            "can_channel": ",".join(str(b["can_channel"]) for b in buses),  # one per bus, as --can-channel takes
+            "can_channels": first["can_channels"] if len(buses) == 1 else [b["can_channel"] for b in buses],
+            "buses": buses, "cmm_port": self.ipp.url if self.ipp is not None else self.cmm.port,
+            "cmm_frame_guess": self.cmm_frame_guess(),
             "transport": self.config.transport,
             "seed": self.config.seed, "pid": os.getpid(), "truth": self.config.truth_path,
             "ball_ids": [f"P{k + 1}" for k in range(len(self.nominal.balls_platform))]
@@ -304,7 +369,7 @@ class Simulator:
 CONTROL_CALLS = frozenset({
     "drop_encoder", "freeze_encoder", "encoder_alarm", "stop_heartbeat", "send_emcy", "stick_leg", "cmm_fault",
     "clear_faults", "true_pose", "true_readings", "true_balls", "endpoints", "cmm_measurements", "ipp_fault",
-    "ipp_stats",
+    "ipp_stats", "disconnect_bus",
 })
 
 

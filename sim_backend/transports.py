@@ -13,9 +13,10 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import select
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Protocol
 
 import can
@@ -259,3 +260,22 @@ class SlcanPtyLink(PtyServer):
         if c in "sZMmQXWY":
             return b"\r", None
         raise ValueError(f"unknown slcan command {line!r}")
+
+
+def bus_channels(transport: str, channel: str, channels: Sequence[str], names: Sequence[str]) -> list[str]:
+    """The virtual or socketcan channel of each of the buses `names`: `channels` if given (one per bus), else
+    `channel` for one bus, and for several `channel`-NAME (virtual) or vcan0, vcan1, ... counted on from
+    `channel`'s number (socketcan); ValueError for a count that does not fit."""
+    if channels:
+        if len(channels) != len(names):
+            raise ValueError(f"{len(channels)} channels for the rig's {len(names)} buses ({', '.join(names)}); "
+                             "give one per bus")
+        return list(channels)
+    if len(names) == 1:
+        return [channel]
+    if transport == "socketcan":
+        match = re.fullmatch(r"(.*?)(\d*)", channel)
+        assert match is not None
+        first = int(match.group(2) or 0)
+        return [f"{match.group(1)}{first + k}" for k in range(len(names))]
+    return [f"{channel}-{name}" for name in names]

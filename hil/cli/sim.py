@@ -1,7 +1,8 @@
 """`stewart sim`: the simulated hexapod (sim_backend) as its own process until SIGINT/SIGTERM.
 
-Writes the endpoints JSON (can_interface, can_channel, can_bitrate, cmm_port, ...) once everything
-listens, prints it on stdout, and the truth file if asked.
+Writes the endpoints JSON (can_interface, can_channel, can_bitrate, cmm_port, ..., and `buses`: the same per
+bus of the rig) once everything listens, prints it on stdout, and the truth file if asked. A rig of several
+buses is served on a transport per bus; can_channel then holds one channel per bus, comma-separated.
 """
 
 from __future__ import annotations
@@ -54,7 +55,8 @@ def add_subparser(subparsers: Any) -> None:
                         help="slcan: serial CAN adapter on a pty (default); virtual: python-can virtual bus "
                              "(same process only); socketcan: a vcan interface")
     parser.add_argument("--channel", default=None,
-                        help="virtual channel name or socketcan interface (default stewart-sim / vcan0)")
+                        help="virtual channel name or socketcan interface (default stewart-sim / vcan0); a rig of "
+                             "several buses: one per bus, comma-separated (default NAME-a, NAME-b / vcan0, vcan1)")
     parser.add_argument("--bitrate", type=int, default=cp.BITRATE, help="CAN bit rate in bit/s (default 1000000)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the true geometry, CMM frame and noises")
     add_geometry(parser, "nominal geometry TOML")
@@ -67,7 +69,8 @@ def add_subparser(subparsers: Any) -> None:
                               "docs/can-protocol.md 'Bringing your own devices'); default: our own legs")
     devices.add_argument("--devices", default=None, metavar="ENCODER.eds",
                          help="impersonate six encoders of this device file (node ids 1..6), with our drives")
-    parser.add_argument("--slcan-ports", type=int, default=1, help="number of slcan adapters on the bus")
+    parser.add_argument("--slcan-ports", type=int, default=1,
+                        help="number of slcan adapters on the bus (a rig of several buses: on each, a pty each)")
     parser.add_argument("--cmm", choices=CMM_KINDS, default="serial",
                         help="serial: the line-protocol CMM on a pty (default); ipp: an I++ DME server on a loopback "
                              "TCP port that probes points (its ipp:// URL is the endpoints' cmm_port)")
@@ -96,11 +99,13 @@ def run_sim(args: argparse.Namespace) -> int:
     """Run the simulator until SIGINT/SIGTERM, stdin EOF (with --control-stdin) or --duration."""
     OutputPlan().read(args.geometry, args.rig, args.devices).write(args.truth, "true geometry").check(args.force)
     channel = args.channel or ("vcan0" if args.transport == "socketcan" else "stewart-sim")
+    channels = tuple(c.strip() for c in channel.split(",")) if "," in channel else ()
     plant = PlantConfig(bandwidth_hz=args.bandwidth, encoder_noise_mm=args.encoder_noise,
                         cmm_noise_mm=args.cmm_noise, cmm_time_s=args.cmm_time)
     probe = ProbeConfig(ball_radius_mm=args.cmm_ball_radius, tip_radius_mm=args.cmm_tip_radius,
                         noise_mm=args.cmm_probe_noise, probe_time_s=args.cmm_probe_time)
-    config = SimConfig(transport=args.transport, channel=channel, bitrate=args.bitrate, seed=args.seed,
+    config = SimConfig(transport=args.transport, channel=channels[0] if channels else channel, channels=channels,
+                       bitrate=args.bitrate, seed=args.seed,
                        geometry_path=args.geometry, truth_path=args.truth, plant=plant,
                        slcan_ports=args.slcan_ports, rig_path=args.rig, encoder_device=args.devices,
                        cmm=args.cmm, probe=probe)
