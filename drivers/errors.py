@@ -20,14 +20,17 @@ class StaleReadingError(DriverError):
 
     `legs` are the stale legs (1-based) and `ages_s` their reading ages (s); `all_ages_s` holds the ages of
     legs 1..6 in order (inf if never read), so a supervisor can tell "all six late together" (a host or bus
-    pause) from "one leg stale while the others are fresh" (that encoder).
+    pause) from "one leg stale while the others are fresh" (that encoder). On a rig of several buses,
+    `silent_buses` names the buses whose every encoder is stale when those are all the stale legs ("one bus's
+    encoders late together": that bus's link, as six are the one bus's); else it is empty.
     """
 
     def __init__(self, legs: tuple[int, ...], ages_s: tuple[float, ...], detail: str = "",
-                 all_ages_s: tuple[float, ...] = ()) -> None:
+                 all_ages_s: tuple[float, ...] = (), silent_buses: tuple[str, ...] = ()) -> None:
         self.legs = legs
         self.ages_s = ages_s
         self.all_ages_s = all_ages_s
+        self.silent_buses = silent_buses
         ages = ", ".join(f"leg {leg}: {age * 1e3:.1f} ms" for leg, age in zip(legs, ages_s, strict=True))
         super().__init__(f"no fresh encoder reading from {ages}{'; ' + detail if detail else ''}; "
                          "check the encoder's heartbeat and NMT state (is it OPERATIONAL?) and the CAN wiring")

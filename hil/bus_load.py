@@ -8,7 +8,7 @@ never on the loop's): it adds each frame's worst-case bits to its bus's counter,
 last second's figures. A frame goes to the bus of its CAN id (a node's PDOs, heartbeat, SDO and EMCY: the
 node's bus); SYNC, NMT, the controller's heartbeat and ids of no node of the rig count on every bus (they go
 out on each; with one transport for all, that is exact for one bus). With one transport per bus, `tap_for(bus)`
-is the tap of that bus's network.
+is the tap of that bus's network (`attach` chooses).
 """
 
 from __future__ import annotations
@@ -54,19 +54,20 @@ def checked_loads(rig_path: str | Path | None, rate_hz: float, budget_pct: float
 
 
 def announce_and_check(rig_path: str | Path | None, rate_hz: float, budget_pct: float, can_bitrate: int | None,
-                       say: Any = print) -> None:
+                       say: Any = print, channels: int | None = 1) -> None:
     """At a run's start: each bus's planned load, one line each through `say`, then BusBudgetError if a bus (or
-    the one channel they share) is over `budget_pct`, before the simulator or any bus opens."""
+    the `channels` CAN channels they share; None: one per bus, as the simulator serves them) is over
+    `budget_pct`, before the simulator or any bus opens."""
     rig, loads = planned_loads(rig_path, rate_hz, can_bitrate)
     for line in describe_loads(loads, rig):
         say(line)
     check_budget(loads, budget_pct, rig)
-    check_shared(rig, rate_hz, budget_pct, 1, can_bitrate)
+    check_shared(rig, rate_hz, budget_pct, len(rig.buses) if channels is None else channels, can_bitrate)
 
 
 def check_shared(rig: Rig, rate_hz: float, budget_pct: float, channels: int, can_bitrate: int | None = None) -> None:
-    """BusBudgetError if the rig's buses, all on fewer CAN channels than it names (one, until there is a
-    transport per bus), load that one channel over `budget_pct`."""
+    """BusBudgetError if the rig's buses, all on fewer CAN channels than it names (one: `--can-channel` gives one
+    for a rig of several buses), load that one channel over `budget_pct`."""
     if len(rig.buses) <= channels:
         return
     first = rig.buses[0]
@@ -80,8 +81,8 @@ def check_shared(rig: Rig, rate_hz: float, budget_pct: float, channels: int, can
         raise BusBudgetError(f"the rig's buses {names} share this run's {channels} CAN channel"
                              f"{'s' * (channels > 1)}: {load.percent:.1f} % loaded at {rate_hz:g} Hz (worst-case "
                              f"stuffing), over the {budget_pct:g} % budget. Fix: a lower rate (--rate "
-                             f"{int(load.max_rate_hz(budget_pct))} or less): this version runs all buses of a rig over "
-                             "one CAN channel")
+                             f"{int(load.max_rate_hz(budget_pct))} or less), or one CAN channel per bus "
+                             f"(--can-channel with {len(rig.buses)} channels, in the rig's bus order)")
 
 
 def routes(loads: Sequence[BusLoad], rig: Rig) -> list[tuple[int, ...]]:
@@ -135,6 +136,16 @@ class BusLoadMeter:
         def tap(direction: str, can_id: int, data: bytes, t_ns: int) -> None:
             (self._rx if direction == "rx" else self._tx)[k] += dlc_bits[len(data)]
         return tap
+
+    def attach(self, legs: Any) -> None:
+        """Tap the leg network: with one transport per bus, each bus's own tap (`tap_for`); else `frame`, which
+        routes each frame to its bus by CAN id."""
+        names = tuple(getattr(legs, "names", ()))
+        if len(names) > 1 and names == tuple(load.bus for load in self.loads):
+            for name in names:
+                legs.add_frame_tap(self.tap_for(name), bus=name)
+        else:
+            legs.add_frame_tap(self.frame)
 
     def bits(self) -> list[int]:
         """Bits counted per bus so far (both directions)."""

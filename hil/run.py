@@ -142,7 +142,8 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
     `bus_budget_pct` (%) is refused with BusBudgetError before anything opens."""
     campaign = campaign or CampaignConfig()
     controller_config = controller_config or ControllerConfig()
-    rig, loads = checked_loads(endpoints.rig, controller_config.rate_hz, bus_budget_pct, endpoints.can_bitrate)
+    rig, loads = checked_loads(endpoints.rig, controller_config.rate_hz, bus_budget_pct, endpoints.can_bitrate,
+                               channels=len(endpoints.can_channel.split(",")))
     carried: set[int] = set()
     previous: fmt.LogContents | None = None
     if resume is not None:
@@ -165,7 +166,7 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
         strokes = [(float(lo), float(hi)) for lo, hi in geometry.stroke]
         meter = BusLoadMeter(loads, rig, log)
         with open_hardware(endpoints, campaign.cmm_timeout_s, time_scale, strokes) as (_bus, legs, cmm), meter:
-            legs.add_frame_tap(meter.frame)  # after the start-up's SDO exchange: the steady state
+            meter.attach(legs)  # after the start-up's SDO exchange: the steady state
             controller = Controller(legs, geometry, log, controller_config)
             bar = tqdm(total=len(pose_ids), initial=len(pose_ids) - len(todo), desc="campaign", unit="pose",
                        disable=not progress, file=sys.stderr, dynamic_ncols=True)

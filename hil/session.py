@@ -1,7 +1,8 @@
 """Connections of a run: the CAN bus and leg network, the CMM, and the embedded simulator process.
 
 Only the CLI layer opens buses (DESIGN.md): `open_hardware` is a context manager that opens the python-can bus
-in a `with` block, starts the leg nodes and opens the CMM; drivers receive what it opened. `SimProcess` runs
+(one per bus of a rig of several, `Endpoints.channels`) in a `with` block, starts the leg nodes and opens the CMM;
+drivers receive what it opened. `SimProcess` runs
 `stewart sim` as a separate process over slcan on pseudo-terminals, exactly as a real USB adapter would be
 reached, and reports its endpoints.
 """
@@ -28,7 +29,7 @@ import can
 from drivers.can.network import enlarge_receive_buffer
 from drivers.canopen import LegNetwork
 from drivers.canopen import protocol as cp
-from drivers.canopen.rig import load_rig
+from drivers.canopen.rig import Rig, RigBus, load_rig
 from drivers.cmm import AnyCMM, IppSettings, open_cmm
 
 logger = logging.getLogger(__name__)
@@ -49,7 +50,9 @@ class SessionError(Exception):
 
 @dataclass(frozen=True)
 class Endpoints:
-    """How to reach the platform: python-can interface, channel and bit rate, and the CMM port or URL."""
+    """How to reach the platform: python-can interface, channel and bit rate, and the CMM port or URL. A rig of
+    several buses: one channel per bus in `can_channel`, comma-separated in the rig's order (and one interface
+    for all, or one per bus, in `can_interface`)."""
 
     can_interface: str
     can_channel: str
@@ -63,8 +66,41 @@ class Endpoints:
     def from_json(cls, data: dict[str, Any]) -> Endpoints:
         """From the endpoints JSON written by `stewart sim` (a simulated adapter needs no settle time)."""
         options = (("sleep_after_open", 0),) if data["can_interface"] == "slcan" else ()
-        return cls(str(data["can_interface"]), str(data["can_channel"]), int(data["can_bitrate"]),
-                   str(data["cmm_port"]), options)
+        buses = data.get("buses") or [data]  # one channel per bus (an older simulator: one bus)
+        return cls(",".join(str(b["can_interface"]) for b in buses), ",".join(str(b["can_channel"]) for b in buses),
+                   int(data["can_bitrate"]), str(data["cmm_port"]), options)
+
+    def channels(self, rig: Rig | None) -> list[tuple[str, str, str, int]]:
+        """(bus name, python-can interface, channel, bit rate) of each CAN channel to open: one for all buses of
+        the rig (they share its wire), or one per bus; SessionError for a count that fits neither."""
+        buses = rig.buses if rig is not None else (RigBus(),)
+        names = [b.name for b in buses]
+        channels = [c.strip() for c in self.can_channel.split(",")]
+        interfaces = [i.strip() for i in self.can_interface.split(",")]
+        if len(channels) not in (1, len(buses)) or len(interfaces) not in (1, len(channels)):
+            raise SessionError(f"{len(channels)} CAN channels ({self.can_channel}) and {len(interfaces)} interfaces "
+                               f"({self.can_interface}) for a rig of {len(buses)} buses ({', '.join(names)}). Fix: "
+                               "give one channel per bus in the rig's order (--can-channel can0,can1), or one for "
+                               "all; one interface for all, or one per channel")
+        interfaces *= len(channels) // len(interfaces)
+        if len(channels) == 1:
+            bitrate = buses[0].bitrate if len(buses) == 1 and buses[0].bitrate else self.can_bitrate
+            return [("+".join(names), interfaces[0], channels[0], bitrate)]
+        return [(b.name, i, c, b.bitrate or self.can_bitrate) for b, i, c in zip(buses, interfaces, channels,
+                                                                               strict=True)]
+
+
+def resolve_can(interface: str | None, channel: str | None, rig_path: str | None) -> tuple[str | None, str | None]:
+    """The command line's --can-interface and --can-channel, each filled in from the rig file's [[rig.bus]]
+    interface / channel keys when not given (None where neither says it)."""
+    if (interface and channel) or not rig_path:
+        return interface, channel
+    buses = load_rig(rig_path).buses
+
+    def from_rig(key: str) -> str | None:
+        values = [getattr(b, key) for b in buses]
+        return ",".join(values) if all(values) else None
+    return interface or from_rig("interface"), channel or from_rig("channel")
 
 
 @contextlib.contextmanager
@@ -90,21 +126,9 @@ def open_legs(endpoints: Endpoints, time_scale: float = 1.0, strokes_mm: Sequenc
               ) -> Iterator[tuple[can.BusABC, LegNetwork]]:
     """Open the bus and start the leg network (nodes OPERATIONAL), without a CMM (open_hardware has one)."""
     rig = load_rig(endpoints.rig) if endpoints.rig else None  # a bad rig or device file: before the bus opens
-    # Same wire protocol and arguments; python-can's own slcan reader costs ~0.3 ms of CPU per SYNC.
-    interface = FAST_INTERFACES.get(endpoints.can_interface, endpoints.can_interface)
-    options = dict(endpoints.bus_options)
-    if interface == "stewart_slcan":
-        options.setdefault("timeout", SLCAN_READ_TIMEOUT_S)
-    try:
-        bus = can.Bus(interface=interface, channel=endpoints.can_channel, bitrate=endpoints.can_bitrate,
-                      **options)
-    except (can.CanError, OSError, ValueError) as error:
-        raise SessionError(f"cannot open CAN interface {endpoints.can_interface!r} channel "
-                           f"{endpoints.can_channel!r}: {error}. Fix: check --can-interface/--can-channel, the "
-                           "adapter and its driver") from error
-    enlarge_receive_buffer(bus)  # SocketCAN: frames wait through a host pause instead of being dropped
-    try:
-        with LegNetwork(bus, rig=rig) as legs:
+    with contextlib.ExitStack() as stack:
+        buses = [stack.enter_context(_open_bus(endpoints, *channel)) for channel in endpoints.channels(rig)]
+        with LegNetwork(buses if len(buses) > 1 else buses[0], rig=rig) as legs:
             # PDO layouts are configured and checked by SDO before any PDO flows (docs/can-protocol.md,
             # "Bringing your own devices"): a mismatch stops here with one line per object.
             legs.record_startup()  # the start-up's frames go to the log with the first cycle's
@@ -121,13 +145,31 @@ def open_legs(endpoints: Endpoints, time_scale: float = 1.0, strokes_mm: Sequenc
             legs.start_heartbeat(CONTROLLER_HEARTBEAT_S)
             legs.reset_watchdog_faults()  # left by a previous session's end: its heartbeat stopped
             legs.configure_drive_watchdog(min(round(DRIVE_WATCHDOG_MS * time_scale), 0xFFFF))
-            yield bus, legs
+            yield buses[0], legs
+
+
+@contextlib.contextmanager
+def _open_bus(endpoints: Endpoints, name: str, interface: str, channel: str, bitrate: int) -> Iterator[can.BusABC]:
+    """One python-can bus, shut on exit (an unplugged adapter that cannot be shut is logged, not raised)."""
+    # Same wire protocol and arguments; python-can's own slcan reader costs ~0.3 ms of CPU per SYNC.
+    fast = FAST_INTERFACES.get(interface, interface)
+    options = dict(endpoints.bus_options)
+    if fast == "stewart_slcan":
+        options.setdefault("timeout", SLCAN_READ_TIMEOUT_S)
+    try:
+        bus = can.Bus(interface=fast, channel=channel, bitrate=bitrate, **options)
+    except (can.CanError, OSError, ValueError) as error:
+        of = f" (bus {name} of the rig)" if "," in endpoints.can_channel else ""
+        raise SessionError(f"cannot open CAN interface {interface!r} channel {channel!r}{of}: {error}. Fix: check "
+                           "--can-interface/--can-channel, the adapter and its driver") from error
+    enlarge_receive_buffer(bus)  # SocketCAN: frames wait through a host pause instead of being dropped
+    try:
+        yield bus
     finally:
         try:
             bus.shutdown()
         except (can.CanError, OSError) as error:  # an unplugged adapter cannot be closed cleanly: say so, go on
-            logger.warning("closing CAN interface %s %s failed: %s", endpoints.can_interface,
-                           endpoints.can_channel, error)
+            logger.warning("closing CAN interface %s %s failed: %s", interface, channel, error)
 
 
 def _die_with_parent() -> None:

@@ -175,20 +175,26 @@ class EncoderBank:
             legs.append(i + 1)
             if self._rx_ns[i] + self._grace[i] >= since_ns:
                 why.append(f"leg {i + 1}: frames arrive but {self._reason_locked(i)}")
-        return StaleReadingError(tuple(legs), tuple(all_ages[leg - 1] for leg in legs),
-                                 "; ".join(why + self._buses_of(legs)), all_ages_s=all_ages)
+        lines, silent = self._buses_of(legs)
+        return StaleReadingError(tuple(legs), tuple(all_ages[leg - 1] for leg in legs), "; ".join(why + lines),
+                                 all_ages_s=all_ages, silent_buses=silent)
 
-    def _buses_of(self, legs: Sequence[int]) -> list[str]:
-        """Which buses the stale `legs` (1-based) are on, when there are several: a bus whose every encoder is
-        stale is named as such (its adapter, cable or termination)."""
-        out = []
+    def _buses_of(self, legs: Sequence[int]) -> tuple[list[str], tuple[str, ...]]:
+        """Which buses the stale `legs` (1-based) are on, when there are several, one line each (a bus whose
+        every encoder is stale is named as such: its adapter, cable or termination); and those buses, when
+        they are all the stale legs."""
+        out, whole = [], []
         for bus in dict.fromkeys(self.buses[leg - 1] for leg in legs) if self.buses else ():
             on = [k + 1 for k, b in enumerate(self.buses) if b == bus]
             stale = [leg for leg in legs if leg in on]
             which = f"leg{'s' * (len(stale) > 1)} {', '.join(str(leg) for leg in stale)}"
-            out.append(f"every encoder of bus {bus} ({which}) is stale: check bus {bus}, its adapter, cable and "
-                       "termination" if stale == on else f"{which} on bus {bus}")
-        return out
+            if stale == on:
+                whole.append(bus)
+                out.append(f"every encoder of bus {bus} ({which}) is stale: check bus {bus}, its adapter, cable and "
+                           "termination")
+            else:
+                out.append(f"{which} on bus {bus}")
+        return out, tuple(whole) if len(whole) == len(out) else ()
 
     def _reason_locked(self, leg: int) -> str:
         why = self._why[leg]

@@ -25,7 +25,7 @@ from hil.cli.outputs import OutputPlan
 from hil.follow import FollowSettings, bind_udp, load_trajectory, parse_address, run_follow
 from hil.loop import ControllerConfig
 from hil.realtime import DEFAULT_PRIORITY, enable_realtime
-from hil.session import Endpoints, SimProcess
+from hil.session import Endpoints, SimProcess, resolve_can
 from hil.view import SCENE_RATE_HZ, open_live_view
 from kinematics import load_geometry
 
@@ -85,8 +85,11 @@ def follow_command(args: argparse.Namespace) -> int:
         parser_error("give one of --udp HOST:PORT or --file TRAJ.csv")
     if args.loop and args.file is None:
         parser_error("--loop plays a --file again; it needs --file")
+    if not args.sim:  # the rig file may name each bus's interface and channel
+        args.can_interface, args.can_channel = resolve_can(args.can_interface, args.can_channel, args.rig)
     if not args.sim and not (args.can_interface and args.can_channel):
-        parser_error("give --sim, or both --can-interface and --can-channel")
+        parser_error("give --sim, or both --can-interface and --can-channel (or interface and channel in the rig "
+                     "file's [[rig.bus]] tables)")
     if not 1.0 <= args.rate <= 1000.0:
         parser_error("--rate must be within 1..1000 Hz")
     if not 0.0 < args.speed <= 1.0:
@@ -106,7 +109,8 @@ def follow_command(args: argparse.Namespace) -> int:
     geometry = load_geometry(args.geometry)
     trajectory = load_trajectory(args.file) if args.file else None
     feedback = parse_address(args.feedback, "--feedback") if args.feedback else None
-    announce_and_check(args.rig, args.rate, args.bus_budget, None if args.sim else args.can_bitrate)  # before any bus
+    announce_and_check(args.rig, args.rate, args.bus_budget, None if args.sim else args.can_bitrate,  # before any bus
+                       channels=None if args.sim else len(args.can_channel.split(",")))  # the sim: one per bus
     sock = bind_udp(*parse_address(args.udp, "--udp"), what="--udp") if args.udp else None  # before the sim
     settings = FollowSettings(sock=sock, feedback=feedback, trajectory=trajectory, loop=args.loop,
                               stream_timeout_s=args.stream_timeout, predict_s=args.predict,

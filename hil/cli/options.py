@@ -96,8 +96,11 @@ def join_negative_values(argv: Sequence[str], options: set[str]) -> list[str]:
 
 def add_can(group: Any) -> None:
     """The CAN side of the platform: python-can interface, channel and bit rate, and the rig file."""
-    group.add_argument("--can-interface", help="python-can interface (slcan, socketcan, pcan, kvaser, ...)")
-    group.add_argument("--can-channel", help="python-can channel (/dev/ttyACM0, can0, ...)")
+    group.add_argument("--can-interface", help="python-can interface (slcan, socketcan, pcan, kvaser, ...); one per "
+                                               "channel, comma-separated, if they differ (default: the rig file's)")
+    group.add_argument("--can-channel", help="python-can channel (/dev/ttyACM0, can0, ...); a rig of several buses: "
+                                             "one per bus in the rig file's order, e.g. can0,can1 (default: the rig "
+                                             "file's [[rig.bus]] channel keys; one channel: all buses share it)")
     group.add_argument("--can-bitrate", type=int, default=cp.BITRATE, help="CAN bit rate (default 1000000)")
 
 

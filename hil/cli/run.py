@@ -42,7 +42,7 @@ from hil.log import format as fmt
 from hil.loop import ControllerConfig
 from hil.realtime import DEFAULT_PRIORITY, enable_realtime
 from hil.run import DEFAULT_POSES, check_plan, load_plan, plan_from_log, run_session
-from hil.session import Endpoints, SimProcess
+from hil.session import Endpoints, SimProcess, resolve_can
 from hil.view import SCENE_RATE_HZ, open_live_view
 from kinematics import Geometry, load_geometry
 from sim_backend import CMM_KINDS
@@ -142,8 +142,11 @@ def run_command(args: argparse.Namespace) -> int:
     output = args.output or args.resume
     if not output:
         parser_error("give -o RUN.mcap (or --resume RUN.mcap)")
+    if not args.sim:  # the rig file may name each bus's interface and channel
+        args.can_interface, args.can_channel = resolve_can(args.can_interface, args.can_channel, args.rig)
     if not args.sim and not (args.can_interface and args.can_channel and args.cmm):
-        parser_error("give --sim, or all of --can-interface, --can-channel and --cmm")
+        parser_error("give --sim, or all of --can-interface, --can-channel and --cmm (interface and channel may come "
+                     "from the rig file's [[rig.bus]] tables)")
     if not 1.0 <= args.rate <= 1000.0:
         parser_error("--rate must be within 1..1000 Hz")
     if not 0.0 < args.speed <= 1.0:
@@ -173,7 +176,8 @@ def run_command(args: argparse.Namespace) -> int:
         poses, pose_ids = plan_from_log(fmt.read_log(resume, [fmt.TOPIC_SAMPLES]), str(resume))
     else:
         poses, pose_ids = load_plan(DEFAULT_POSES)
-    announce_and_check(args.rig, args.rate, args.bus_budget, None if args.sim else args.can_bitrate)  # before any bus
+    announce_and_check(args.rig, args.rate, args.bus_budget, None if args.sim else args.can_bitrate,  # before any bus
+                       channels=None if args.sim else len(args.can_channel.split(",")))  # the sim: one per bus
     scheduling = enable_realtime(args.realtime)
     with contextlib.ExitStack() as stack:
         live = stack.enter_context(open_live_view(args.live_host, args.live))

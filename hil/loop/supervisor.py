@@ -6,7 +6,8 @@ period or more behind, skipped deadlines included), a stall (`stall_periods` per
 cycles with no reading from any of the six encoders while the loop is on time, for up to `all_stale_timeout_s`), and
 all six readings late together within `stall_recovery_cycles` after a late cycle. So are heartbeats late while no
 node is heard (one node's loss while others beat stays a device fault), and six silent encoders or twelve silent
-heartbeats become a device fault after `all_stale_timeout_s` (the bus, the adapter or the supply). They are counted,
+heartbeats become a device fault after `all_stale_timeout_s` (the bus, the adapter or the supply); on a rig of
+several buses, so do every encoder or every heartbeat of one bus, late together. They are counted,
 a stall's length is logged, and the controller rides them through. The budget stops it: stalls that held it up for
 more than `max_stalled_fraction` of the last minute, more than `max_stalls_per_min` stalls in it, or one stall that
 lasts `max_stall_s`.
@@ -159,19 +160,23 @@ class Supervisor:
 
         All six late right after a late cycle: the host's, ridden through. All six late while the loop is on
         time: a stall of the link (the simulator, the adapter, the receive thread), ridden through for up to
-        `all_stale_timeout_s`, then a device fault. Any other stale set: after `stale_cycles` in a row, a fault
-        if one of `silent` (the legs that answered none of the last `stale_cycles` SYNCs) is among them; legs
-        that answer, only late, leave those cycles without a complete set and no more.
+        `all_stale_timeout_s`, then a device fault. On a rig of several buses, every encoder of a bus late
+        together (and no other) is that bus's link, as all six are the one bus's. Any other stale set: after
+        `stale_cycles` in a row, a fault if one of `silent` (the legs that answered none of the last
+        `stale_cycles` SYNCs) is among them; legs that answer, only late, leave those cycles without a complete
+        set and no more.
         """
         config = self.config
-        if len(error.legs) == LEGS:
+        if len(error.legs) == LEGS or error.silent_buses:
+            which = ("all six encoders" if len(error.legs) == LEGS else
+                     f"every encoder of bus {', '.join(error.silent_buses)}")
             if self.recovering(cycle):
                 self.host_stale_cycles += 1  # neither counted nor forgiven
                 return None, False
             self.all_stale_in_a_row += 1
             count, first = self.all_stale_in_a_row, round(config.stall_periods)
             if count >= config.all_stale_timeout_s * config.rate_hz:
-                return (f"stale encoder data from all six encoders for {count} cycles while the loop was on "
+                return (f"stale encoder data from {which} for {count} cycles while the loop was on "
                         f"time: the bus, the adapter or the encoders' supply: {error}"), False
             if count < first:  # late readings, as any bus has now and then: not yet a stall
                 return None, False
@@ -216,21 +221,27 @@ class Supervisor:
 
     def heartbeats_late(self, late: Sequence[HeartbeatLost], nodes: Sequence[Any], limit_s: float,
                         now_ns: int) -> str | None:
-        """Heartbeats older than `limit_s` (`late`, one error per node): a device fault if another node was heard
-        after one of them was due (that node is lost while the link works), else None for up to
+        """Heartbeats older than `limit_s` (`late`, one error per node): a device fault if another node of its bus
+        was heard after one of them was due (that node is lost while the link works), else None for up to
         `all_stale_timeout_s` (a silence of the link or the host; nodes beat out of phase, so in a silence
-        some fall late before others)."""
+        some fall late before others). A rig of several buses: each bus's link on its own."""
         ages = {node.node_id: node.heartbeat_age_s for node in nodes}
-        newest = min(ages.values())
-        for error in late:
-            if newest < ages[error.node_id] - limit_s:
+        bus = {node.node_id: getattr(node, "bus", "") for node in nodes}  # "" on a rig of one bus
+        newest: dict[str, float] = {}
+        for node in nodes:
+            newest[bus[node.node_id]] = min(newest.get(bus[node.node_id], math.inf), node.heartbeat_age_s)
+        for error in late:  # heard after it was due: another node of its bus (the link works)
+            if newest[bus[error.node_id]] < ages[error.node_id] - limit_s:
                 self._all_silent_since = None
                 return str(error)
         if self._all_silent_since is None:
             self._all_silent_since = now_ns
         silent_s = (now_ns - self._all_silent_since) / 1e9
         if silent_s >= self.config.all_stale_timeout_s:
-            return (f"no heartbeat from any of the {len(nodes)} nodes for {silent_s:.2f} s, since the first was "
+            silent = sorted({bus[error.node_id] for error in late})
+            count = sum(bus[nid] in silent for nid in ages)
+            of = f" of bus {', '.join(silent)}" if silent != [""] else ""
+            return (f"no heartbeat from any of the {count} nodes{of} for {silent_s:.2f} s, since the first was "
                     f"more than {limit_s} s old: the bus, the adapter or the nodes' supply ({late[0]})")
         return None
 

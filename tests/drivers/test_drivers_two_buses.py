@@ -139,10 +139,11 @@ def test_stale_encoders_and_lost_heartbeats_of_bus_b_name_bus_b(
     with pytest.raises(StaleReadingError, match=r"leg 4: .*every encoder of bus b \(legs 4, 5, 6\) is stale: check "
                                                 r"bus b") as error:
         legs.wait_fresh(since, 0.01)
-    assert error.value.legs == (4, 5, 6)
+    assert error.value.legs == (4, 5, 6) and error.value.silent_buses == ("b",)  # bus b's link, not three encoders
     legs.notify(cp.encoder_tpdo_id(4), cp.encode_encoder_tpdo(104.0, 1), 0.0)  # leg 5 answers now: two stale on b
-    with pytest.raises(StaleReadingError, match=r"legs 4, 6 on bus b"):
+    with pytest.raises(StaleReadingError, match=r"legs 4, 6 on bus b") as error:
         legs.wait_fresh(since, 0.01)
+    assert error.value.silent_buses == ()  # leg 5 answers: bus b works, two encoders do not
     for nid in BUS_NODES["a"]:
         legs.notify(cp.HEARTBEAT_BASE + nid, bytes([cp.NMTState.OPERATIONAL]), 0.0)
     faults = [str(f) for f in legs.health().node_faults(1.0)]
