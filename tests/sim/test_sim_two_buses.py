@@ -19,7 +19,7 @@ from drivers.canopen import protocol as cp
 from drivers.canopen.rig import load_rig
 from hil.demo import calibration_poses
 from hil.log import format as fmt
-from hil.loop.controller import State
+from hil.loop.controller import ControllerConfig, State
 from hil.run import write_default_poses
 from hil.session import Endpoints, SessionError, open_legs, resolve_can
 from kinematics import load_geometry
@@ -121,7 +121,7 @@ def test_the_simulator_serves_each_bus_on_its_own_pty_and_its_nodes_hear_only_th
                     operational.discard(msg.arbitration_id)
             for bus in buses.values():
                 bus.send(can.Message(arbitration_id=cp.SYNC_ID, data=b"", is_extended_id=False))
-            seen = {name: collect(bus) for name, bus in buses.items()}
+            seen = {name: collect(bus, 0.3) for name, bus in buses.items()}
         finally:
             for bus in buses.values():
                 bus.shutdown()
@@ -177,7 +177,7 @@ def test_the_sync_goes_out_on_both_buses_in_the_same_cycle_and_each_bus_answers_
 def test_a_silent_bus_b_stops_the_controller_with_a_reason_that_names_bus_b(
         two_bus_rig: tuple[InProcessRig, LegNetwork, dict[str, can.BusABC]]) -> None:
     rig, legs, _ = two_bus_rig
-    stepper = enabled(legs)
+    stepper = enabled(legs, dataclasses.replace(ControllerConfig(), all_stale_timeout_s=0.25))  # 100 cycles
     stepper.step(5)
     core = stepper.core
     assert stepper.answers_arrived()
@@ -187,8 +187,8 @@ def test_a_silent_bus_b_stops_the_controller_with_a_reason_that_names_bus_b(
     reason = core.fault_reason
     assert reason is not None and "bus a" not in reason and not core.host_fault, reason
     # ridden through as a silence of bus b's link first (as six silent encoders are on one bus), then a fault
-    assert reason.startswith(("stale encoder data from every encoder of bus b for ",
-                              "node fault: no heartbeat from any of the 6 nodes of bus b for ")), reason
+    assert reason.startswith("stale encoder data from every encoder of bus b for 100 cycles while the loop was on "
+                             "time: "), reason
     assert core.stalls >= 1
     assert all(link.alive for link in legs.health().links)  # the receive threads live: it is the bus that is silent
 
