@@ -43,7 +43,7 @@ from hil.log import format as fmt
 from hil.loop import ControllerConfig
 from hil.realtime import DEFAULT_PRIORITY, enable_realtime
 from hil.run import DEFAULT_POSES, check_plan, load_plan, plan_from_log, run_session
-from hil.session import Endpoints, SimProcess
+from hil.session import Endpoints, SimProcess, resolve_can
 from hil.view import SCENE_RATE_HZ, open_live_view
 from kinematics import Geometry, load_geometry
 from sim_backend import CMM_KINDS
@@ -140,8 +140,11 @@ def run_command(args: argparse.Namespace) -> int:
     output = args.output or args.resume
     if not output:
         parser_error("give -o RUN.mcap (or --resume RUN.mcap)")
+    if not args.sim:  # the rig file may name each bus's interface and channel
+        args.can_interface, args.can_channel = resolve_can(args.can_interface, args.can_channel, args.rig)
     if not args.sim and not (args.can_interface and args.can_channel and args.cmm):
-        parser_error("give --sim, or all of --can-interface, --can-channel and --cmm")
+        parser_error("give --sim, or all of --can-interface, --can-channel and --cmm (interface and channel may come "
+                     "from the rig file's [[rig.bus]] tables)")
     check_loop_options(args, parser_error)
     if not 0.0 < args.max_stalled_fraction <= 1.0:
         parser_error("--max-stalled-fraction must be within (0, 1]")
@@ -164,7 +167,8 @@ def run_command(args: argparse.Namespace) -> int:
         poses, pose_ids = plan_from_log(fmt.read_log(resume, [fmt.TOPIC_SAMPLES]), str(resume))
     else:
         poses, pose_ids = load_plan(DEFAULT_POSES)
-    announce_and_check(args.rig, args.rate, args.bus_budget, None if args.sim else args.can_bitrate)  # before any bus
+    announce_and_check(args.rig, args.rate, args.bus_budget, None if args.sim else args.can_bitrate,  # before any bus
+                       channels=None if args.sim else len(args.can_channel.split(",")))  # the sim: one per bus
     scheduling = enable_realtime(args.realtime)
     with contextlib.ExitStack() as stack:
         live = stack.enter_context(open_live_view(args.live_host, args.live))
