@@ -22,7 +22,7 @@ ALLOWED: dict[str, set[str]] = {
 # sim_backend speaks the protocols drivers defines: frame codecs and the network shim, never the driver classes.
 SIM_MAY_USE_FROM_DRIVERS = {"drivers.canopen.protocol", "drivers.canopen.pdo_layout", "drivers.canopen.rig",
                             "drivers.canopen.cia408", "drivers.canopen.drive_layout",
-                            "drivers.can.network", "drivers.cmm.serial_protocol", "drivers.cmm.ipp_protocol",
+                            "drivers.can.network", "drivers.can.bit_time", "drivers.cmm.serial_protocol", "drivers.cmm.ipp_protocol",
                             "drivers.errors"}
 # Modules that other rooms import by name, besides a room's package: the codecs above, the log format, the errors.
 PUBLIC_MODULES = SIM_MAY_USE_FROM_DRIVERS | {"hil.log.format", "calibration.errors", "kinematics.errors"}
