@@ -2,6 +2,7 @@
 on a pseudo-terminal or as an I++ DME server on a loopback TCP port, and the transports they are served on.
 """
 
+from sim_backend.bus_timing import describe as describe_wire
 from sim_backend.ipp_machine import ProbeConfig
 from sim_backend.ipp_server import IppServer
 from sim_backend.plant import PlantConfig
@@ -17,4 +18,5 @@ __all__ = [
     "SimError",
     "Simulator",
     "control_call",
+    "describe_wire",
 ]

@@ -11,8 +11,10 @@ CAN adapters, for a sim in its own process), "socketcan" (a vcan interface). `en
 controller connects: can_interface, can_channel, can_bitrate, cmm_port (+ extra slcan ports). A rig of several
 buses gets a `Hub` and a transport per bus (a pty each, or a virtual or vcan channel each: `channels`), and
 `endpoints()["buses"]` says how to reach each; its nodes hear and answer on their own bus only.
-The true geometry goes to `truth_path` (geometry TOML) for evaluation only.
-Threads: sim-timer, one receive thread per link, sim-cmm; all joined by `stop()`.
+The true geometry goes to `truth_path` (geometry TOML) for evaluation only. With `bus_timing` a frame holds its bus
+for its bits at the bus's bit rate, with arbitration by id (sim_backend.bus_timing, one wire per hub);
+`bus_timing()` gives each wire's figures.
+Threads: sim-timer, one receive thread per link, sim-cmm, sim-wire-BUS with bus timing; all joined by `stop()`.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from drivers.can.network import enlarge_receive_buffer
 from drivers.canopen import protocol as cp
 from drivers.canopen.pdo_layout import DeviceFileError
 from drivers.canopen.rig import RigFileError, default_rig, frame_routes, load_rig
+from sim_backend.bus_timing import BusTiming
 from sim_backend.cmm_server import CMMServer
 from sim_backend.ipp_machine import ProbeConfig
 from sim_backend.ipp_server import IppServer
@@ -71,6 +74,7 @@ class SimConfig:
     encoder_device: str | None = None  # or: one device file for all six encoders (node ids 1..6)
     cmm: str = "serial"  # one of CMM_KINDS
     probe: ProbeConfig = field(default_factory=ProbeConfig)  # the I++ CMM's ball, tip, noise, probing time
+    bus_timing: bool = False  # frames take their bit time on the wire, arbitrated by id (default: no time at all)
 
 
 class Simulator:
@@ -110,6 +114,7 @@ class Simulator:
         self.can_buses: list[can.BusABC] = []  # every bus's
         self.links: list[BusLink | SlcanPtyLink] = []
         self.bus_links: dict[str, list[BusLink | SlcanPtyLink]] = {}  # per bus, the links of its hub
+        self.wires: dict[str, BusTiming] = {}  # per bus, with bus_timing
         self._stop = threading.Event()
         self._timer: threading.Thread | None = None
         self._started = False
@@ -132,6 +137,12 @@ class Simulator:
                 bus.shutdown()
             self.bus, self.can_buses, self.links, self.bus_links = None, [], [], {}
             raise
+        if self.config.bus_timing:
+            for name, bitrate in zip(self.bus_names, self._bitrates(), strict=True):
+                wire = self.wires[name] = BusTiming(self.hubs[name].fan_out, bitrate, name,
+                                                    per_id_sources=(self._stations[name],))
+                self.hubs[name].wire = wire
+                wire.start()
         for name, links in self.bus_links.items():
             for link in links:
                 self.hubs[name].attach(link)
@@ -143,6 +154,8 @@ class Simulator:
         self._stop.clear()
         self._timer = threading.Thread(target=self._run_timer, name="sim-timer", daemon=True)
         self._timer.start()
+        for wire in self.wires.values():
+            wire.stats(reset=True)  # the figures of the running simulator, not of its start
         self._started = True
         return self
 
@@ -157,6 +170,10 @@ class Simulator:
                 self.hubs[name].detach(link)
                 link.stop()
         self.links, self.bus_links = [], {}
+        for name, wire in self.wires.items():
+            wire.stop()
+            self.hubs[name].wire = None
+        self.wires = {}
         self.cmm.stop()
         if self.ipp is not None:
             self.ipp.stop()
@@ -261,7 +278,7 @@ class Simulator:
             "can_channels": first["can_channels"] if len(buses) == 1 else [b["can_channel"] for b in buses],
             "buses": buses, "cmm_port": self.ipp.url if self.ipp is not None else self.cmm.port,
             "cmm_frame_guess": self.cmm_frame_guess(),
-            "transport": self.config.transport,
+            "transport": self.config.transport, "bus_timing": self.config.bus_timing,
             "seed": self.config.seed, "pid": os.getpid(), "truth": self.config.truth_path,
             "ball_ids": [f"P{k + 1}" for k in range(len(self.nominal.balls_platform))]
             + [f"B{k + 1}" for k in range(len(self.nominal.balls_base))],
@@ -361,6 +378,14 @@ class Simulator:
         """Spoil the next CMM answers: corrupt=N, truncate=N, garbage=N, overlong=N, notfound=N, delay_s=S."""
         self.cmm.inject(**faults)
 
+    def bus_timing(self, reset: bool = False) -> dict[str, Any]:
+        """The wire's figures per bus (sim_backend.bus_timing): {"buses": [{"bus", "load_pct", "peak_load_pct",
+        "mean_load_pct", "longest_delay_us", "queued", "max_queued", "dropped", ...}]}; `reset`: start the peaks
+        again."""
+        if not self.wires:
+            raise ValueError("the simulator runs without bus timing; start it with --bus-timing")
+        return {"buses": [wire.stats(reset) for wire in self.wires.values()]}
+
     def cmm_measurements(self) -> int:
         """How many measurements the CMM has answered so far (a campaign's progress, seen from the rig)."""
         return self.cmm.measurements
@@ -369,7 +394,7 @@ class Simulator:
 CONTROL_CALLS = frozenset({
     "drop_encoder", "freeze_encoder", "encoder_alarm", "stop_heartbeat", "send_emcy", "stick_leg", "cmm_fault",
     "clear_faults", "true_pose", "true_readings", "true_balls", "endpoints", "cmm_measurements", "ipp_fault",
-    "ipp_stats", "disconnect_bus",
+    "ipp_stats", "disconnect_bus", "bus_timing",
 })
 
 

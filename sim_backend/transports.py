@@ -1,7 +1,7 @@
 """The simulated CAN bus and the ways a controller reaches it.
 
 `Hub` is the bus: every station (the emulated nodes, each external link) gets every frame another station
-sent. Links:
+sent, at once, or when its last bit is on the wire if the hub has a `wire` (sim_backend.bus_timing). Links:
 - `BusLink(bus)`: a python-can bus the simulator opened (`virtual` in one process, `socketcan` on vcan).
 - `SlcanPtyLink()`: a pseudo-terminal that behaves as a serial-line CAN adapter (Lawicel/slcan ASCII:
   `O`/`L`/`C`, `S0`..`S8`, `V`, `N`, `F`, `t`/`T`/`r`/`R` frames). The controller opens it with python-can's
@@ -39,11 +39,19 @@ class Station(Protocol):
         """Frames sent by other stations."""
 
 
+class Wire(Protocol):
+    """What keeps the wire's time between the senders and the fan-out (sim_backend.bus_timing.BusTiming)."""
+
+    def offer(self, source: object, frames: list[Frame]) -> None:
+        """Frames sent now by `source`; the wire hands them to `Hub.fan_out` when their last bit is on it."""
+
+
 class Hub:
-    """The simulated bus: fans every frame out to all other stations."""
+    """The simulated bus: fans every frame out to all other stations, at once or through its `wire`."""
 
     def __init__(self) -> None:
         self.stations: tuple[Station, ...] = ()
+        self.wire: Wire | None = None  # None: a frame takes no time (the default)
 
     def attach(self, station: Station) -> None:
         """Put a station on the bus."""
@@ -54,7 +62,15 @@ class Hub:
         self.stations = tuple(s for s in self.stations if s is not station)
 
     def transmit(self, source: object, frames: list[Frame]) -> None:
-        """Send `frames` from `source` to every other station."""
+        """Send `frames` from `source` to every other station (through the wire, if there is one)."""
+        wire = self.wire
+        if wire is not None:
+            wire.offer(source, frames)
+        else:
+            self.fan_out(source, frames)
+
+    def fan_out(self, source: object, frames: list[Frame]) -> None:
+        """Hand `frames` from `source` to every other station now."""
         for station in self.stations:
             if station is not source:
                 try:
