@@ -42,6 +42,7 @@ CONTROLLER_HEARTBEAT_S = 0.1
 DRIVE_WATCHDOG_MS = 500  # 5 heartbeats: longer than the stalls this machine rides through, far below a person
 NMT_WAIT_S = 3.0  # start-up: every node in the NMT state asked for
 SDO_TIMEOUT_S = 0.3  # each SDO answer at start-up (canopen's default)
+WIRE_LINE = "stewart sim: wire "  # `stewart sim --bus-timing` ends with the wire's figures, one such line per bus
 
 
 class SessionError(Exception):
@@ -195,6 +196,7 @@ class SimProcess:
         self.process: subprocess.Popen[bytes] | None = None
         self._folder: tempfile.TemporaryDirectory[str] | None = None
         self.info: dict[str, Any] = {}
+        self.wire_lines: list[str] = []  # after stop(): the wire's figures of a sim with --bus-timing
 
     def start(self) -> Endpoints:
         """Start the process and wait for its endpoints file."""
@@ -236,6 +238,9 @@ class SimProcess:
                 self.process.wait()
         self.process = None
         if self._folder is not None:
+            with contextlib.suppress(OSError):
+                text = (Path(self._folder.name) / "sim.log").read_text(errors="replace")
+                self.wire_lines = [line[len(WIRE_LINE):] for line in text.splitlines() if line.startswith(WIRE_LINE)]
             self._folder.cleanup()
             self._folder = None
 

@@ -93,6 +93,7 @@ SLOW_TESTS = (
     "tests/reliability/test_reliability_cmm.py::test_a_silent_instrument_times_out_on_time_and_shows_as_unavailable",
     "tests/follow/test_follow_cli.py::",
     "tests/sim/test_sim_two_buses.py::test_a_two_bus_campaign_at_1_khz_over_slcan_logs_the_load_of_both_buses",
+    "tests/sim/test_sim_wire_runs.py::",
 )
 # The controller and the simulated hardware against a simulator that runs in real time (legs that move at their
 # speed, waits for settling): seconds of wall clock per module, so the slow tier's. The fast tier keeps the
@@ -101,7 +102,8 @@ REAL_TIME_RIG_MODULES = ("tests/hil/test_hil_controller.py", "tests/sim/test_sim
 RIG_MODULES = ("tests/sim/test_sim_hardware.py", "tests/hil/test_hil_cycle.py", "tests/hil/test_hil_controller.py",
                "tests/hil/test_hil_campaign.py", "tests/drivers/test_devices_campaign.py", "tests/sim/test_sim_cli.py",
                "tests/reliability/test_reliability_faults.py", "tests/reliability/test_reliability_resume.py",
-               "tests/follow/test_follow_cycle.py", "tests/sim/test_sim_two_buses.py")
+               "tests/follow/test_follow_cycle.py", "tests/sim/test_sim_two_buses.py",
+               "tests/sim/test_sim_wire_runs.py")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

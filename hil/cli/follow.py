@@ -66,6 +66,8 @@ def add_subparser(subparsers: Any) -> None:
     target = parser.add_argument_group("platform (one of)")
     target.add_argument("--sim", action="store_true", help="the embedded simulator in its own process (slcan-pty)")
     target.add_argument("--sim-seed", type=int, default=0, help="seed of the simulator's true geometry")
+    target.add_argument("--sim-bus-timing", action="store_true",
+                        help="with --sim: the simulator keeps the wire's time (stewart sim --bus-timing)")
     add_can(target)
     add_rig(target)
     add_rate_and_bus_budget(parser)
@@ -115,12 +117,14 @@ def follow_command(args: argparse.Namespace) -> int:
                               duration_s=args.duration, scene_hz=args.scene_rate)
     config = ControllerConfig(rate_hz=args.rate).slowed(args.time_scale).at_speed(args.speed)
     scheduling = enable_realtime(args.realtime)
+    sim: SimProcess | None = None
     try:
         with contextlib.ExitStack() as stack:
             live = stack.enter_context(open_live_view(args.live_host, args.live))
             if args.sim:
                 sim = SimProcess(seed=args.sim_seed, geometry=args.geometry,
-                                 extra_args=("--realtime", str(args.realtime), *(("--rig", args.rig) if args.rig else ())))
+                                 extra_args=("--realtime", str(args.realtime), *(("--rig", args.rig) if args.rig else ()),
+                                             *(("--bus-timing",) if args.sim_bus_timing else ())))
                 endpoints = dataclasses.replace(stack.enter_context(sim), rig=args.rig)
             else:
                 endpoints = Endpoints(args.can_interface, args.can_channel, args.can_bitrate, "", rig=args.rig)
@@ -134,6 +138,8 @@ def follow_command(args: argparse.Namespace) -> int:
           f"{report.stream_losses} stream losses; end state {report.state}"
           + (f" ({report.fault})" if report.fault else ""))
     print(report.summary(), flush=True)
+    for line in sim.wire_lines if sim is not None else ():
+        print(f"simulator's wire (real stuff bits): {line}", flush=True)
     if report.fault:
         print(f"error: the platform stopped: {report.fault}", file=sys.stderr)
         return 1

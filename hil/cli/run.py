@@ -65,6 +65,9 @@ def add_subparser(subparsers: Any) -> None:
     add_can(target)
     target.add_argument("--cmm", help="CMM port or pyserial URL (/dev/ttyUSB0, socket://host:port, spy://...), or "
                                       "an I++ DME server: ipp://HOST:PORT (?log=WIRE.txt writes the wire transcript)")
+    target.add_argument("--sim-bus-timing", action="store_true",
+                        help="with --sim: the simulator keeps the wire's time (frames take their bit time, "
+                             "arbitrated by CAN id; stewart sim --bus-timing)")
     target.add_argument("--sim-cmm", choices=CMM_KINDS, default="serial",
                         help="with --sim: the simulator's CMM, serial (default) or ipp (an I++ DME server)")
     target.add_argument("--cmm-frame", metavar="x,y,z,roll,pitch,yaw|BALLS.toml",
@@ -170,12 +173,14 @@ def run_command(args: argparse.Namespace) -> int:
     announce_and_check(args.rig, args.rate, args.bus_budget, None if args.sim else args.can_bitrate,  # before any bus
                        channels=None if args.sim else len(args.can_channel.split(",")))  # the sim: one per bus
     scheduling = enable_realtime(args.realtime)
+    sim: SimProcess | None = None
     with contextlib.ExitStack() as stack:
         live = stack.enter_context(open_live_view(args.live_host, args.live))
         if args.sim:
             sim = SimProcess(seed=args.sim_seed, truth=args.sim_truth, geometry=args.geometry,
                              extra_args=("--realtime", str(args.realtime), "--cmm", args.sim_cmm,
-                                         *(("--rig", args.rig) if args.rig else ())))
+                                         *(("--rig", args.rig) if args.rig else ()),
+                                         *(("--bus-timing",) if args.sim_bus_timing else ())))
             endpoints = dataclasses.replace(stack.enter_context(sim), rig=args.rig, ipp=ipp)
             if args.sim_cmm == "ipp" and not guess:  # the simulator's "tape measure": its frame, a few mm off
                 guess = {"cmm_frame_guess": (*sim.info["cmm_frame_guess"][:3],
@@ -201,6 +206,8 @@ def run_command(args: argparse.Namespace) -> int:
           f"{time.monotonic() - start:.1f} s")
     if report.bus_load:
         print(report.bus_load)
+    for line in sim.wire_lines if sim is not None else ():
+        print(f"simulator's wire (real stuff bits): {line}")
     loop = report.loop
     if loop.get("stalls"):
         print(f"host stalls ridden through: {loop['stalls']} (longest {loop['longest_stall_ms']:.1f} ms), "

@@ -20,6 +20,7 @@ from typing import Any
 from drivers.canopen import protocol as cp
 from hil.cli.options import add_force, add_geometry
 from hil.cli.outputs import OutputPlan
+from hil.session import WIRE_LINE
 from sim_backend import (
     CMM_KINDS,
     TRANSPORTS,
@@ -29,6 +30,7 @@ from sim_backend import (
     SimError,
     Simulator,
     control_call,
+    describe_wire,
 )
 
 
@@ -71,6 +73,10 @@ def add_subparser(subparsers: Any) -> None:
                          help="impersonate six encoders of this device file (node ids 1..6), with our drives")
     parser.add_argument("--slcan-ports", type=int, default=1,
                         help="number of slcan adapters on the bus (a rig of several buses: on each, a pty each)")
+    parser.add_argument("--bus-timing", action="store_true",
+                        help="keep the wire's time: a frame holds its bus for its bits at the bus's bit rate (real stuff "
+                             "bits), the lowest CAN id wins when several wait; an overloaded bus shows as late and "
+                             "queued frames (default: frames take no time; docs/can-protocol.md)")
     parser.add_argument("--cmm", choices=CMM_KINDS, default="serial",
                         help="serial: the line-protocol CMM on a pty (default); ipp: an I++ DME server on a loopback "
                              "TCP port that probes points (its ipp:// URL is the endpoints' cmm_port)")
@@ -108,7 +114,7 @@ def run_sim(args: argparse.Namespace) -> int:
                        bitrate=args.bitrate, seed=args.seed,
                        geometry_path=args.geometry, truth_path=args.truth, plant=plant,
                        slcan_ports=args.slcan_ports, rig_path=args.rig, encoder_device=args.devices,
-                       cmm=args.cmm, probe=probe)
+                       cmm=args.cmm, probe=probe, bus_timing=args.bus_timing)
     done = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -142,5 +148,8 @@ def run_sim(args: argparse.Namespace) -> int:
             threading.Thread(target=_serve_control, args=(sim, done), name="sim-control", daemon=True).start()
         done.wait(args.duration)
     finally:
+        if sim.wires:
+            for stats in sim.bus_timing()["buses"]:
+                print(WIRE_LINE + describe_wire(stats), file=sys.stderr, flush=True)
         sim.stop()
     return 0

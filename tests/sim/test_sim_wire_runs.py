@@ -1,0 +1,69 @@
+"""Runs on the simulator's timed wire (`stewart sim --bus-timing`, docs/can-protocol.md "The simulator's wire
+time"): a campaign within the budget completes, and an overloaded bus queues frames as a rig's would."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from hil.campaign import CampaignConfig
+from hil.demo import calibration_poses
+from hil.log import format as fmt
+from hil.loop import ControllerConfig, ControllerError
+from hil.run import run_session
+from hil.session import Endpoints
+from kinematics import load_geometry
+from sim_backend.bus_timing import FIFO_FRAMES
+from tests.helpers import DEFAULT_GEOMETRY, stewart
+from tests.transports import call_sim_process, start_sim_process, stop_sim_process
+
+TOLERANT = ("--stale-cycles", "50")  # a loaded machine's stalls are not what these tests are about
+
+
+def test_a_short_run_on_the_timed_wire_completes_and_an_overloading_rate_is_refused(tmp_path: Path) -> None:
+    poses = tmp_path / "poses.csv"
+    poses.write_text("x,y,z,roll,pitch,yaw,pose_id\n0,0,1800,0,0,0,1\n100,-50,1750,3,-2,5,2\n")
+    log = tmp_path / "run.mcap"
+    run = stewart("run", "--sim", "--sim-bus-timing", "--poses", str(poses), "-o", str(log), "--no-progress",
+                  *TOLERANT)
+    assert run.returncode == 0, run.stderr
+    assert "2 samples (0 carried over), 0 skipped" in run.stdout and fmt.read_log(log).complete
+    loads = [m.payload["buses"][0] for m in fmt.read_log(log, [fmt.TOPIC_BUS_LOAD]).topic(fmt.TOPIC_BUS_LOAD)]
+    assert loads and 0.5 * 58.6 < max(b["measured_pct"] for b in loads) < 1.05 * 58.6
+    # the simulator's own wire, with each frame's real stuff bits: below the budget's worst case
+    (wire,) = [line for line in run.stdout.splitlines() if line.startswith("simulator's wire (real stuff bits): ")]
+    busiest = float(re.search(r"busiest second ([\d.]+) %", wire).group(1))  # type: ignore[union-attr]
+    assert "bus a (1000 kbit/s): " in wire and 0.5 * 58.6 < busiest < 58.6, wire
+    # 1 kHz on one bus: refused before the simulator starts, whatever the simulator would have shown
+    refused = stewart("run", "--sim", "--sim-bus-timing", "--rate", "1000", "--bus-budget", "100", "--poses",
+                      str(poses), "-o", str(tmp_path / "fast.mcap"), "--no-progress", "--realtime", "0")
+    assert refused.returncode == 1
+    assert 'bus "a" would be 145.2 % loaded at 1000 Hz' in refused.stderr and not (tmp_path / "fast.mcap").exists()
+
+
+def test_an_overloaded_bus_queues_and_drops_frames_and_the_controller_sees_it(tmp_path: Path) -> None:
+    # 250 Hz on a 250 kbit/s bus: the load of 1 kHz at 1 Mbit/s (147.8 % worst case), at a rate the host holds;
+    # a budget over 100 % lets it through, as nothing but a simulator should
+    nominal = load_geometry(DEFAULT_GEOMETRY)
+    poses = calibration_poses(nominal, 12, seed=4)[:2]
+    proc, endpoints = start_sim_process("--transport", "slcan", "--bus-timing", "--bitrate", "250000",
+                                        "--seed", "3", "--cmm-time", "0.1", "--realtime", "20")
+    try:
+        assert endpoints["can_bitrate"] == 250_000 and endpoints["bus_timing"] is True
+        try:
+            report = run_session(Endpoints.from_json(endpoints), nominal, poses, [0, 1], tmp_path / "run.mcap",
+                                 campaign=CampaignConfig(), controller_config=ControllerConfig(rate_hz=250.0),
+                                 progress=False, bus_budget_pct=200.0)
+        except ControllerError as error:  # one real outcome: the enabling steps' status answers do not come
+            assert "the drives could not be enabled" in str(error)
+        else:
+            # or the campaign goes on with readings missing, or stops with a reason (a leg behind its late
+            # set-points: "tracking error ... exceeds")
+            loop = report.loop
+            assert report.result.interrupted or loop["stale_cycles"] >= 0.1 * loop["cycles"], (report.result, loop)
+        (wire,) = call_sim_process(proc, "bus_timing")["buses"]
+    finally:
+        stop_sim_process(proc)
+    # the wire: the host's FIFO full and dropping, frames waiting many cycles for a free bus
+    assert wire["dropped"] > 0 and wire["max_queued"] > FIFO_FRAMES, wire
+    assert wire["longest_delay_us"] > 10 * 4000.0, wire
