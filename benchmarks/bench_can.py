@@ -1,7 +1,8 @@
 """CAN figures: SYNC -> six fresh encoder readings over slcan-pty to a separate sim process, and PDO decoding.
 
 `can_sync_roundtrip`: 500 Hz for 30 s with FastSlcanBus (`stewart_slcan`) and SCHED_FIFO when allowed (as a
-HIL rig runs), then 10 s each at normal priority and with python-can's stock `slcan` as baselines.
+HIL rig runs), then 10 s each at normal priority and with python-can's stock `slcan` as baselines, and 10 s as the first run
+on the simulator's timed wire (`stewart sim --bus-timing`: frames take their bit time; its figures as `wire_*`).
 `pdo_decode`: µs per encoder TPDO through LegNetwork's codecs generated from device files (ours, CiA 406 linear
 and rotary), against the hand-written codec they replaced (same run) and canopen's PDO map (RemoteNode.tpdo).
 """
@@ -21,6 +22,8 @@ import can
 import numpy as np
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+WIRE_FIGURES = ("load_pct", "peak_load_pct", "longest_delay_us", "max_queued", "dropped", "overwritten",
+                "longest_lag_us")  # of the simulator's timed wire (its bus_timing control call)
 
 
 def _try_realtime(prio: int) -> bool:
@@ -31,17 +34,19 @@ def _try_realtime(prio: int) -> bool:
         return False
 
 
-def _sync_run(interface: str, seconds: float, realtime: bool, hz: float = 500.0) -> dict[str, float]:
-    """One run against a fresh `stewart sim --transport slcan` process; figures of that run."""
+def _sync_run(interface: str, seconds: float, realtime: bool, hz: float = 500.0,
+              bus_timing: bool = False) -> dict[str, float]:
+    """One run against a fresh `stewart sim --transport slcan` process; figures of that run (and of the sim's
+    wire, with `bus_timing`)."""
     from drivers.canopen import LegNetwork
     from drivers.canopen import protocol as cp
     from drivers.errors import StaleReadingError
-    from tests.transports import start_sim_process, stop_sim_process
+    from tests.transports import call_sim_process, start_sim_process, stop_sim_process
 
     policy = os.sched_getscheduler(0)
     param = os.sched_getparam(0)
     rt = realtime and _try_realtime(20)
-    extra = ["--realtime", "20"] if rt else []
+    extra = (["--realtime", "20"] if rt else []) + (["--bus-timing"] if bus_timing else [])
     proc, ep = start_sim_process("--transport", "slcan", "--seed", "1", *extra)
     ids = [cp.TPDO1_BASE + n for n in cp.all_node_ids()] + [cp.HEARTBEAT_BASE + n for n in cp.all_node_ids()]
     received_bits = [0]  # frames seen, at their length without stuffing
@@ -60,6 +65,8 @@ def _sync_run(interface: str, seconds: float, realtime: bool, hz: float = 500.0)
             legs.wait_nmt_state(cp.NMTState.OPERATIONAL, 2.0)
             legs.enable()  # steps to ACTIVE, each step's status word read back
             home = legs.sync_and_wait(0.05).readings_mm
+            if bus_timing:
+                call_sim_process(proc, "bus_timing", reset=True)  # the peaks of the steady state only
             latencies: list[int] = []
             stale = 0
             period = 1.0 / hz
@@ -83,6 +90,7 @@ def _sync_run(interface: str, seconds: float, realtime: bool, hz: float = 500.0)
             elapsed = time.monotonic() - start
             sent_bits = cycles * (cp.frame_bits(0, False) + cp.LEGS * cp.frame_bits(4, False))
             load = (received_bits[0] - bits0 + sent_bits) / elapsed / ep["can_bitrate"]
+            wire = call_sim_process(proc, "bus_timing")["buses"][0] if bus_timing else {}
             legs.disable()
     finally:
         stop_sim_process(proc)
@@ -93,7 +101,9 @@ def _sync_run(interface: str, seconds: float, realtime: bool, hz: float = 500.0)
     return {"p50_us": float(np.percentile(lat, 50)), "p99_us": float(np.percentile(lat, 99)),
             "timeout_us": 0.8 * period * 1e6, "rate_hz": cycles / elapsed,
             "cycles": float(cycles), "stale_cycles": float(stale),
-            "bus_load_measured_nominal_percent": 100 * load, "realtime": float(rt)}
+            "bus_load_measured_nominal_percent": 100 * load, "realtime": float(rt),
+            **{f"wire_{k}": float(wire[k]) for k in WIRE_FIGURES if k in wire}}
+
 
 
 def can_sync_roundtrip() -> dict[str, float]:
@@ -104,9 +114,11 @@ def can_sync_roundtrip() -> dict[str, float]:
     main = _sync_run("stewart_slcan", 30.0, realtime=True)
     normal = _sync_run("stewart_slcan", 10.0, realtime=False)
     stock = _sync_run("slcan", 10.0, realtime=False)
+    wire = _sync_run("stewart_slcan", 10.0, realtime=True, bus_timing=True)  # as the first run, on the timed wire
     out = {f"can_sync_roundtrip.{k}": v for k, v in main.items()}
     out.update({f"can_sync_roundtrip.normal_priority.{k}": v for k, v in normal.items() if k != "realtime"})
     out.update({f"can_sync_roundtrip.stock_slcan.{k}": v for k, v in stock.items() if k != "realtime"})
+    out.update({f"can_sync_roundtrip.bus_timing.{k}": v for k, v in wire.items() if k != "realtime"})
     out["can_sync_roundtrip.stock_over_fast_p50_ratio"] = stock["p50_us"] / normal["p50_us"]
     out["can_sync_roundtrip.bus_load_worst_case_percent"] = 100 * cp.bus_load()
     out["can_sync_roundtrip.bus_load_nominal_percent"] = 100 * cp.bus_load(worst_case_stuffing=False)

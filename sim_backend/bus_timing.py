@@ -29,7 +29,7 @@ from drivers.can import bit_time
 
 Frame = tuple[int, bytes]
 FanOut = Callable[[Any, list[Frame]], None]
-FIFO_FRAMES = 32  # a host adapter's transmit FIFO
+FIFO_FRAMES = 64  # a host adapter's transmit FIFO (docs: a sim stall makes held-back frames arrive together)
 WINDOW_NS = 1_000_000_000  # the load is the busy share of each second
 BATCH_S = 0.0  # the delivering thread wakes at most once in this time (0: at every end of frame)
 INTERMISSION_BITS = bit_time.INTERMISSION_BITS
