@@ -40,6 +40,8 @@ from drivers.canopen.pdo_layout import DeviceFileError
 from drivers.canopen.rig import RigFileError, default_rig, frame_routes, load_rig
 from sim_backend.bus_timing import BusTiming
 from sim_backend.cmm_server import CMMServer
+from sim_backend.control import CONTROL_CALLS as CONTROL_CALLS
+from sim_backend.control import control_call as control_call
 from sim_backend.ipp_machine import ProbeConfig
 from sim_backend.ipp_server import IppServer
 from sim_backend.nodes import Frame, LegNodes
@@ -389,33 +391,6 @@ class Simulator:
     def cmm_measurements(self) -> int:
         """How many measurements the CMM has answered so far (a campaign's progress, seen from the rig)."""
         return self.cmm.measurements
-
-
-CONTROL_CALLS = frozenset({
-    "drop_encoder", "freeze_encoder", "encoder_alarm", "stop_heartbeat", "send_emcy", "stick_leg", "cmm_fault",
-    "clear_faults", "true_pose", "true_readings", "true_balls", "endpoints", "cmm_measurements", "ipp_fault",
-    "ipp_stats", "disconnect_bus", "bus_timing",
-})
-
-
-def control_call(sim: Simulator, request: dict[str, Any]) -> dict[str, Any]:
-    """Run one control request {"call": NAME, "args": [...], "kwargs": {...}} (fault hooks, truth for tests)."""
-    name = request.get("call")
-    if name not in CONTROL_CALLS:
-        return {"ok": False, "error": f"unknown call {name!r}; allowed: {', '.join(sorted(CONTROL_CALLS))}"}
-    try:
-        result = getattr(sim, str(name))(*request.get("args", []), **request.get("kwargs", {}))
-    except (TypeError, ValueError, KeyError) as exc:
-        return {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
-    return {"ok": True, "result": _jsonable(result)}
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    return value
 
 
 def _leg(leg: int) -> int:

@@ -18,7 +18,7 @@ import can
 from drivers.canopen import protocol as cp
 from sim_backend.bus_timing import WireSchedule
 from sim_backend.simulator import SimConfig, Simulator, control_call
-from tests.helpers import wait_for
+from tests.helpers import REPO_ROOT, wait_for
 
 US = 1000  # ns
 SYNC = (0x080, b"")
@@ -137,3 +137,22 @@ def test_a_running_simulator_delivers_through_its_wire_in_id_order() -> None:
         assert control_call(off, {"call": "bus_timing"})["error"].endswith("start it with --bus-timing")
     finally:
         off.stop()
+
+
+def test_each_bus_of_a_rig_has_its_own_wire() -> None:
+    rig = str(REPO_ROOT / "configs" / "rig-two-buses.toml")  # legs 1-3 on bus a, 4-6 on bus b
+    with Simulator(SimConfig(transport="virtual", channel="wire-two", rig_path=rig, bus_timing=True)) as sim, \
+            can.Bus(interface="virtual", channel="wire-two-a") as bus_a:
+        bus_a.send(can.Message(arbitration_id=cp.NMT_ID, data=NMT_START[1], is_extended_id=False))
+        assert wait_for(lambda: all(sim.nodes.nodes[n].nmt.state == "OPERATIONAL" for n in (1, 2, 3)), 5.0)
+        while bus_a.recv(0.05) is not None:
+            pass
+        bus_a.send(can.Message(arbitration_id=cp.SYNC_ID, is_extended_id=False))
+        answers: list[int] = []
+        while len(answers) < 3 and (msg := bus_a.recv(2.0)) is not None:
+            if cp.TPDO1_BASE < msg.arbitration_id < cp.TPDO1_BASE + 0x10:
+                answers.append(msg.arbitration_id)
+        assert answers == [0x181, 0x182, 0x183]
+        wires = sim.bus_timing()["buses"]
+    assert [(w["bus"], w["bitrate"]) for w in wires] == [("a", cp.BITRATE), ("b", cp.BITRATE)]
+    assert all(w["frames"] > 0 for w in wires)  # bus b: its own nodes' heartbeats
