@@ -98,7 +98,8 @@ SLOW_TESTS = (
 # The controller and the simulated hardware against a simulator that runs in real time (legs that move at their
 # speed, waits for settling): seconds of wall clock per module, so the slow tier's. The fast tier keeps the
 # cycle-by-cycle tests (tests/hil/test_hil_cycle.py), which step the same controller and simulator cycle by cycle.
-REAL_TIME_RIG_MODULES = ("tests/hil/test_hil_controller.py", "tests/sim/test_sim_hardware.py")
+REAL_TIME_RIG_MODULES = ("tests/hil/test_hil_controller.py", "tests/sim/test_sim_hardware.py",
+                         "tests/sim/test_sim_two_buses.py")
 RIG_MODULES = ("tests/sim/test_sim_hardware.py", "tests/hil/test_hil_cycle.py", "tests/hil/test_hil_controller.py",
                "tests/hil/test_hil_campaign.py", "tests/drivers/test_devices_campaign.py", "tests/sim/test_sim_cli.py",
                "tests/reliability/test_reliability_faults.py", "tests/reliability/test_reliability_resume.py",
