@@ -1,0 +1,52 @@
+"""`python3 -m tests.outside_rig --rig R.toml --can-channel GROUP --can-port PORT [--seed N]`: serve the outside
+rig on python-can's udp_multicast bus and an I++ server on loopback; one JSON line of endpoints on stdout, then
+until SIGTERM or SIGINT."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+
+import can
+
+from kinematics import default_geometry_path, load_geometry
+from tests.outside_rig.rig import OutsideRig, read_rig_file
+from tests.outside_rig.truth import cmm_frame_guess, hidden_truth
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python3 -m tests.outside_rig", description=__doc__)
+    parser.add_argument("--rig", required=True, help="rig file: device files and node ids")
+    parser.add_argument("--can-interface", default="udp_multicast", help="python-can interface")
+    parser.add_argument("--can-channel", required=True, help="python-can channel (udp_multicast: the group)")
+    parser.add_argument("--can-port", type=int, default=43113, help="udp_multicast: the UDP port")
+    parser.add_argument("--geometry", default=str(default_geometry_path()), help="the nominal geometry")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the hidden truth and of the CMM's noise")
+    parser.add_argument("--cmm-port", type=int, default=0, help="I++ server port on 127.0.0.1 (0: any free)")
+    parser.add_argument("--cmm-noise-um", type=float, default=3.0, help="CMM noise per coordinate, µm")
+    args = parser.parse_args(argv)
+    truth = hidden_truth(load_geometry(args.geometry), args.seed)
+    options = {"port": args.can_port} if args.can_interface == "udp_multicast" else {}
+    stop = threading.Event()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: stop.set())
+    with can.Bus(interface=args.can_interface, channel=args.can_channel, **options) as bus:
+        rig = OutsideRig(bus, read_rig_file(Path(args.rig)), truth, args.seed,
+                         cmm_noise_mm=args.cmm_noise_um / 1000.0).start()
+        try:
+            print(json.dumps({"can_interface": args.can_interface, "can_channel": args.can_channel,
+                              "can_port": args.can_port, "cmm": f"ipp://127.0.0.1:{rig.cmm.port}",
+                              "cmm_frame_guess": cmm_frame_guess(), "seed": args.seed}), flush=True)
+            while not stop.wait(0.5):
+                pass
+        finally:
+            rig.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
