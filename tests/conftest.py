@@ -55,7 +55,8 @@ SLOW_TESTS = (
     "tests/reliability/test_reliability_logs.py::",
     "tests/reliability/test_reliability_cmm.py::test_faults_of_the_simulated_cmm_are_rejected_counted_and_retried",
     "tests/hil/test_hil_controller.py::test_a_simulator_process_stopped_mid_move",
-    "tests/outside_rig/",  # a campaign over udp_multicast against the outside rig's process
+    "tests/outside_rig/test_outside_rig.py::",  # a campaign over udp_multicast against the outside rig's process
+    "tests/outside_rig/test_outside_rig_devices.py::test_canopen_as_master_steps_the_outside_drive",
     # over a second each in the fast tier (docs/testing.md), where the same property has no cheaper proof
     "tests/calibration/test_calibration_identify.py::test_validation_position_error_reaches_the_cramer_rao_floor",
     "tests/calibration/test_calibration_identify.py::test_noise_without_covariances_is_estimated_and_sigma_follows_it",

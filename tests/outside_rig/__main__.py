@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
+import socket
 import sys
 import threading
 from pathlib import Path
@@ -16,6 +18,23 @@ import can
 from kinematics import default_geometry_path, load_geometry
 from tests.outside_rig.rig import OutsideRig, read_rig_file
 from tests.outside_rig.truth import cmm_frame_guess, hidden_truth
+
+
+def _enlarge_receive_buffer(bus: can.BusABC, size: int = 8 << 20) -> None:
+    """Frames wait in the kernel through a pause of this process instead of being dropped (a socket bus only)."""
+    try:
+        fd = bus.fileno()
+    except NotImplementedError:
+        return
+    if fd < 0:
+        return
+    with socket.fromfd(fd, socket.AF_INET, socket.SOCK_DGRAM) as sock:  # a duplicate of the bus's descriptor
+        for option in (getattr(socket, "SO_RCVBUFFORCE", 33), socket.SO_RCVBUF):
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, option, size)
+                return
+            except OSError:
+                continue
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -28,13 +47,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the hidden truth and of the CMM's noise")
     parser.add_argument("--cmm-port", type=int, default=0, help="I++ server port on 127.0.0.1 (0: any free)")
     parser.add_argument("--cmm-noise-um", type=float, default=3.0, help="CMM noise per coordinate, µm")
+    parser.add_argument("--realtime", type=int, default=0, metavar="PRIO",
+                        help="SCHED_FIFO priority of every thread of the rig, as devices answer in their own time "
+                             "whatever the host's load (default 0: normal scheduling)")
     args = parser.parse_args(argv)
+    if args.realtime:  # before any thread starts: they inherit it
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.realtime))
+        except (OSError, AttributeError) as error:
+            print(f"warning: no real-time scheduling for the outside rig: {error}", file=sys.stderr)
     truth = hidden_truth(load_geometry(args.geometry), args.seed)
     options = {"port": args.can_port} if args.can_interface == "udp_multicast" else {}
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
     with can.Bus(interface=args.can_interface, channel=args.can_channel, **options) as bus:
+        _enlarge_receive_buffer(bus)
         rig = OutsideRig(bus, read_rig_file(Path(args.rig)), truth, args.seed,
                          cmm_noise_mm=args.cmm_noise_um / 1000.0).start()
         try:

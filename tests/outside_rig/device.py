@@ -119,6 +119,9 @@ class Device:
         self._pdo_dirty = False
         for pdo in (*self.node.tpdo.map.values(), *self.node.rpdo.map.values()):
             pdo.read()  # from this node's own store (the library's SDO server answers locally)
+        for pdo in self.node.tpdo.map.values():  # read() listens to its own COB-ID: a device does not
+            if pdo.cob_id in self.network.subscribers and pdo.on_message in self.network.subscribers[pdo.cob_id]:
+                self.network.unsubscribe(pdo.cob_id, pdo.on_message)
 
     def _on_rpdo(self, pdo: PdoMap) -> None:
         if not self.operational:
@@ -159,6 +162,12 @@ class Device:
                 self._sync_counts[number] = 0 if count >= kind else count
                 if count >= kind:
                     self._send(number, pdo)
+
+    def next_tick_s(self) -> float:
+        """How soon this device needs its next tick: its shortest event timer (s), else 10 ms."""
+        timers = [pdo.event_timer / 1000.0 for pdo in self.node.tpdo.map.values()
+                  if pdo.enabled and (pdo.trans_type or 0) >= 254 and pdo.event_timer]
+        return min([0.01, *timers])
 
     def tick(self, now: float) -> None:
         """Time passes: the TPDOs on their event timer (transmission types 254, 255)."""

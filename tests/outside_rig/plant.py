@@ -24,7 +24,7 @@ class Plant:
     """Six legs on `truth`, starting at its home readings; see the module docstring."""
 
     def __init__(self, truth: Geometry, cmm_frame: tuple[float, ...], bandwidth_hz: float = 15.0,
-                 max_speed_mm_s: float = 400.0) -> None:
+                 max_speed_mm_s: float = 1000.0) -> None:
         self.truth = truth
         self.cmm_frame = np.asarray(cmm_frame, dtype=np.float64)
         self._tau = 1.0 / (2.0 * math.pi * bandwidth_hz)

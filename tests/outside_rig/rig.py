@@ -6,6 +6,7 @@ devices"): the encoder and drive device files, relative to the rig file, and eac
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 import tomllib
@@ -25,7 +26,7 @@ from tests.outside_rig.sensor import RotaryEncoder
 from tests.outside_rig.truth import CMM_FRAME
 
 SYNC_ID = 0x080
-TICK_S = 0.002
+TICK_S = 0.01  # the heartbeat watch; shorter while a TPDO runs on an event timer
 
 
 @dataclass(frozen=True)
@@ -73,13 +74,16 @@ class OutsideRig:
             device.on_sync()
 
     def _tick(self) -> None:
-        while not self._stop.wait(TICK_S):
+        period = TICK_S
+        while not self._stop.wait(period):
             now = time.monotonic()
             for device in self.devices:
                 device.tick(now)
+            period = min(device.next_tick_s() for device in self.devices)
 
     def start(self) -> OutsideRig:
         """Receive, boot every node (boot-up message, PRE-OPERATIONAL), serve the CMM."""
+        sys.setswitchinterval(0.0005)  # a frame's thread gets the interpreter soon (default 5 ms)
         self.network.connect()  # the bus is ours already: this starts canopen's notifier on it
         self.plant.balls_cmm()  # compiles (or loads) the forward kinematics before a client waits on them
         for device in self.devices:

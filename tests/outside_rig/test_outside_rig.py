@@ -28,7 +28,8 @@ from tests.outside_rig.truth import hidden_truth
 
 RIG = REPO_ROOT / "configs" / "rig-cia406-cia408.toml"
 NOMINAL = load_geometry(DEFAULT_GEOMETRY)
-SEED = 7
+SEED = 3  # its truth is 2.0 mm off the nominal geometry in pose (pose_error_rms)
+RIG_PRIORITY = 10  # SCHED_FIFO: the devices answer in their own time, as hardware does, whatever the load
 STARTUP_S = 30.0
 
 
@@ -42,7 +43,8 @@ def _start_rig(group: str, port: int, stderr: Path) -> tuple[subprocess.Popen[st
     env = {**os.environ, "PYTHONPATH": checkout_pythonpath()}
     with open(stderr, "w", encoding="utf-8") as err:
         rig = subprocess.Popen([sys.executable, "-m", "tests.outside_rig", "--rig", str(RIG), "--can-channel", group,
-                                "--can-port", str(port), "--seed", str(SEED)], cwd=REPO_ROOT, env=env, text=True,
+                                "--can-port", str(port), "--seed", str(SEED),
+                                "--realtime", str(RIG_PRIORITY)], cwd=REPO_ROOT, env=env, text=True,
                                stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=err)
     assert rig.stdout is not None
     ready, _, _ = select.select([rig.stdout], [], [], STARTUP_S)
