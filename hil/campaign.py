@@ -295,6 +295,7 @@ def _visit(controller: Controller, cmm: AnyCMM, registration: FrameFit, target: 
         except (CMMError, CalibrationError) as exc:  # no or unusable balls: the pose is skipped
             controller.end_average(0)
             return str(exc)
+        controller.wait_average(config.min_average_cycles)  # a CMM quicker than that: the pose is still held
         mean, _, count = controller.end_average(0)
         if controller.stalls == stalls:
             if count < config.min_average_cycles:

@@ -189,6 +189,12 @@ class StateMachine:
             self._collector = []
             self._collect_target = max_cycles
 
+    @property
+    def average_count(self) -> int:
+        """Fresh readings collected since `begin_average` (0 when not averaging)."""
+        with self.lock:
+            return len(self._collector or [])
+
     def end_average(self, min_cycles: int = 1) -> tuple[Readings, Readings, int]:
         """Stop collecting: mean and standard deviation (mm) of the readings and their count."""
         with self.lock:

@@ -171,6 +171,18 @@ class Controller:
         """Start collecting the fresh readings of every cycle (at most `max_cycles`) while holding."""
         self.core.begin_average(max_cycles)
 
+    def wait_average(self, cycles: int) -> int:
+        """Wait until the running average holds `cycles` fresh readings, at most three times their cycles plus
+        the all-stale bound; how many it holds. For an instrument that measures in fewer cycles than the average
+        needs (a CMM that answers within 25 ms): the platform still holds the pose, the readings go on."""
+        core = self.core
+        deadline = time.monotonic() + 3 * cycles * self.config.period_s + self.config.all_stale_timeout_s
+        with core.lock:
+            while (count := core.average_count) < cycles and core.state not in STOPPED \
+                    and (remaining := deadline - time.monotonic()) > 0:
+                core.lock.wait(min(remaining, 0.05))
+            return count
+
     def end_average(self, min_cycles: int = 1) -> tuple[Readings, Readings, int]:
         """Stop collecting: mean and standard deviation (mm) of the readings and their count."""
         return self.core.end_average(min_cycles)

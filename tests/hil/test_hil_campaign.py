@@ -182,3 +182,13 @@ def test_a_loop_stall_during_a_measurement_is_ridden_through_and_the_pose_measur
     assert any("a host stall fell into its settle or measurement; settling and measuring it again" in e
                for e in events)
     assert any(e.startswith("host stall ridden through: ") for e in events), events
+
+
+def test_a_cmm_quicker_than_the_average_still_gets_its_readings_averaged(tmp_path: Path) -> None:
+    # found with tests/outside_rig, whose I++ CMM measures four balls in ~25 ms (10 cycles at 400 Hz): the sample
+    # waited for no more readings than came during the measurement and stopped the campaign, blaming the encoders
+    with Simulator(SimConfig(transport="virtual", channel="instant-cmm", seed=6,
+                             plant=PlantConfig(cmm_time_s=0.0))) as sim:
+        report = run_session(Endpoints.from_json(sim.endpoints()), NOMINAL, POSES[:2], [0, 1], tmp_path / "run.mcap",
+                             campaign=CAMPAIGN, controller_config=CONFIG, progress=False)
+    assert report.result.taken == [0, 1] and not report.result.interrupted, report.result.interrupted
