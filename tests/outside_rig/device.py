@@ -42,7 +42,10 @@ class Device:
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
         network.subscribe(0, self._on_nmt)  # after the NMT slave's own handler: the state is the new one
-        for rpdo in self.node.rpdo.map.values():
+        tpdos, rpdos = self.node.tpdo.map, self.node.rpdo.map
+        assert tpdos is not None and rpdos is not None
+        self.tpdos, self.rpdos = tpdos, rpdos
+        for rpdo in self.rpdos.values():
             rpdo.add_callback(self._on_rpdo)
         self._pdo_dirty = True
         self._sync_counts: dict[int, int] = {}
@@ -117,9 +120,9 @@ class Device:
         if not self._pdo_dirty:
             return
         self._pdo_dirty = False
-        for pdo in (*self.node.tpdo.map.values(), *self.node.rpdo.map.values()):
+        for pdo in (*self.tpdos.values(), *self.rpdos.values()):
             pdo.read()  # from this node's own store (the library's SDO server answers locally)
-        for pdo in self.node.tpdo.map.values():  # read() listens to its own COB-ID: a device does not
+        for pdo in self.tpdos.values():  # read() listens to its own COB-ID: a device does not
             if pdo.cob_id in self.network.subscribers and pdo.on_message in self.network.subscribers[pdo.cob_id]:
                 self.network.unsubscribe(pdo.cob_id, pdo.on_message)
 
@@ -151,7 +154,7 @@ class Device:
             if not self.operational:
                 return
             self._refresh_pdos()
-            for number, pdo in self.node.tpdo.map.items():
+            for number, pdo in self.tpdos.items():
                 kind = pdo.trans_type
                 if not pdo.enabled or kind is None or kind > 240:
                     continue
@@ -165,7 +168,7 @@ class Device:
 
     def next_tick_s(self) -> float:
         """How soon this device needs its next tick: its shortest event timer (s), else 10 ms."""
-        timers = [pdo.event_timer / 1000.0 for pdo in self.node.tpdo.map.values()
+        timers = [pdo.event_timer / 1000.0 for pdo in self.tpdos.values()
                   if pdo.enabled and (pdo.trans_type or 0) >= 254 and pdo.event_timer]
         return min([0.01, *timers])
 
@@ -176,7 +179,7 @@ class Device:
                 self._due.clear()
                 return
             self._refresh_pdos()
-            for number, pdo in self.node.tpdo.map.items():
+            for number, pdo in self.tpdos.items():
                 if not pdo.enabled or (pdo.trans_type or 0) < 254 or not pdo.event_timer:
                     continue
                 due = self._due.setdefault(number, now)
