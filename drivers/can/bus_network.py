@@ -1,8 +1,10 @@
 """`BusNetwork`: the shim of `drivers.can.network` on a python-can bus the caller owns, with its receive thread.
 
-It never opens or shuts the bus. Sends are serialised under one lock; a bus with `send_frames` and
-`recv_frames` (the `stewart_slcan` adapter) gets a batch of frames in one write and hands over every frame it
-holds at once, with no `can.Message` on either path. The receive thread feeds `notify`, logs and counts
+It never opens or shuts the bus. Sends are serialised under one lock. The echoes of its own frames that a
+bus hands back (python-can's udp_multicast; any bus's frames marked `is_rx=False`) are dropped on receipt:
+they are neither logged nor counted as load. A bus with `send_frames` and `recv_frames` (the `stewart_slcan`
+adapter) gets a batch of frames in one write and hands over every frame it holds at once, with no
+`can.Message` on either path. The receive thread feeds `notify`, logs and counts
 bus errors (`receive_errors`, `error_frames`) and never dies silently: `receiver_ok()` turns False and
 `receiver_died` says why.
 """
@@ -11,6 +13,8 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
+from collections import deque
 from collections.abc import Callable, Sequence
 
 import can
@@ -18,6 +22,50 @@ import can
 from drivers.can.network import Network
 
 logger = logging.getLogger(__name__)
+# python-can buses that hand the sender its own frames back, unmarked: IP multicast loops a datagram to every socket
+# of the group on the host, the sender's own too, and all of them send from the same port
+ECHOING_BUSES = ("UdpMulticastBus",)
+ECHO_WINDOW_S = 1.0  # an own frame's echo comes within this, or it was lost
+ECHO_LIMIT = 100_000  # sent frames remembered at most (lost echoes are forgotten after ECHO_WINDOW_S)
+
+
+class OwnFrames:
+    """The frames a network sent on a bus that echoes them: the first received frame equal to one sent within
+    ECHO_WINDOW_S is its echo. Sound for CANopen, where every COB-ID has one producer: no other node sends the
+    same identifier (the SYNC, our RPDOs, SDO requests and heartbeat)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._sent: dict[tuple[int, bytes], deque[float]] = {}
+        self._count = 0
+
+    def sent(self, frames: Sequence[tuple[int, bytes]]) -> None:
+        now = time.monotonic()
+        with self._lock:
+            for can_id, data in frames:
+                self._sent.setdefault((can_id, bytes(data)), deque()).append(now)
+            self._count += len(frames)
+            if self._count > ECHO_LIMIT:  # echoes lost on the way: forget the old ones
+                for key, times in list(self._sent.items()):
+                    while times and now - times[0] > ECHO_WINDOW_S:
+                        times.popleft()
+                    if not times:
+                        del self._sent[key]
+                self._count = sum(len(t) for t in self._sent.values())
+
+    def is_echo(self, can_id: int, data: bytes | bytearray) -> bool:
+        """Whether a received frame is the echo of one sent (and forget that one)."""
+        now = time.monotonic()
+        with self._lock:
+            times = self._sent.get((can_id, bytes(data)))
+            while times and now - times[0] > ECHO_WINDOW_S:
+                times.popleft()
+                self._count -= 1
+            if not times:
+                return False
+            times.popleft()
+            self._count -= 1
+            return True
 
 
 class BusNetwork(Network):
@@ -36,6 +84,8 @@ class BusNetwork(Network):
         self._receive_errors = 0
         self._error_frames = 0
         self._receiver_died = ""
+        # frames of ours that such a bus hands back are not received frames: not logged, not counted as load
+        self._own = OwnFrames() if type(bus).__name__ in ECHOING_BUSES else None
 
     # --- sending ----------------------------------------------------------------------------------------
 
@@ -61,6 +111,8 @@ class BusNetwork(Network):
             messages = [can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_remote_frame=remote)
                         for can_id, data in frames]
             with self._send_lock:
+                if self._own is not None:
+                    self._own.sent(frames)
                 for msg in messages:
                     self.bus.send(msg)
                 self._tap_sent(frames, remote)
@@ -123,7 +175,9 @@ class BusNetwork(Network):
             except Exception as exc:
                 self._receive_failed(exc)
                 continue
-            if msg is None or msg.is_remote_frame:
+            if msg is None or msg.is_remote_frame or not msg.is_rx:  # is_rx False: our own, as the bus says
+                continue
+            if self._own is not None and self._own.is_echo(msg.arbitration_id, msg.data):
                 continue
             if msg.is_error_frame:
                 self._on_error_frame(msg)
