@@ -183,6 +183,6 @@ def test_a_cmm_quicker_than_the_average_still_gets_its_readings_averaged(tmp_pat
     # waited for no more readings than came during the measurement and stopped the campaign, blaming the encoders
     with Simulator(SimConfig(transport="virtual", channel="instant-cmm", seed=6,
                              plant=PlantConfig(cmm_time_s=0.0))) as sim:
-        report = run_session(Endpoints.from_json(sim.endpoints()), NOMINAL, POSES[:2], [0, 1], tmp_path / "run.mcap",
+        report = run_session(Endpoints.from_json(sim.endpoints()), NOMINAL, campaign_poses()[:2], [0, 1], tmp_path / "run.mcap",
                              campaign=CAMPAIGN, controller_config=CONFIG, progress=False)
     assert report.result.taken == [0, 1] and not report.result.interrupted, report.result.interrupted
