@@ -1,8 +1,9 @@
 """`BusNetwork`: the shim of `drivers.can.network` on a python-can bus the caller owns, with its receive thread.
 
 It never opens or shuts the bus. Sends are serialised under one lock. The echoes of its own frames that a
-bus hands back (python-can's udp_multicast; any bus's frames marked `is_rx=False`) are dropped on receipt:
-they are neither logged nor counted as load. A bus with `send_frames` and `recv_frames` (the `stewart_slcan`
+bus hands back (python-can's udp_multicast) are dropped on receipt: they are neither logged nor counted as load.
+A frame's `is_rx` is not the test: SocketCAN marks every frame made on this host `is_rx=False` (MSG_DONTROUTE),
+the frames of another process on vcan0 or can0 among them. A bus with `send_frames` and `recv_frames` (the `stewart_slcan`
 adapter) gets a batch of frames in one write and hands over every frame it holds at once, with no
 `can.Message` on either path. The receive thread feeds `notify`, logs and counts
 bus errors (`receive_errors`, `error_frames`) and never dies silently: `receiver_ok()` turns False and
@@ -177,7 +178,7 @@ class BusNetwork(Network):
             except Exception as exc:
                 self._receive_failed(exc)
                 continue
-            if msg is None or msg.is_remote_frame or not msg.is_rx:  # is_rx False: our own, as the bus says
+            if msg is None or msg.is_remote_frame:
                 continue
             if self._own is not None and self._own.is_echo(msg.arbitration_id, msg.data):
                 continue
