@@ -392,3 +392,36 @@ def test_the_echoes_of_our_own_frames_on_udp_multicast_are_not_received_frames()
             net.stop_receiving()
     assert [s for s in seen if s[0] == "rx"] == [("rx", 0x181, b"\x01\x02\x03\x04"), ("rx", 0x080, b"")]
     assert [s[1] for s in seen if s[0] == "tx"] == [0x080, 0x211, 0x080]
+
+
+class _SocketcanFlags(can.BusABC):
+    """Hands out frames as python-can's SocketCAN interface does for one made by another process on this host:
+    `is_rx=False` (MSG_DONTROUTE, socketcan.py). vcan exists only in the guest; this is the flag alone."""
+
+    def __init__(self, frames: list[can.Message]) -> None:
+        super().__init__(channel="vcan-flags")
+        self._frames = frames
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Nothing goes out: the test is about what comes in."""
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._frames:
+            return self._frames.pop(0), False
+        time.sleep(min(timeout or 0.0, 0.01))
+        return None, False
+
+
+def test_a_frame_marked_made_on_this_host_by_another_process_is_received() -> None:
+    """SocketCAN marks every frame made on this host is_rx=False (MSG_DONTROUTE), those of another process on vcan0
+    or can0 among them (the simulator's, a local tool's): such a frame is received, not taken for our own echo."""
+    frame = can.Message(arbitration_id=0x701, data=b"\x7f", is_extended_id=False, is_rx=False)
+    with _SocketcanFlags([frame]) as bus:
+        net = BusNetwork(bus)
+        seen: list[tuple[str, int, bytes]] = []
+        net.add_frame_tap(lambda direction, can_id, data, _t: seen.append((direction, can_id, data)))
+        net.start_receiving()
+        try:
+            assert wait_for(lambda: ("rx", 0x701, b"\x7f") in seen, 2.0), seen
+        finally:
+            net.stop_receiving()
