@@ -15,7 +15,8 @@ ONE_BUS_RIGS = sorted(p.name for p in (REPO_ROOT / "configs").glob("rig-*.toml")
 
 
 def test_the_shipped_rigs_are_the_one_bus_ones_and_the_two_bus_example() -> None:
-    assert ONE_BUS_RIGS == ["rig-cia406-linear.toml", "rig-cia406-rotary.toml", "rig-cia408.toml", "rig-ours.toml"]
+    assert ONE_BUS_RIGS == ["rig-cia406-cia408.toml", "rig-cia406-linear.toml", "rig-cia406-rotary.toml", "rig-cia408.toml",
+                            "rig-ours.toml"]
     two = load_rig(REPO_ROOT / "configs" / "rig-two-buses.toml")
     assert two.buses == (RigBus("a"), RigBus("b"))
     assert [n.bus for n in two.encoders] == [n.bus for n in two.drives] == ["a", "a", "a", "b", "b", "b"]
