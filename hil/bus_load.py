@@ -23,13 +23,12 @@ from typing import Any
 
 from drivers.canopen import BusBudgetError, BusLoad, check_budget, describe_loads, rig_bus_loads
 from drivers.canopen import protocol as cp
-from drivers.canopen.rig import Rig, default_rig, load_rig
+from drivers.canopen.rig import Rig, default_rig, frame_routes, load_rig
 from hil.log import format as fmt
 from hil.session import CONTROLLER_HEARTBEAT_S
 
 logger = logging.getLogger(__name__)
 PERIOD_S = 1.0
-CAN_IDS = 0x800
 
 
 def planned_loads(rig_path: str | Path | None, rate_hz: float, can_bitrate: int | None = None,
@@ -85,22 +84,6 @@ def check_shared(rig: Rig, rate_hz: float, budget_pct: float, channels: int, can
                              f"(--can-channel with {len(rig.buses)} channels, in the rig's bus order)")
 
 
-def routes(loads: Sequence[BusLoad], rig: Rig) -> list[tuple[int, ...]]:
-    """For each 11-bit CAN id, the indices of the buses that carry it."""
-    every = tuple(range(len(loads)))
-    index = {load.bus: k for k, load in enumerate(loads)}
-    out: list[set[int]] = [set() for _ in range(CAN_IDS)]
-    for k, load in enumerate(loads):
-        for frame in load.frames:
-            out[frame.can_id].add(k)
-    nodes = {n.node_id: index[n.bus] for n in rig.nodes}
-    for can_id in range(CAN_IDS):
-        node = can_id & 0x7F
-        if not out[can_id]:
-            out[can_id] = {nodes[node]} if can_id not in (cp.NMT_ID, cp.SYNC_ID) and node in nodes else set(every)
-    return [tuple(sorted(r)) for r in out]
-
-
 class BusLoadMeter:
     """A frame tap that counts each bus's bits (worst-case stuffing), and a thread that logs /can/bus_load."""
 
@@ -108,7 +91,8 @@ class BusLoadMeter:
         self.loads = tuple(loads)
         self.log = log
         self.period_s = period_s
-        self._route = routes(self.loads, rig)
+        self._route = frame_routes(rig)  # the buses each id goes out on, as the leg network sends; the loads
+        # are in the rig's bus order
         self._dlc_bits = [cp.frame_bits(min(n, 8)) for n in range(65)]
         # one writer each: the receive thread counts rx, the senders (under the send lock) tx
         self._rx = [0] * len(self.loads)
