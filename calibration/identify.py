@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import OptimizeResult, least_squares
 
 from calibration.errors import CalibrationError, ConvergenceError
 from calibration.frames import pose_covariances
@@ -40,6 +39,9 @@ from calibration.residuals import (
 from calibration.robust import ROBUST_LOSSES, Loss, robust_loss, row_weights
 from calibration.samples import SampleSet
 from kinematics import Geometry, ParameterCovariance, parameter_vector
+
+if TYPE_CHECKING:  # scipy.optimize is imported where a fit runs: `stewart run` and the sim never need it
+    from scipy.optimize import OptimizeResult
 
 __all__ = [
     "DEFAULT_BALL_SIGMA_MM", "ROBUST_LOSSES", "CalibrationResult", "Outlier", "estimation_error",
@@ -146,6 +148,8 @@ class _Fit(NamedTuple):
 
 
 def _fit(pm: ParameterModel, samples: SampleSet, x0: FloatArray, loss: Loss | None, max_evaluations: int) -> _Fit:
+    from scipy.optimize import least_squares
+
     n_data = 6 * len(samples)
     result = least_squares(forward_residual, x0, jac=forward_jacobian, args=(pm, samples),
                            method="lm" if loss is None else "trf", x_scale=pm.scales(),

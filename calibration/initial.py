@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
 
 from calibration.model import ParameterModel
 from calibration.residuals import leg_residual_sigmas
@@ -54,6 +53,8 @@ def _leg_fit(model: ParameterModel, samples: SampleSet, sigmas: FloatArray, leg:
         full[:, 7] = -s
         out = full[:, free] * w[:, None]
         return out if prior is None else np.concatenate([out, np.diag(1.0 / prior)])
+
+    from scipy.optimize import least_squares  # here, not at import: see calibration.identify
 
     method = "lm" if s.size + (0 if prior is None else prior.size) >= int(free.sum()) else "trf"
     result = least_squares(fun, start, jac=jac, method=method, x_scale=parameter_sigmas(model.nominal)[cols][free],

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.special import erf
 
 from calibration.errors import CalibrationError
 from kinematics import Geometry, error_jacobian, parameter_indices, readings_from_poses
@@ -47,6 +46,8 @@ _DIRECTIONS, _WEIGHTS = _octant_quadrature()
 
 def _chi3_cdf(x: FloatArray) -> FloatArray:
     """P(‖z‖ ≤ x) for a standard 3-D Gaussian z (the χ distribution with 3 degrees of freedom)."""
+    from scipy.special import erf  # here, not at import: every `stewart` command imports this module
+
     out: FloatArray = erf(x / math.sqrt(2.0)) - math.sqrt(2.0 / math.pi) * x * np.exp(-0.5 * x**2)
     return out
 
