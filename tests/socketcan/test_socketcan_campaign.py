@@ -1,17 +1,18 @@
-"""A whole campaign over SocketCAN, with outside witnesses on the bus (Debian can-utils).
+"""A campaign over SocketCAN, with outside witnesses on the bus (Debian can-utils).
 
 `stewart sim --transport socketcan` and `stewart run --can-interface socketcan --can-channel vcan0` run as
-separate processes, as on a rig with real legs on can0; `candump -L vcan0` records the bus meanwhile. Then:
+separate processes, as on a rig with real legs on can0; `candump -L vcan0` records the bus meanwhile. One
+campaign (its processes start slowly under emulation): the CMM's frame and the first pose on a quiet bus, two
+more measurements while `cangen` floods the bus with foreign low-priority frames, then `cansend` injects an
+EMCY. Then:
 - the readings that came over AF_CAN give, by FK, the pose the CMM measured (to within the nominal geometry);
 - every frame of /can/rx and /can/tx in the log is in candump's record (same id, data and order), and nothing
   that candump saw on the bus while the controller ran is missing from the log;
-- `cansend` injects an EMCY from outside: a controlled stop, in the log;
-- `cangen` floods the bus with foreign low-priority frames at a stated load: the loop keeps its deadlines or
-  stops cleanly, and the test says which.
+- under the flood the loop keeps its deadlines or stops cleanly, and the test says which;
+- the outside EMCY gives a controlled stop, in the log.
 Runs on vcan0 here or in the guest (tests/socketcan_plugin.py). Under emulation the loop rate is scaled
 down by the measured timing factor (the guest runs Python many times slower than the host).
 """
-
 from __future__ import annotations
 
 import os
@@ -37,8 +38,8 @@ from tests.transports import call_sim_process, sim_stderr_so_far, start_sim_proc
 
 pytestmark = pytest.mark.socketcan
 CHANNEL = "vcan0"
-POSES = 12  # the flood's plan: its campaign is stopped by the EMCY after a few poses
-CAMPAIGN_POSES = 2  # the campaign on AF_CAN; campaigns of 12 run on the virtual bus and slcan
+POSES = 12  # the plan: the EMCY stops the campaign after its second pose (campaigns that complete and
+            # calibrate run on the virtual bus and slcan)
 FLOOD_ID = 0x7E5  # foreign and low-priority: above every id of the leg protocol (heartbeats end at 0x716)
 FLOOD_GAP_MS = 1  # cangen -g: one 8-byte frame per ms = 1000 frames/s
 FLOOD_BITS = 47 + 8 * 8  # classic 11-bit frame, 8 bytes, no stuffing (docs/can-protocol.md)
@@ -134,7 +135,7 @@ class Candump:
 @pytest.fixture(scope="module")
 def sim() -> Iterator[dict[str, Any]]:
     """`stewart sim --transport socketcan` in its own process; its endpoints (and its process, `proc`). One for the
-    module: under emulation a sim process takes ~50 s to start, and each campaign opens its own session."""
+    module: under emulation a sim process takes ~50 s to start (a second campaign may need it)."""
     proc, endpoints = start_sim_process("--transport", "socketcan", "--channel", CHANNEL, "--seed", "11",
                                         "--cmm-time", f"{CMM_TIME_S:.2f}", "--realtime", str(SIM_PRIORITY))
     try:
@@ -178,60 +179,6 @@ def show(capsys: pytest.CaptureFixture[str], text: str) -> None:
     """A figure on the terminal (the guest's log too)."""
     with capsys.disabled():
         print(f"\n  [socketcan] {text}")
-
-
-def test_campaign_over_socketcan_measures_every_pose_and_candump_saw_every_logged_frame(
-        can_utils: None, sim: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """A short campaign on the kernel's bus. That a campaign's log calibrates is proven on the other transports
-    (tests/hil/test_hil_campaign.py, tests/hil/test_hil_cli.py); here, that its readings are the legs'."""
-    plan, log, rate = write_plan(tmp_path / "poses.csv", CAMPAIGN_POSES), tmp_path / "run.mcap", rate_hz()
-    start = time.monotonic()
-    with Candump(tmp_path / "candump.log") as dump:
-        run = start_run(sim, plan, log, rate)
-        out, err = run.communicate(timeout=1200)
-    campaign_s = time.monotonic() - start
-    assert run.returncode == 0, f"{err[-3000:]}\nthe sim's stderr: {sim_stderr_so_far(sim['proc'])[-2000:]}"
-    assert f"{CAMPAIGN_POSES} samples (0 carried over), 0 skipped" in out, out
-
-    # the averaged readings that came over AF_CAN give, by FK on the nominal geometry, the pose the CMM measured,
-    # within what the nominal geometry is off the simulator's truth (mm and tenths of a degree)
-    samples = fmt.read_samples(log)
-    geometry = load_geometry(default_geometry_path())
-    off = np.array([forward_kinematics(geometry, r, p) - p for r, p in zip(samples.readings, samples.poses,
-                                                                             strict=True)])
-    position_mm, angle_deg = np.abs(off[:, :3]).max(), np.degrees(np.abs(off[:, 3:]).max())
-    assert position_mm < 10.0 and angle_deg < 0.5, (position_mm, angle_deg)
-
-    contents = fmt.read_log(log, [fmt.TOPIC_CAN_RX, fmt.TOPIC_CAN_TX])
-    rx, tx = logged_frames(contents, fmt.TOPIC_CAN_RX), logged_frames(contents, fmt.TOPIC_CAN_TX)
-    assert rx and tx
-    bus = dump.frames()
-    tx_ids, rx_ids = {i for _, i, _ in tx}, {i for _, i, _ in rx}
-    assert not tx_ids & rx_ids, "a CAN id both sent and received by the controller"
-    # per direction: the log's frames are one contiguous block of candump's record, same ids, data, order;
-    # contiguous means no frame on the bus between the first and the last logged one is missing from the log
-    # per CAN id (one sender each; frames of different threads may be logged in another order than they went
-    # out): the logged frames are one contiguous block of candump's record of that id, so none between the
-    # first and the last logged one is missing from the log
-    matched, first = 0, len(bus)
-    for name, logged, ids in (("rx", rx, rx_ids), ("tx", tx, tx_ids)):
-        for can_id in sorted(ids):
-            on_bus = [k for k, (i, _) in enumerate(bus) if i == can_id]
-            block = [d for _, i, d in logged if i == can_id]
-            at = find_run([bus[k][1] for k in on_bus], block)
-            assert at >= 0, f"{name} 0x{can_id:03X}: the logged frames are not one block of candump's record " \
-                            f"({len(block)} logged, {len(on_bus)} on the bus)"
-            matched += len(block)
-            if len(set(block)) > 1:  # where the log began: an id whose data change (a heartbeat's repeat)
-                first = min(first, on_bus[at])
-    assert matched == len(rx) + len(tx)
-    # frames on the bus while the controller logged that are of neither direction (nobody else is on this bus)
-    others = [(i, d) for i, d in bus[first:] if i not in rx_ids | tx_ids]
-    assert not others, f"frames on the bus that the log lacks: {others[:5]}"
-    show(capsys, f"campaign {CAMPAIGN_POSES} poses at {rate} Hz (timing factor {timing_factor():.1f}) in "
-                 f"{campaign_s:.0f} s; FK of the readings within {position_mm:.2f} mm, {angle_deg:.3f} deg of the CMM's "
-                 f"pose; candump {len(bus)} frames, log {matched} frames, all {matched} in "
-                 f"candump's record, each id in order (100 %), none on the bus missing from the log")
 
 
 def wait_for_measurements(sim: dict[str, Any], count: int, proc: subprocess.Popen[str], timeout_s: float,
@@ -293,34 +240,83 @@ def send_emcy_and_check_the_stop(run: subprocess.Popen[str], log: Path, rate: in
             f"reason: {after[1][2][:80]}")
 
 
-def test_a_foreign_flood_then_an_outside_emcy(can_utils: None, sim: dict[str, Any], tmp_path: Path,
-                                              capsys: pytest.CaptureFixture[str]) -> None:
-    """cangen floods the bus: the loop keeps its deadlines or stops cleanly (which, is printed); then an EMCY
-    from cansend stops the campaign (in a second campaign if the flood had stopped the first)."""
+def check_the_witness(contents: fmt.LogContents, bus: list[tuple[int, str]]) -> int:
+    """Every logged frame is in candump's record, per CAN id in order, and no frame on the bus while the
+    controller logged is missing from the log; the flood's frames (foreign: the log keeps what it received of
+    them) in candump's order. The frames matched."""
+    rx, tx = logged_frames(contents, fmt.TOPIC_CAN_RX), logged_frames(contents, fmt.TOPIC_CAN_TX)
+    assert rx and tx
+    tx_ids, rx_ids = {i for _, i, _ in tx}, {i for _, i, _ in rx}
+    assert not tx_ids & rx_ids, "a CAN id both sent and received by the controller"
+    # per CAN id (one sender each; frames of different threads may be logged in another order than they went
+    # out): the logged frames are one contiguous block of candump's record of that id, so none between the
+    # first and the last logged one is missing from the log
+    matched, first = 0, len(bus)
+    for name, logged, ids in (("rx", rx, rx_ids), ("tx", tx, tx_ids)):
+        for can_id in sorted(ids - {FLOOD_ID}):
+            on_bus = [k for k, (i, _) in enumerate(bus) if i == can_id]
+            block = [d for _, i, d in logged if i == can_id]
+            at = find_run([bus[k][1] for k in on_bus], block)
+            assert at >= 0, f"{name} 0x{can_id:03X}: the logged frames are not one block of candump's record " \
+                            f"({len(block)} logged, {len(on_bus)} on the bus)"
+            matched += len(block)
+            if len(set(block)) > 1:  # where the log began: an id whose data change (a heartbeat's repeat)
+                first = min(first, on_bus[at])
+    flood_on_bus = iter(d for i, d in bus if i == FLOOD_ID)
+    flood_logged = [d for _, i, d in rx if i == FLOOD_ID]
+    assert flood_logged and all(d in flood_on_bus for d in flood_logged), "flood frames not in candump's order"
+    others = [(i, d) for i, d in bus[first:] if i not in rx_ids | tx_ids]
+    assert not others, f"frames on the bus that the log lacks: {others[:5]}"
+    return matched + len(flood_logged)
+
+
+def check_the_readings(log: Path) -> str:
+    """The averaged readings that came over AF_CAN give, by FK on the nominal geometry, the pose the CMM
+    measured, within what the nominal geometry is off the simulator's truth (mm and tenths of a degree)."""
+    samples = fmt.read_samples(log)
+    geometry = load_geometry(default_geometry_path())
+    off = np.array([forward_kinematics(geometry, r, p) - p for r, p in zip(samples.readings, samples.poses,
+                                                                             strict=True)])
+    position_mm, angle_deg = np.abs(off[:, :3]).max(), np.degrees(np.abs(off[:, 3:]).max())
+    assert position_mm < 10.0 and angle_deg < 0.5, (position_mm, angle_deg)
+    return f"{len(samples)} poses measured, FK of the readings within {position_mm:.2f} mm, {angle_deg:.3f} deg"
+
+
+def test_a_campaign_on_af_can_witnessed_by_candump_through_a_foreign_flood_until_an_outside_emcy(
+        can_utils: None, sim: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """That a campaign completes and its log calibrates is proven on the other transports
+    (tests/hil/test_hil_campaign.py, tests/hil/test_hil_cli.py); here, what the kernel's bus shows: the readings
+    are the legs', candump saw every logged frame, a flood of foreign frames is ridden through or stops the loop
+    cleanly (which, is printed), and an EMCY from cansend stops the campaign (in a second campaign if the flood
+    had stopped the first)."""
     plan, log, rate = write_plan(tmp_path / "poses.csv", POSES), tmp_path / "run.mcap", rate_hz()
     load = 1000 / FLOOD_GAP_MS * FLOOD_BITS / 1e6
-    before_run = call_sim_process(sim["proc"], "cmm_measurements")  # the sim may have served a campaign already
-    run = start_run(sim, plan, log, rate)
-    try:
-        assert wait_for_measurements(sim, 1, run, 900, before_run), finish(run)[1][-3000:]
-        flood_ns = time.monotonic_ns()
-        flood = subprocess.Popen(["cangen", CHANNEL, "-I", f"{FLOOD_ID:X}", "-L", "8", "-D", "r",
-                                  "-g", str(FLOOD_GAP_MS)], stderr=subprocess.PIPE)
+    start = time.monotonic()
+    before_run = call_sim_process(sim["proc"], "cmm_measurements")
+    with Candump(tmp_path / "candump.log") as dump:
+        run = start_run(sim, plan, log, rate)
         try:
-            running = wait_for_measurements(sim, 3, run, 900, before_run)
+            # the CMM's frame (one measurement), then the first pose on a quiet bus
+            assert wait_for_measurements(sim, 2, run, 900, before_run), finish(run)[1][-3000:]
+            flood_ns = time.monotonic_ns()
+            flood = subprocess.Popen(["cangen", CHANNEL, "-I", f"{FLOOD_ID:X}", "-L", "8", "-D", "r",
+                                      "-g", str(FLOOD_GAP_MS)], stderr=subprocess.PIPE)
+            try:
+                running = wait_for_measurements(sim, 4, run, 900, before_run)  # two more poses
+            finally:
+                flood.send_signal(signal.SIGINT)
+                flood.wait(timeout=10)
+            flood_end_ns = time.monotonic_ns()
+            ended = ""
+            if running:
+                emcy = send_emcy_and_check_the_stop(run, log, rate)
+            else:
+                ended = finish(run)[1]
         finally:
-            flood.send_signal(signal.SIGINT)
-            flood.wait(timeout=10)
-        flood_end_ns = time.monotonic_ns()
-        ended = ""
-        if running:
-            emcy = send_emcy_and_check_the_stop(run, log, rate)
-        else:
-            ended = finish(run)[1]
-    finally:
-        if run.poll() is None:
-            run.kill()
-            run.wait()
+            if run.poll() is None:
+                run.kill()
+                run.wait()
+    campaign_s = time.monotonic() - start
     contents = fmt.read_log(log)
     assert contents.complete, contents.damage
     states = states_of(contents)
@@ -350,8 +346,13 @@ def test_a_foreign_flood_then_an_outside_emcy(can_utils: None, sim: dict[str, An
             if run.poll() is None:
                 run.kill()
                 run.wait()
+    readings = check_the_readings(log)
+    matched = check_the_witness(contents, dump.frames())
     flood_s = (flood_end_ns - flood_ns) / 1e9
     reached = foreign / max(flood_s, 1e-9) * FLOOD_BITS / 1e6  # what cangen got onto the bus, not what it asked
+    show(capsys, f"campaign at {rate} Hz (timing factor {timing_factor():.1f}), {campaign_s:.0f} s: {readings} of "
+                 f"the CMM's pose; candump {len(dump.frames())} frames, all {matched} logged ones in its record, "
+                 f"each id in order, none on the bus missing from the log")
     show(capsys, f"cangen flood 0x{FLOOD_ID:X}, asked 8 bytes every {FLOOD_GAP_MS} ms = {load:.1%} of 1 Mbit/s, "
                  f"reached {foreign} frames in {flood_s:.0f} s = {reached:.1%}, at {rate} Hz (timing factor "
                  f"{timing_factor():.1f}): the loop {verdict}")
