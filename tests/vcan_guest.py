@@ -321,7 +321,9 @@ def run_pytest_in_guest(args: list[str], timeout_s: float = 1500.0) -> PytestRun
         **guest_numba_env(cache_dir()),
         "PYTHONUNBUFFERED": "1",
     }
-    argv = [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-p", "tests.socketcan_plugin", "-rA", *args]
+    # without the plugins no socketcan test uses: each import costs the emulated guest seconds
+    argv = [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-p", "no:hypothesispytest", "-p", "no:benchmark",
+            "-p", "tests.socketcan_plugin", "-rA", *args]
     try:
         guest = run_in_guest(argv, folder_env, timeout_s=timeout_s)
         try:
