@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import io
 import os
 import subprocess
 import sys
@@ -39,6 +41,20 @@ def stewart(*args: str, timeout: float = 300.0, cwd: Path | None = None) -> subp
     """Run `python -m hil.cli ARGS` in a subprocess (the same code as the `stewart` script); text output."""
     return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=cwd or REPO_ROOT)
+
+
+def stewart_here(*args: str) -> subprocess.CompletedProcess[str]:
+    """`stewart ARGS` in this process (the same parser and error funnel as the script, without a Python start):
+    for help and refusals that stop before anything runs. Its exit code and captured output."""
+    from hil.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(list(args))
+        except SystemExit as exit_:  # argparse: --help and usage errors
+            code = exit_.code if isinstance(exit_.code, int) else 1
+    return subprocess.CompletedProcess(["stewart", *args], code, out.getvalue(), err.getvalue())
 
 
 def samples_logged(log: Path) -> int:

@@ -1,4 +1,4 @@
-"""`stewart calibrate`, `stewart poses`, `stewart study`: help and real runs in subprocesses, clear errors."""
+"""`stewart calibrate`, `stewart poses`, `stewart study`: help, real runs in subprocesses, clear errors."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from calibration.samples import read_poses_csv, write_samples_csv
 from calibration.simulate import perturbed_geometry, simulate_samples
 from hil.cli import main
 from kinematics import Geometry, default_geometry_path, load_geometry, save_geometry
-from tests.helpers import stewart
+from tests.helpers import stewart, stewart_here
 
 
 @pytest.fixture(scope="module")
@@ -26,9 +26,9 @@ def geometry() -> Geometry:
 @pytest.mark.parametrize(("command", "option"), [("calibrate", "--no-prior"), ("poses", "coordinate-exchange"),
                                                  ("study", "--trials")])
 def test_help(command: str, option: str) -> None:
-    result = stewart(command, "--help")
+    result = stewart_here(command, "--help")
     assert result.returncode == 0 and option in result.stdout
-    assert command in stewart("--help").stdout
+    assert command in stewart_here("--help").stdout
 
 
 def test_calibrate_writes_a_geometry_closer_to_the_truth(geometry: Geometry, tmp_path: Path) -> None:

@@ -21,7 +21,7 @@ from hil.loop.states import ControllerConfig
 from hil.loop.trajectory import plan_move
 from hil.view.figures import CALIBRATION_FIGURES
 from kinematics import load_geometry
-from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, samples_logged, stewart
+from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, samples_logged, stewart, stewart_here
 
 NOMINAL = load_geometry(DEFAULT_GEOMETRY)
 
@@ -39,10 +39,10 @@ FOUR = [[0, 0, 1800, 0, 0, 0], [100, -50, 1750, 3, -2, 5], [-120, 80, 1880, -4, 
 
 
 def test_help_of_every_hil_command() -> None:
-    top = stewart("--help")
+    top = stewart_here("--help")
     assert top.returncode == 0 and all(c in top.stdout for c in ("run", "demo", "export", "calibrate", "sim"))
     for command in ("run", "follow", "demo", "export", "rig"):
-        result = stewart(command, "--help")
+        result = stewart_here(command, "--help")
         assert result.returncode == 0 and "usage: stewart " + command in result.stdout
 
 
@@ -79,21 +79,21 @@ def test_run_export_and_calibrate_from_the_log(tmp_path: Path) -> None:
 
 
 def test_run_refuses_missing_targets_and_bad_poses(tmp_path: Path) -> None:
-    no_target = stewart("run", "-o", str(tmp_path / "x.mcap"))
+    no_target = stewart_here("run", "-o", str(tmp_path / "x.mcap"))
     assert no_target.returncode == 2 and "--sim" in no_target.stderr
     bad = tmp_path / "bad.csv"
     bad.write_text("x,y,z,roll,pitch\n1,2,3,4,5\n")
-    result = stewart("run", "--sim", "--poses", str(bad), "-o", str(tmp_path / "x.mcap"), "--realtime", "0")
+    result = stewart_here("run", "--sim", "--poses", str(bad), "-o", str(tmp_path / "x.mcap"), "--realtime", "0")
     assert result.returncode == 1 and str(bad) in result.stderr and "yaw" in result.stderr
     assert not (tmp_path / "x.mcap").exists()
     metres = write_poses(tmp_path / "metres.csv", [[0, 0, 1.8, 0, 0, 0]])  # metres, not mm
-    result = stewart("run", "--sim", "--poses", str(metres), "-o", str(tmp_path / "x.mcap"), "--realtime", "0")
+    result = stewart_here("run", "--sim", "--poses", str(metres), "-o", str(tmp_path / "x.mcap"), "--realtime", "0")
     assert result.returncode == 1 and f"{metres}, line 2" in result.stderr and "outside the workspace" in result.stderr
     assert not (tmp_path / "x.mcap").exists()
     for option, value, error in (("--speed", "0", "--speed must be within (0, 1]"),
                                  ("--speed", "1.5", "--speed must be within (0, 1]"),
                                  ("--time-scale", "0.5", "--time-scale must be within 1..100")):
-        result = stewart("run", "--sim", option, value, "-o", str(tmp_path / "x.mcap"))
+        result = stewart_here("run", "--sim", option, value, "-o", str(tmp_path / "x.mcap"))
         assert result.returncode == 2 and error in result.stderr, result.stderr
     assert not (tmp_path / "x.mcap").exists()
 

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from hil.cli import main
-from tests.helpers import stewart
+from tests.helpers import stewart, stewart_here
 
 
 def test_help_lists_the_subcommands() -> None:
-    result = stewart("--help")
+    result = stewart_here("--help")
     assert result.returncode == 0 and "ik" in result.stdout and "fk" in result.stdout
-    assert "--readings" in stewart("fk", "--help").stdout
+    assert "--readings" in stewart_here("fk", "--help").stdout
 
 
 def test_ik_then_fk_round_trips_through_subprocesses() -> None:

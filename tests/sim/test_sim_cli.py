@@ -13,15 +13,15 @@ from pathlib import Path
 import can
 
 import kinematics
-from tests.helpers import REPO_ROOT, stewart
+from tests.helpers import REPO_ROOT, stewart_here
 
 
 def test_help_and_bad_arguments() -> None:
-    out = stewart("sim", "--help")
+    out = stewart_here("sim", "--help")
     assert out.returncode == 0 and "--transport" in out.stdout and "--endpoints" in out.stdout
-    bad = stewart("sim", "--transport", "usb")
+    bad = stewart_here("sim", "--transport", "usb")
     assert bad.returncode == 2 and "invalid choice" in bad.stderr
-    nocan = stewart("sim", "--transport", "socketcan", "--channel", "vcan9")
+    nocan = stewart_here("sim", "--transport", "socketcan", "--channel", "vcan9")
     assert nocan.returncode == 2 and "ip link add" in nocan.stderr
 
 
