@@ -232,7 +232,11 @@ def test_a_simulator_process_stopped_mid_move_is_ridden_through_and_the_move_com
     from hil.loop.trajectory import MotionLimits
     from hil.session import SimProcess
 
-    config = dataclasses.replace(CONFIG, limits=MotionLimits(leg_velocity=200.0))
+    # the nodes' heartbeats (every 0.1 s) stop with the process: a 0.3 s stop leaves them up to 0.4 s old, over
+    # the 0.35 s bound, and one node's late beat would be a fault (seen once under load); the bound here is the
+    # stop plus two periods, as this test is about the readings' stall
+    config = dataclasses.replace(CONFIG, limits=MotionLimits(leg_velocity=200.0),
+                                 heartbeat_timeout_s=max(CONFIG.heartbeat_timeout_s, 0.5))
     buffer = io.BytesIO()
     sim = SimProcess(seed=5, extra_args=("--cmm-time", "0.1"))
     with sim as endpoints, open_hardware(endpoints) as (_bus, legs, _cmm), LogWriter(buffer) as log:
