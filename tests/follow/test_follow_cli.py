@@ -204,8 +204,11 @@ def test_a_trajectory_file_is_played_after_a_move_to_its_first_sample(tmp_path: 
     assert result.returncode == 0, result.stderr[-3000:]
     summary = SUMMARY.search(result.stdout)
     assert summary and int(summary.group(3)) == int(summary.group(4)) == int(summary.group(5)) == 0, result.stdout
-    assert int(summary.group(2)) > 0.9 * LOOP_HZ  # about a sample a cycle for the file's second
     contents = fmt.read_log(log, [fmt.TOPIC_FOLLOW, fmt.TOPIC_EVENTS, fmt.TOPIC_STATE])
+    # a sample a cycle over the file's second, each in the log: not a count of cycles, which a host stall
+    # lowers (360 of 400 under load once)
+    logged = {c.payload["sequence"] for c in contents.topic(fmt.TOPIC_FOLLOW) if c.payload["sequence"] >= 0}
+    assert len(logged) == int(summary.group(2)) > 0.5 * LOOP_HZ, (summary.group(0), len(logged))
     events = [m.payload["message"] for m in contents.topic(fmt.TOPIC_EVENTS)]
     assert any(e.startswith("moving to the trajectory's first sample [0.0, 10.0, 1810.0") for e in events)
     states = [m.payload["state"] for m in contents.topic(fmt.TOPIC_STATE)]
