@@ -43,9 +43,10 @@ ENV_REPORT = "STEWART_GUEST_REPORT"  # inside the guest: where the pytest plugin
 ENV_DISABLE = "STEWART_SOCKETCAN_GUEST"  # "0": never boot a guest (socketcan tests skip without vcan0)
 INSTALL_HINT = ("apt-get install qemu-system-x86 linux-image-amd64 can-utils initramfs-tools "
                 "(a guest kernel with vcan), or on a kernel with vcan: modprobe vcan && "
-                "ip link add dev vcan0 type vcan && ip link set up vcan0")
+                "for c in vcan0 vcan1; do ip link add dev $c type vcan && ip link set up $c; done")
 GUEST_MODULES = ("virtio_pci", "9p", "9pnet", "9pnet_virtio", "netfs")  # added to the initramfs
 CAN_MODULES = ("vcan", "can_raw", "can_bcm")  # loaded in the guest from the shared /lib/modules
+CHANNELS = ("vcan0", "vcan1")  # two buses: the socketcan campaign runs a rig split over both
 BOOT_MARK = "stewart-guest: vcan0 up"
 KVM_PROBE_S = 8.0  # a KVM guest boots in ~3 s; one without the mark by then is hung (nested virtualisation)
 RUNS_KEPT = 5
@@ -65,12 +66,13 @@ def cache_dir() -> Path:
     return Path(base) / "stewart-hil" / "guest"
 
 
-def host_has_vcan(channel: str = "vcan0") -> bool:
-    """Whether a socketcan bus opens on `channel` here."""
+def host_has_vcan(channels: tuple[str, ...] = CHANNELS) -> bool:
+    """Whether a socketcan bus opens on each of `channels` here."""
     try:
         import can
 
-        can.Bus(interface="socketcan", channel=channel).shutdown()
+        for channel in channels:
+            can.Bus(interface="socketcan", channel=channel).shutdown()
     except Exception:  # python-can raises CanError subclasses, OSError, or ImportError off Linux
         return False
     return True
@@ -148,7 +150,7 @@ def build_initrd(tools: GuestTools) -> Path:
 
 
 _INIT = """#!/bin/sh
-# The guest's init (written by tests/vcan_guest.py): mounts, vcan0, the command, power off.
+# The guest's init (written by tests/vcan_guest.py): mounts, vcan0 and vcan1, the command, power off.
 export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin
 mount -t proc proc /proc
 mount -t sysfs sysfs /sys
@@ -160,7 +162,8 @@ grep -q ' /run ' /proc/mounts || mount -t tmpfs run /run
 mkdir -p {tmp} && mount -t tmpfs -o size=1g guest-tmp {tmp}
 ip link set lo up
 for m in {modules}; do modprobe $m || echo "modprobe $m failed"; done
-ip link add dev vcan0 type vcan && ip link set up vcan0 && echo "{mark} $(cut -d' ' -f1 /proc/uptime)"
+ip link add dev vcan0 type vcan && ip link set up vcan0 && ip link add dev vcan1 type vcan && ip link set up vcan1 \
+    && echo "{mark} $(cut -d' ' -f1 /proc/uptime)"
 cd {cwd}
 {env} {command} > {log} 2>&1
 echo $? > {status}

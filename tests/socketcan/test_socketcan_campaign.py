@@ -1,7 +1,8 @@
 """A campaign over SocketCAN, with outside witnesses on the bus (Debian can-utils).
 
-`stewart sim --transport socketcan` and `stewart run --can-interface socketcan --can-channel vcan0` run as
-separate processes, as on a rig with real legs on can0; `candump -L vcan0` records the bus meanwhile. One
+`stewart sim --transport socketcan` and `stewart run --can-interface socketcan --can-channel vcan0,vcan1` run as
+separate processes on a rig split over two buses (configs/rig-two-buses.toml: legs 1-3 on vcan0, 4-6 on vcan1), as
+on a rig with real legs on can0 and can1; `candump -L vcan0 vcan1` records both buses meanwhile. One
 campaign (its processes start slowly under emulation): the CMM's frame and the first pose on a quiet bus, two
 more measurements while `cangen` floods the bus with foreign low-priority frames, then `cansend` injects an
 EMCY. Then:
@@ -10,7 +11,7 @@ EMCY. Then:
   that candump saw on the bus while the controller ran is missing from the log;
 - under the flood the loop keeps its deadlines or stops cleanly, and the test says which;
 - the outside EMCY gives a controlled stop, in the log.
-Runs on vcan0 here or in the guest (tests/socketcan_plugin.py). Under emulation the loop rate is scaled
+Runs on vcan0 and vcan1 here or in the guest (tests/socketcan_plugin.py). Under emulation the loop rate is scaled
 down by the measured timing factor (the guest runs Python many times slower than the host).
 """
 from __future__ import annotations
@@ -32,12 +33,15 @@ from hil.log import format as fmt
 from hil.loop.states import ControllerConfig
 from hil.view.viewer import SCENE_RATE_HZ
 from kinematics import default_geometry_path, forward_kinematics, load_geometry
+from tests import vcan_guest
 from tests.guest_timing import guest_speed, inside_guest, scaled_config, timing_factor
 from tests.helpers import REPO_ROOT, checkout_pythonpath
 from tests.transports import call_sim_process, sim_stderr_so_far, start_sim_process, stop_sim_process
 
 pytestmark = pytest.mark.socketcan
-CHANNEL = "vcan0"
+CHANNEL = "vcan0"  # bus a (legs 1-3): the flood and the EMCY go here
+RIG = REPO_ROOT / "configs" / "rig-two-buses.toml"  # legs 1-3 on bus a, 4-6 on bus b: one socket per bus
+CHANNELS = ",".join(vcan_guest.CHANNELS)  # vcan0 for bus a, vcan1 for bus b
 POSES = 12  # the plan: the EMCY stops the campaign after its second pose (campaigns that complete and
             # calibrate run on the virtual bus and slcan)
 FLOOD_ID = 0x7E5  # foreign and low-priority: above every id of the leg protocol (heartbeats end at 0x716)
@@ -103,7 +107,7 @@ class Candump:
 
     def __enter__(self) -> Candump:
         self.handle = self.path.open("wb")
-        self.proc = subprocess.Popen(["candump", "-L", "-d", "-r", str(self.RECEIVE_BUFFER), CHANNEL],
+        self.proc = subprocess.Popen(["candump", "-L", "-d", "-r", str(self.RECEIVE_BUFFER), *vcan_guest.CHANNELS],
                                      stdout=self.handle, stderr=subprocess.PIPE)
         time.sleep(0.2 * timing_factor())  # its socket is bound before anything is sent
         return self
@@ -117,6 +121,15 @@ class Candump:
             self.proc.kill()
             self.proc.wait()
         self.handle.close()
+
+    def buses_of(self) -> dict[int, set[str]]:
+        """The interfaces each CAN id was seen on."""
+        seen: dict[int, set[str]] = {}
+        for line in self.path.read_text().splitlines():
+            parts = line.split()
+            if len(parts) == 3 and "#" in parts[2]:
+                seen.setdefault(int(parts[2].split("#", 1)[0], 16), set()).add(parts[1])
+        return seen
 
     def frames(self) -> list[tuple[int, str]]:
         """(id, data hex) of every frame, in bus order; an error if candump lost any."""
@@ -136,8 +149,9 @@ class Candump:
 def sim() -> Iterator[dict[str, Any]]:
     """`stewart sim --transport socketcan` in its own process; its endpoints (and its process, `proc`). One for the
     module: under emulation a sim process takes ~50 s to start (a second campaign may need it)."""
-    proc, endpoints = start_sim_process("--transport", "socketcan", "--channel", CHANNEL, "--seed", "11",
-                                        "--cmm-time", f"{CMM_TIME_S:.2f}", "--realtime", str(SIM_PRIORITY))
+    proc, endpoints = start_sim_process("--transport", "socketcan", "--channel", CHANNELS, "--rig", str(RIG),
+                                        "--seed", "11", "--cmm-time", f"{CMM_TIME_S:.2f}",
+                                        "--realtime", str(SIM_PRIORITY))
     try:
         yield dict(endpoints, proc=proc)
     finally:
@@ -155,8 +169,8 @@ def start_run(endpoints: dict[str, Any], plan: Path, log: Path, rate: int) -> su
     """`stewart run` over socketcan in its own process."""
     env = dict(os.environ, PYTHONPATH=checkout_pythonpath())
     return subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--can-interface", "socketcan", "--can-channel",
-                             CHANNEL, "--cmm", endpoints["cmm_port"], "--poses", str(plan), "-o", str(log),
-                             *run_args(rate)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             CHANNELS, "--rig", str(RIG), "--cmm", endpoints["cmm_port"], "--poses", str(plan),
+                             "-o", str(log), *run_args(rate)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=REPO_ROOT, env=env)
 
 
@@ -348,6 +362,9 @@ def test_a_campaign_on_af_can_witnessed_by_candump_through_a_foreign_flood_until
                 run.wait()
     readings = check_the_readings(log)
     matched = check_the_witness(contents, dump.frames())
+    buses = dump.buses_of()  # each leg's frames on its own bus, SYNC on both (configs/rig-two-buses.toml)
+    assert [buses.get(0x180 + leg) for leg in range(1, 7)] == [{"vcan0"}] * 3 + [{"vcan1"}] * 3, buses
+    assert buses.get(0x080) == {"vcan0", "vcan1"}, buses
     flood_s = (flood_end_ns - flood_ns) / 1e9
     reached = foreign / max(flood_s, 1e-9) * FLOOD_BITS / 1e6  # what cangen got onto the bus, not what it asked
     show(capsys, f"campaign at {rate} Hz (timing factor {timing_factor():.1f}), {campaign_s:.0f} s: {readings} of "
