@@ -147,3 +147,8 @@ class MultiBusNetwork(Network):
         return tuple(LinkHealth(name, link._frames, link._receive_errors, link._callback_errors,
                                 link._protocol_errors, link._error_frames, link._last_error, link.receiver_ok(),
                                 link.receiver_died) for name, link in zip(self.names, self.links, strict=True))
+
+    def error_counts(self) -> dict[str, tuple[int, int, int]]:
+        """Per bus name, (error frames, receive errors, callback errors) now (`drivers.canopen.health.link_counts`)."""
+        return {name: (link._error_frames, link._receive_errors, link._callback_errors)
+                for name, link in zip(self.names, self.links, strict=True)}

@@ -70,6 +70,11 @@ class DriveBank:
 
     def send_setpoints(self, readings_mm: Sequence[float]) -> None:
         """Send six set-points in sensor-reading mm with each drive's control word (one batch)."""
+        self._network.send_messages(self.setpoint_frames(readings_mm))
+
+    def setpoint_frames(self, readings_mm: Sequence[float]) -> list[tuple[int, bytes]]:
+        """The RPDOs of six set-points in sensor-reading mm with each drive's control word, for the caller to
+        send now (the loop sends them in its cycle's batch, after the SYNC); ValueError before any is made."""
         frames: list[tuple[int, bytes]] = []
         words, last = self.control_words, self._last_mm
         if len(readings_mm) != cp.LEGS:
@@ -90,7 +95,7 @@ class DriveBank:
                     raise ValueError(f"set-point {value} mm of leg {leg + 1} does not fit its object") from None
         for leg in range(cp.LEGS):
             last[leg] = float(readings_mm[leg])
-        self._network.send_messages(frames)
+        return frames
 
     def send_control(self, control_word: int, legs: Sequence[int] | None = None,
                      fallback_mm: Sequence[float] | None = None) -> None:

@@ -6,12 +6,15 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 from drivers.can import LinkHealth
 from drivers.can.network import Network
 from drivers.canopen import protocol as cp
 from drivers.canopen.cia408 import DeviceState
+from drivers.canopen.encoders import NEVER
 from drivers.errors import BusError, HeartbeatLost, NodeFault, ProtocolError
 
 logger = logging.getLogger(__name__)
@@ -124,6 +127,16 @@ def raise_for(health: NetworkHealth, checked: dict[str, Counts], max_heartbeat_a
     faults = health.node_faults(max_heartbeat_age_s)
     if faults:
         raise faults[0]
+
+
+def nodes_well(heartbeat_ns: Iterable[int], emcy_active: Iterable[bool], drive_states: Iterable[DeviceState | None],
+               max_heartbeat_age_s: float) -> bool:
+    """True only if `NetworkHealth.node_faults` would find nothing: every node heard within the age (never
+    heard: not well), no EMCY active, no drive in a fault state; from the raw times, with no snapshot."""
+    oldest = min(heartbeat_ns, default=NEVER)
+    if oldest == NEVER or (time.monotonic_ns() - oldest) / 1e9 > max_heartbeat_age_s:
+        return False
+    return not any(emcy_active) and not any(state is not None and state.fault for state in drive_states)
 
 
 class EmcyMonitor:

@@ -57,6 +57,7 @@ from drivers.canopen.health import (
     NodeHealth,
     link_counts,
     nmt_state,
+    nodes_well,
     raise_for,
 )
 from drivers.canopen.nmt import NodeManager
@@ -164,8 +165,16 @@ class LegNetwork(MultiBusNetwork):
 
     def send_sync(self) -> int:
         """Send a SYNC; returns its `time.monotonic_ns()` (pass it to `wait_fresh`)."""
+        return self.send_cycle()
+
+    def send_cycle(self, readings_mm: ArrayLike | None = None) -> int:
+        """A cycle's frames in one batch (one write per bus): the SYNC, then the six set-points in sensor-reading
+        mm if given (as `send_setpoints`); returns the SYNC's `time.monotonic_ns()`."""
+        setpoints = [] if readings_mm is None else self.drives.setpoint_frames(readings_mm)  # type: ignore[arg-type]
         now = time.monotonic_ns()
-        self.send_message(cp.SYNC_ID, b"")
+        self.send_messages([(cp.SYNC_ID, b""), *setpoints])
+        if readings_mm is not None:
+            self.encoders.note_setpoints(readings_mm)
         return now
 
     def latest_readings(self, max_age_s: float | None = None) -> LegReadings:
@@ -379,8 +388,13 @@ class LegNetwork(MultiBusNetwork):
     def check_health(self, max_heartbeat_age_s: float = 0.35) -> None:
         """Raise BusError (error frames, receive or handler failures since the last check, receive thread not
         running), else HeartbeatLost or NodeFault for the first node that lost its heartbeat or reports a fault."""
+        if self.receiver_ok() and self.error_counts() == self._checked and nodes_well(
+                self.management.heartbeats()[0].values(), self.emcy.snapshot()[1].values(), self.drives.states(),
+                max_heartbeat_age_s):
+            return  # the loop's case: no snapshot built (`health()` takes ~0.2 ms for twelve nodes)
         health = self.health()
         try:
             raise_for(health, self._checked, max_heartbeat_age_s, self.receiver_died)
         finally:
             self._checked = link_counts(health)
+

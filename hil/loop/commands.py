@@ -64,6 +64,7 @@ class StateMachine:
         self._history: deque[Readings] = deque(maxlen=VELOCITY_WINDOW + 1)
         self._cycle = 0
         self._last_sync_ns = 0
+        self._sync_due = False  # this cycle's SYNC not sent yet (hil.loop.cycle)
         self._recent_syncs: deque[int] = deque(maxlen=max(1, self.config.stale_cycles))  # SYNC times, newest last
         self._last_deadline_ns = 0
         self._resync_cycle: int | None = None  # after a host stall: hold (or brake), then re-plan (hil.loop.cycle)

@@ -159,13 +159,15 @@ class Controller:
                 if core.state in STOPPED:
                     raise ControllerError(f"controller stopped while settling: {core.stop_reason}")
                 since = core.settled_since_ns()
-                if since is not None and time.monotonic_ns() - since >= dwell_ns:
+                dwell_left_s = 0.05 if since is None else (since + dwell_ns - time.monotonic_ns()) / 1e9
+                if dwell_left_s <= 0:
                     return core.stalls
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     raise ControllerError(f"platform did not settle within {timeout_s} s "
                                           f"(state {core.state.value}); check the drives and tracking")
-                core.lock.wait(min(remaining, 0.05))
+                # woken by a state change or a settle window's start (not every cycle), at the latest at its end
+                core.lock.wait(min(remaining, 0.05, dwell_left_s))
 
     def begin_average(self, max_cycles: int = 100_000) -> None:
         """Start collecting the fresh readings of every cycle (at most `max_cycles`) while holding."""

@@ -153,10 +153,10 @@ class CycleController(StateMachine):
                 self.stop(reason)
         else:
             self.supervisor.fresh()
-        self._last_sync_ns = self.legs.send_sync()
-        self._recent_syncs.append(self._last_sync_ns)
+        self._sync_due = True
         if self._state in UNDER_CONTROL:
             self._command(now_ns)
+        self._sync()  # no set-points this cycle: the SYNC alone
         heartbeat_s = self.supervisor.heartbeat_limit(self._cycle)
         if heartbeat_s is not None and self._state != State.FAULT:
             self._check_health(heartbeat_s, now_ns)
@@ -173,11 +173,14 @@ class CycleController(StateMachine):
             return
         self._history.append(readings)
         previous = self._history[0] if len(self._history) == self._history.maxlen else None
-        with self.lock:
+        with self.lock:  # waiters woken for a first pose or an average's reading, not on every cycle
+            first = self._measured is None
             self._measured = pose
             if self._collector is not None and len(self._collector) < self._collect_target:
                 self._collector.append(readings)
-            self.lock.notify_all()
+                first = True
+            if first:
+                self.lock.notify_all()
         if self._resync_cycle is not None and self._cycle > self._resync_cycle:  # readings from after the stall
             self._resync(pose, readings, now_ns)
         self._supervise(readings, previous, sync_deadline_ns)
@@ -245,6 +248,22 @@ class CycleController(StateMachine):
                 return
         self.stop(reason)
 
+    def _sync(self, setpoints: Readings | None = None) -> None:
+        """The cycle's SYNC, once, with `setpoints` in the same batch (one write per bus); after it, set-points
+        alone. Sent before anything that stops the platform, as the SYNC came first when it went out alone."""
+        if self._sync_due:
+            self._sync_due = False
+            try:
+                sync_ns = self.legs.send_cycle(setpoints)
+            except ValueError:  # set-points refused before any frame was made: the SYNC goes out alone
+                self._sync_due = True
+                self._sync()
+                raise
+            self._last_sync_ns = sync_ns
+            self._recent_syncs.append(sync_ns)
+        elif setpoints is not None:
+            self.legs.send_setpoints(setpoints)
+
     def _command(self, deadline_ns: int) -> None:
         """Set-point of this cycle's deadline from the trajectory, through IK and the guards, to the drives."""
         braking = isinstance(self._move, BrakingMove)  # a brake is followed to its stop, and held there
@@ -253,7 +272,7 @@ class CycleController(StateMachine):
             if self._following and self._follower is not None:  # at rest at the held pose, then following again
                 self._follower.halt(self._commanded, deadline_ns)
             if held is not None:
-                self.legs.send_setpoints(held)
+                self._sync(held)
                 self._setpoint_deadline_ns = deadline_ns
                 self.recorder.setpoints(deadline_ns, held, self._commanded)
             return
@@ -273,6 +292,7 @@ class CycleController(StateMachine):
             follower = self._follower if self._following else None
         setpoints, inside = readings_for_pose(self.geometry, commanded)
         if not inside:
+            self._sync()
             self.stop(f"set-point outside the stroke at {pose_to_display(commanded).round(3).tolist()}; not sent")
             return
         previous = self._setpoints
@@ -281,10 +301,11 @@ class CycleController(StateMachine):
             dt = (deadline_ns - self._setpoint_deadline_ns) / 1e9
             allowed = self.config.limits.leg_velocity * dt * 1.05 + 1e-6
             if step > allowed:
+                self._sync()
                 self.stop(f"set-point step {step:.3f} mm exceeds the leg rate limit ({allowed:.3f} mm per cycle); "
                           "not sent")
                 return
-        self.legs.send_setpoints(setpoints)
+        self._sync(setpoints)
         if follower is not None:
             follower.sent(time.monotonic_ns())
         self._setpoints = setpoints
