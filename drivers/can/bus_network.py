@@ -123,8 +123,7 @@ class BusNetwork(Network):
         """The taps see sent frames under the send lock: in the order they went out, whichever thread sent them
         (a CiA 408 drive's RPDO goes out from the loop and from a command's thread alike)."""
         if self._taps:
-            for can_id, data in frames:
-                self._tap("tx", can_id, b"" if remote else data)  # a remote frame carries no data
+            self._tap_frames("tx", [(can_id, b"") for can_id, _ in frames] if remote else frames)  # remote: no data
 
     def send_periodic(self, can_id: int, data: bytes, period: float, remote: bool = False) -> can.CyclicSendTaskABC:
         """Let the bus send a frame every `period` s (canopen compatibility, e.g. node guarding)."""

@@ -120,6 +120,11 @@ class MultiBusNetwork(Network):
         if bus is not None and bus not in self.names:
             raise ValueError(f"no bus {bus!r}; the buses are {', '.join(self.names)}")
 
+    def remove_frame_tap(self, tap: FrameTap) -> None:
+        """Stop handing frames to `tap`, on every bus."""
+        for link in self.links:
+            link.remove_frame_tap(tap)
+
     def start_receiving(self) -> None:
         """Start the receive thread of every bus (idempotent)."""
         for link in self.links:

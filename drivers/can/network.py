@@ -66,6 +66,21 @@ class Network:
                 self._record_error(exc)
                 logger.exception("frame tap %r failed", tap)
 
+    def _tap_frames(self, direction: str, frames: Sequence[tuple[int, bytes]]) -> None:
+        """`_tap` for a batch sent at once (one time for all; a cycle's SYNC and set-points)."""
+        now = time.monotonic_ns()
+        for tap in self._taps:
+            for can_id, data in frames:
+                try:
+                    tap(direction, can_id, bytes(data), now)
+                except Exception as exc:
+                    self._record_error(exc)
+                    logger.exception("frame tap %r failed", tap)
+
+    def remove_frame_tap(self, tap: FrameTap) -> None:
+        """Stop handing frames to `tap`."""
+        self._taps = [t for t in self._taps if t != tap]
+
     def notify(self, can_id: int, data: bytes | bytearray, timestamp: float) -> None:
         """Feed one received frame to its subscribers; errors are logged and counted, never raised."""
         self._frames += 1

@@ -17,6 +17,7 @@ Wire protocol, constructor arguments and behaviour are python-can's. Registered 
 
 from __future__ import annotations
 
+import binascii
 import os
 import select
 import time
@@ -25,6 +26,8 @@ from collections.abc import Sequence
 import can
 import serial
 from can.interfaces.slcan import slcanBus
+
+READ_CHUNK = 65536  # bytes taken from the port at most per read
 
 
 class FastSlcanBus(slcanBus):
@@ -51,11 +54,12 @@ class FastSlcanBus(slcanBus):
         if timeout != port.write_timeout:
             port.write_timeout = timeout
         lines = []
+        end = self.LINE_TERMINATOR
         for can_id, data in frames:
             if not 0 <= can_id <= 0x7FF or len(data) > 8:
                 raise ValueError(f"CAN id 0x{can_id:X} with {len(data)} data bytes: not a classic 11-bit frame")
-            line = f"r{can_id:03X}0" if remote else f"t{can_id:03X}{len(data):d}{data.hex().upper()}"
-            lines.append(line.encode() + self.LINE_TERMINATOR)
+            lines.append(b"r%03X0%s" % (can_id, end) if remote
+                         else b"t%03X%d%s%s" % (can_id, len(data), binascii.hexlify(data).upper(), end))
         self._write_bytes(b"".join(lines))
 
     bad_lines = 0  # lines `recv_frames` could not read (dropped, the frames around them kept)
@@ -125,7 +129,27 @@ class FastSlcanBus(slcanBus):
             return line
         port = self.serialPortOrig
         deadline = serial.Timeout(timeout)  # type: ignore[arg-type]  # None: wait forever
-        while True:
+        fd = getattr(port, "fd", None)
+        selected = False
+        while fd is not None and not os.get_blocking(fd):  # the non-blocking port: os.read, select when empty
+            try:  # (pyserial's read costs ~10 µs more per call)
+                chunk = os.read(fd, READ_CHUNK)
+            except BlockingIOError:
+                chunk = b""
+            except OSError as exc:
+                raise serial.SerialException(f"read failed: {exc}") from exc
+            if chunk:
+                self._buffer.extend(chunk)
+                line = self._pop_line()
+                if line is not None:
+                    return line
+            elif selected:  # as pyserial says it: ready to read, and nothing there
+                raise serial.SerialException("device reports readiness to read but returned no data "
+                                             "(device disconnected or multiple access on port?)")
+            elif deadline.expired() or not select.select([fd], [], [], deadline.time_left())[0]:
+                return None
+            selected = not chunk
+        while True:  # a URL port (socket://, loop://): pyserial's own read
             waiting = port.in_waiting
             chunk = port.read(waiting if waiting else 1)
             if chunk:

@@ -25,11 +25,10 @@ Typical loop (the HIL controller)::
             legs.send_setpoints(next_readings_mm)        # set-points in sensor-reading mm
             legs.check_health(max_heartbeat_age_s=0.35)  # HeartbeatLost / NodeFault
 
-The cyclic PDOs use the thin codecs of `drivers.canopen.protocol` and `.drive_layout` straight over python-can: ~1.3 µs per received
-TPDO including the freshness bookkeeping, against ~8.5 µs through canopen's PDO maps (benchmarks/bench_can.py,
-`pdo_decode`); the cost that matters is the serial adapter (see drivers/can/slcan.py). Errors in callbacks are
-logged with `logger.exception` and counted; `check_health()` raises BusError for any new error frame, receive
-failure or handler failure since the previous check, and when the receive thread is not running.
+The cyclic PDOs use the thin codecs of `drivers.canopen.protocol` and `.drive_layout` straight over python-can (~1.3 µs
+per received TPDO, ~8.5 µs through canopen's PDO maps: benchmarks/bench_can.py); the loop sends a cycle's SYNC and
+set-points in one batch (`send_cycle`). Errors in callbacks are logged and counted; `check_health()` raises BusError
+for any new error frame, receive or handler failure since the previous check, or a receive thread not running.
 """
 
 from __future__ import annotations
@@ -133,15 +132,16 @@ class LegNetwork(MultiBusNetwork):
         self._startup: list[tuple[str, int, bytes, int]] | None = []
 
         def keep(direction: str, can_id: int, data: bytes, t_ns: int) -> None:
-            frames = self._startup
-            if frames is not None and len(frames) < max_frames:
+            if (frames := self._startup) is not None and len(frames) < max_frames:
                 frames.append((direction, can_id, data, t_ns))
 
+        self._startup_tap = keep  # removed when the frames are taken
         self.add_frame_tap(keep)
 
     def take_startup_frames(self) -> list[tuple[str, int, bytes, int]]:
         """The frames kept since `record_startup` (direction, CAN id, data, ns); keeping stops."""
         frames, self._startup = getattr(self, "_startup", None) or [], None
+        self.remove_frame_tap(getattr(self, "_startup_tap", None))  # type: ignore[arg-type]  # None: none added
         return frames
 
     def start(self) -> LegNetwork:
