@@ -197,8 +197,14 @@ def check_budget(loads: Sequence[BusLoad], budget_pct: float = DEFAULT_BUDGET_PC
                         if n.role == "drive" and n.transmission_type is not None and n.transmission_type in SYNC_TYPES})
         if types:
             status = f" (rig.drive.transmission_type above {types[-1]})"
+    # a slower drive status is a fix only if the bus fits without it (the set-points and readings alone may not)
+    rest_bits = sum(f.bits_per_s(worst.rate_hz) for f in worst.frames if not f.kind.startswith("drive status"))
+    fixes = [f"a lower rate (--rate {int(rate)} or less)",
+             "a second bus (a [[rig.bus]] table and bus = \"...\" on some [[rig.leg]] tables)" if len(loads) < 2 else
+             "another bus (one more [[rig.bus]] table, and bus = \"...\" on the legs that move to it)"]
+    if 100.0 * rest_bits / worst.bitrate <= budget_pct:
+        fixes.append(f"a slower drive status{status}")
     raise BusBudgetError(
         f"bus \"{worst.bus}\" would be {worst.percent:.1f} % loaded at {worst.rate_hz:g} Hz (worst-case stuffing, "
-        f"{worst.bitrate / 1000:g} kbit/s), over the {budget_pct:g} % budget{others}. Fix: a lower rate "
-        f"(--rate {int(rate)} or less), a second bus (a [[rig.bus]] table and bus = \"...\" on some [[rig.leg]] "
-        f"tables), or a slower drive status{status}")
+        f"{worst.bitrate / 1000:g} kbit/s), over the {budget_pct:g} % budget{others}. Fix: "
+        + (", ".join(fixes[:-1]) + ", or " + fixes[-1] if len(fixes) > 2 else " or ".join(fixes)))

@@ -100,11 +100,16 @@ def test_a_bus_over_the_budget_is_one_line_with_the_bus_its_load_and_the_fixes(t
         check_budget(rig_bus_loads(one, 1000.0), 70.0, one)
     line = str(error.value)
     assert "\n" not in line and 'bus "a"' in line and "145.2 %" in line and "70 % budget" in line
-    assert "--rate 478 or less" in line and "[[rig.bus]]" in line and "transmission_type above 10" in line
+    assert "--rate 478 or less" in line and "a second bus (a [[rig.bus]] table" in line
+    assert "drive status" not in line  # the set-points and readings alone are over: no drive status rate fits
+    with pytest.raises(BusBudgetError, match=r'bus "a" would be 71\.\d % loaded at 490 Hz.* or a slower drive '
+                                             r'status \(rig\.drive\.transmission_type above 10\)$'):
+        check_budget(rig_bus_loads(one, 490.0), 70.0, one)  # over by less than the drive status takes
     check_budget(rig_bus_loads(one, 400.0), 70.0, one)
     two = load_rig(write_rig(tmp_path, "two.toml", TWO_BUSES))
-    with pytest.raises(BusBudgetError, match=r'bus "a" would be 75\.4 % .*; bus "b" at 75\.4 %'):
-        check_budget(rig_bus_loads(two, 1000.0), 70.0, two)
+    with pytest.raises(BusBudgetError, match=r'bus "a" would be 75\.4 % .*; bus "b" at 75\.4 %\. Fix: a lower rate '
+                                             r'\(--rate 927 or less\) or another bus \(one more \[\[rig\.bus\]\]'):
+        check_budget(rig_bus_loads(two, 1000.0), 70.0, two)  # 71.5 % without the drive status: not a fix
     check_budget(rig_bus_loads(two, 1000.0), 80.0, two)
 
 

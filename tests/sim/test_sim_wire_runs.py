@@ -1,5 +1,6 @@
 """Runs on the simulator's timed wire (`stewart sim --bus-timing`, docs/can-protocol.md "The simulator's wire
-time"): a campaign within the budget completes, and an overloaded bus queues frames as a rig's would."""
+time"): a campaign within the budget completes (on one bus at 500 Hz, on three at 1 kHz), and an overloaded bus
+queues frames as a rig's would."""
 
 from __future__ import annotations
 
@@ -10,11 +11,11 @@ from hil.campaign import CampaignConfig
 from hil.demo import calibration_poses
 from hil.log import format as fmt
 from hil.loop import ControllerConfig, ControllerError
-from hil.run import run_session
+from hil.run import run_session, write_default_poses
 from hil.session import Endpoints
 from kinematics import load_geometry
 from sim_backend.bus_timing import FIFO_FRAMES
-from tests.helpers import DEFAULT_GEOMETRY, stewart
+from tests.helpers import DEFAULT_GEOMETRY, REPO_ROOT, stewart
 from tests.transports import call_sim_process, start_sim_process, stop_sim_process
 
 TOLERANT = ("--stale-cycles", "50")  # a loaded machine's stalls are not what these tests are about
@@ -67,3 +68,34 @@ def test_an_overloaded_bus_queues_and_drops_frames_and_the_controller_sees_it(tm
     # the wire: the host's FIFO full and dropping, frames waiting many cycles for a free bus
     assert wire["dropped"] > 0 and wire["max_queued"] > FIFO_FRAMES, wire
     assert wire["longest_delay_us"] > 10 * 4000.0, wire
+
+
+def test_a_12_pose_campaign_at_1_khz_on_three_buses_keeps_every_bus_under_the_default_budget(tmp_path: Path) -> None:
+    """The issue's check: `stewart run --sim --sim-bus-timing --rate 1000` on configs/rig-three-buses.toml (two legs
+    a bus: 52.1 % worst case each, docs/can-protocol.md "Three buses at 1 kHz") with the default 70 % budget; every
+    bus's computed and measured load on /can/bus_load, and its busiest second on the simulator's wire, under it."""
+    rig = str(REPO_ROOT / "configs" / "rig-three-buses.toml")
+    checked = stewart("rig", "check", rig, "--rate", "1000")
+    assert checked.returncode == 0 and "budget 70 %" in checked.stdout, checked.stderr
+    poses = tmp_path / "poses.csv"
+    write_default_poses(poses, calibration_poses(load_geometry(DEFAULT_GEOMETRY), 12, seed=4))
+    log = tmp_path / "run.mcap"
+    run = stewart("run", "--sim", "--sim-bus-timing", "--rig", rig, "--rate", "1000", "--poses", str(poses),
+                  "-o", str(log), "--no-progress", *TOLERANT, timeout=900)
+    assert run.returncode == 0, run.stderr
+    done = re.search(r"(\d+) samples \(0 carried over\), (\d+) skipped", run.stdout)
+    assert done is not None and int(done.group(1)) + int(done.group(2)) == 12 and int(done.group(1)) > 0, run.stdout
+    contents = fmt.read_log(log, [fmt.TOPIC_BUS_LOAD])
+    assert contents.complete
+    messages = contents.topic(fmt.TOPIC_BUS_LOAD)
+    assert len(messages) >= 10  # 1 Hz over the campaign
+    for message in messages:
+        buses = message.payload["buses"]
+        assert [b["bus"] for b in buses] == ["a", "b", "c"]
+        assert all(round(b["computed_pct"], 1) == 52.1 and b["measured_pct"] < 70.0 for b in buses), buses
+    busiest = [max(m.payload["buses"][k]["measured_pct"] for m in messages) for k in range(3)]
+    assert all(0.5 * 52.1 < pct < 70.0 for pct in busiest), busiest  # counted, and never over the budget
+    wires = [line for line in run.stdout.splitlines() if line.startswith("simulator's wire (real stuff bits): ")]
+    assert len(wires) == 3
+    for wire in wires:  # each bus's own wire, with each frame's real stuff bits
+        assert 0.3 * 52.1 < float(re.search(r"busiest second ([\d.]+) %", wire).group(1)) < 70.0, wire  # type: ignore[union-attr]
