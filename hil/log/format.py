@@ -246,8 +246,28 @@ def encode(payload: Mapping[str, Any] | bytes) -> bytes:
     return json.dumps(payload, separators=(",", ":"), default=json_default).encode()
 
 
+class CanFrames:
+    """The "frames" of a /can/rx or /can/tx message as the loop collects them, (time.monotonic_ns(), CAN id, data)
+    tuples; the encoder writes them as [{"t_ns", "id", "data": hex}] (`json_default`), in the log writer's
+    process, so the loop's thread makes no dict per frame and the hand-over pickles plain tuples."""
+
+    __slots__ = ("frames",)
+
+    def __init__(self, frames: list[tuple[int, int, bytes]]) -> None:
+        self.frames = frames
+
+    def __reduce__(self) -> tuple[type[CanFrames], tuple[list[tuple[int, int, bytes]]]]:
+        return CanFrames, (self.frames,)
+
+    def as_json(self) -> list[dict[str, Any]]:
+        """The frames as the log has them."""
+        return [{"t_ns": t, "id": can_id, "data": data.hex()} for t, can_id, data in self.frames]
+
+
 def json_default(value: Any) -> Any:
-    """json.dumps default for numpy scalars and arrays."""
+    """json.dumps default for numpy scalars and arrays, and CanFrames."""
+    if isinstance(value, CanFrames):
+        return value.as_json()
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, np.ndarray):

@@ -102,8 +102,7 @@ class Recorder:
             return
         for topic, frames in ((fmt.TOPIC_CAN_RX, self._take("rx")), (fmt.TOPIC_CAN_TX, self._take("tx"))):
             if frames:
-                log.log(topic, {"t_ns": deadline_ns,
-                                "frames": [{"t_ns": t, "id": i, "data": d.hex()} for t, i, d in frames]})
+                log.log(topic, {"t_ns": deadline_ns, "frames": fmt.CanFrames(frames)})  # dicts made by the writer
         log.log(fmt.TOPIC_TIMING, {"t_ns": deadline_ns, "cycle": index, "lateness_ns": lateness_ns,
                                    "work_ns": work_ns, "overruns_in_a_row": overruns_in_a_row})
         log.cycle_ended()
