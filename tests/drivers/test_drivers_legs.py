@@ -274,8 +274,12 @@ def _read_all(master: int, size: int, timeout_s: float = 1.0, until: bytes = b""
     return data
 
 
-def test_setpoints_over_fast_slcan_are_one_write_of_what_stock_slcan_sends(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("send", ["send_setpoints", "send_cycle"])
+def test_setpoints_over_fast_slcan_are_one_write_of_what_stock_slcan_sends(monkeypatch: pytest.MonkeyPatch,
+                                                                          send: str) -> None:
+    """Six set-points alone, or a cycle's SYNC and its six set-points (`send_cycle`, what the loop sends)."""
     setpoints = [500.0, 512.5, 640.0, 700.25, 333.0, 1000.0]
+    sync = send == "send_cycle"
     wire, writes = {}, {}
     real_write = os.write
     for cls in (FastSlcanBus, can.interfaces.slcan.slcanBus):
@@ -294,16 +298,17 @@ def test_setpoints_over_fast_slcan_are_one_write_of_what_stock_slcan_sends(monke
                 return real_write(fd, data)
 
             monkeypatch.setattr(os, "write", counted_write)
-            LegNetwork(bus, use_canopen_nodes=False).send_setpoints(setpoints)
+            getattr(LegNetwork(bus, use_canopen_nodes=False), send)(setpoints)
             monkeypatch.setattr(os, "write", real_write)
-            wire[cls] = _read_all(master, 6 * 22)
+            wire[cls] = _read_all(master, 6 * 18 + 6 * sync)  # "t2116" + 12 hex digits + CR a set-point
             writes[cls] = len(calls)
         os.close(master)
         os.close(slave)
     assert wire[FastSlcanBus] == wire[can.interfaces.slcan.slcanBus]
     lines = wire[FastSlcanBus].split(b"\r")[:-1]
-    assert [int(line[1:4], 16) for line in lines] == [cp.RPDO1_BASE + node for node in cp.DRIVE_NODE_IDS]
-    assert writes[FastSlcanBus] == 1 and writes[can.interfaces.slcan.slcanBus] == 6
+    assert lines[:sync] == [b"t0800"] * sync  # the SYNC first: COB-ID 0x080, no data (CiA 301)
+    assert [int(line[1:4], 16) for line in lines[sync:]] == [cp.RPDO1_BASE + node for node in cp.DRIVE_NODE_IDS]
+    assert writes[FastSlcanBus] == 1 and writes[can.interfaces.slcan.slcanBus] == 6 + sync
 
 
 def test_remote_frames_go_out_as_stock_slcan_writes_them_and_a_frame_too_long_is_refused() -> None:

@@ -7,10 +7,12 @@ from typing import Any
 
 import can
 import pytest
+from mcap.reader import make_reader
 
 from hil.cli import main
 from hil.log import format as fmt
 from hil.log.can_export import CanExportError, frames_from_log, read_can_log, write_can_log
+from hil.log.process import ProcessLogWriter
 from hil.log.writer import LogWriter
 
 READABLE = (".blf", ".asc", ".log", ".csv", ".trc")
@@ -69,3 +71,22 @@ def test_stewart_export_can_writes_the_frames(tmp_path: Path, capsys: pytest.Cap
     assert len(read_can_log(tmp_path / "frames.blf")) == len(expected)
     assert main(["export", str(tmp_path / "run.mcap"), "--can", str(tmp_path / "frames.blf")]) == 1
     assert "already exists" in capsys.readouterr().err
+
+
+def test_frames_the_recorder_hands_over_as_tuples_are_the_same_bytes_in_the_log(tmp_path: Path) -> None:
+    """fmt.CanFrames (what the loop's recorder logs) through the writer process (pickled across) and the thread
+    writer: each message's bytes in the MCAP are those of the frames written as dicts by hand."""
+    frames = [(10_000_000_000, 0x080, b""), (10_000_300_000, 0x181, bytes.fromhex("e80300000f")),
+              (10_000_900_000, 0x211, bytes.fromhex("1f00d0070000"))]
+    by_hand = (b'{"t_ns":10000000000,"frames":[{"t_ns":10000000000,"id":128,"data":""},{"t_ns":10000300000,'
+               b'"id":385,"data":"e80300000f"},{"t_ns":10000900000,"id":529,"data":"1f00d0070000"}]}')
+    for name, writer in (("process", ProcessLogWriter), ("thread", LogWriter)):
+        path = tmp_path / f"{name}.mcap"
+        with writer(path) as log:
+            log.log(fmt.TOPIC_CAN_TX, {"t_ns": 10_000_000_000, "frames": fmt.CanFrames(frames)}, 1)
+        with path.open("rb") as stream:
+            (data,) = [message.data for _, channel, message in make_reader(stream).iter_messages()
+                       if channel.topic == fmt.TOPIC_CAN_TX]
+        assert data == by_hand, name
+    assert [(f.arbitration_id, bytes(f.data)) for f in frames_from_log(fmt.read_log(path))] == [
+        (i, d) for _, i, d in frames]
