@@ -36,19 +36,15 @@ class Stepper:
         self.silent: set[int] = set()  # legs (1-based) that are not expected to answer a SYNC
         self.syncs = 0  # SYNCs sent (one a cycle)
         self.setpoints: list[tuple[int, np.ndarray]] = []  # (cycle time, set-points) of every set-point sent
-        send, send_cycle = legs.send_setpoints, legs.send_cycle
 
-        def record(values: Any) -> None:
-            self.setpoints.append((self.now_ns, np.array(values, dtype=np.float64)))
-            send(values)
+        def recording(send: Any) -> Any:  # records the set-points it sends (send_cycle: with the cycle's SYNC)
+            def record(values: Any = None) -> Any:
+                self.setpoints += [] if values is None else [(self.now_ns, np.array(values, dtype=np.float64))]
+                return send(values)
+            return record
 
-        def record_cycle(values: Any = None) -> int:  # the cycle's SYNC with its set-points, in one batch
-            if values is not None:
-                self.setpoints.append((self.now_ns, np.array(values, dtype=np.float64)))
-            return send_cycle(values)
-
-        legs.send_setpoints = record  # type: ignore[method-assign,assignment]
-        legs.send_cycle = record_cycle  # type: ignore[method-assign,assignment]
+        legs.send_setpoints = recording(legs.send_setpoints)  # type: ignore[method-assign]
+        legs.send_cycle = recording(legs.send_cycle)  # type: ignore[method-assign]
 
     def answers_arrived(self, timeout_s: float = 2.0) -> bool:
         """Wait until every leg that should answer the last SYNC has answered (an event, not a pause)."""
