@@ -51,7 +51,6 @@ SLOW_TESTS = (
     "tests/kinematics/test_kinematics_cli.py::",
     "tests/drivers/test_devices_layouts.py::test_stewart_sim_impersonates",
     "tests/drivers/test_drivers_watchdog.py::test_the_watchdog_stops_the_drives_when_the_controller_falls_silent",
-    "tests/drivers/test_drivers_legs.py::test_setpoints_over_fast_slcan_are_one_write_of_what_stock_slcan_sends",
     "tests/reliability/test_reliability_logs.py::",
     "tests/reliability/test_reliability_cmm.py::test_faults_of_the_simulated_cmm_are_rejected_counted_and_retried",
     "tests/hil/test_hil_controller.py::test_a_simulator_process_stopped_mid_move",
