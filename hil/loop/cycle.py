@@ -10,6 +10,7 @@ clock), the commands from any.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 
@@ -70,6 +71,8 @@ class CycleController(StateMachine):
             if self._follower is not None:  # feedback every cycle, whatever the state
                 self._follower.cycle_end(self._cycle, now_ns, self._measured, self._state.value, self._following)
         except Exception as error:  # never let the loop die
+            with contextlib.suppress(Exception):  # the cycle's SYNC before the stop, as when it went out first
+                self._sync()
             self._cycle_failed(error)
         self._last_deadline_ns = now_ns
 
