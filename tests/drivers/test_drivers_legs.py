@@ -21,7 +21,7 @@ from drivers.can.slcan import FastSlcanBus
 from drivers.canopen import LegNetwork
 from drivers.canopen import protocol as cp
 from drivers.canopen.cia408 import DeviceState
-from drivers.errors import NodeFault, StaleReadingError
+from drivers.errors import BusError, HeartbeatLost, NodeFault, StaleReadingError
 from sim_backend.network import SimNetwork
 
 
@@ -103,6 +103,30 @@ def test_problems_list_exactly_what_check_health_raises(net: LegNetwork) -> None
         net.check_health(math.inf)
     assert err.value.node_id == 0x12 and problems == [str(err.value), "drive of leg 5 (node 0x15): EMCY 0x8611 "
                                                       "register 0x21; fix the cause, then reset_faults()"]
+
+
+def test_check_health_with_every_node_heard_raises_nothing_and_still_raises_each_fault(net: LegNetwork) -> None:
+    def beat() -> None:
+        for nid in (*cp.ENCODER_NODE_IDS, *cp.DRIVE_NODE_IDS):
+            net.notify(cp.HEARTBEAT_BASE + nid, bytes([cp.NMTState.OPERATIONAL]), 0.0)
+
+    beat()
+    net.check_health(0.35)  # every node heard, nothing wrong: the check without a snapshot
+    time.sleep(0.02)
+    with pytest.raises(HeartbeatLost, match=r"no heartbeat for 0\.0\d+ s \(allowed 0\.01 s\)"):
+        net.check_health(0.01)
+    beat()
+    net.subscribe(0x123, lambda *_: print(1 / 0))  # a handler that fails
+    net.notify(0x123, b"", 0.0)
+    with pytest.raises(BusError, match=r"^1 frame handlers failed since the last check"):
+        net.check_health(0.35)
+    net.check_health(0.35)  # counted once
+    net.notify(cp.drive_status_id(1), (0x0003).to_bytes(2, "little") + (1000).to_bytes(4, "little"), 0.0)
+    with pytest.raises(NodeFault, match=r"^drive of leg 2 \(node 0x12\) is in FAULT_HOLD"):
+        net.check_health(0.35)
+    net.notify(cp.EMCY_BASE + 0x03, cp.encode_emcy(cp.Emcy(0x7305, 0x81)), 0.0)  # a node before it
+    with pytest.raises(NodeFault, match=r"^encoder of leg 3 \(node 0x03\): EMCY 0x7305"):
+        net.check_health(0.35)
 
 
 def test_host_and_simulator_share_one_network_shim(caplog: pytest.LogCaptureFixture) -> None:
