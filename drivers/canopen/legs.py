@@ -397,4 +397,3 @@ class LegNetwork(MultiBusNetwork):
             raise_for(health, self._checked, max_heartbeat_age_s, self.receiver_died)
         finally:
             self._checked = link_counts(health)
-
