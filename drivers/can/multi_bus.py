@@ -120,6 +120,11 @@ class MultiBusNetwork(Network):
         if bus is not None and bus not in self.names:
             raise ValueError(f"no bus {bus!r}; the buses are {', '.join(self.names)}")
 
+    def remove_frame_tap(self, tap: FrameTap) -> None:
+        """Stop handing frames to `tap`, on every bus."""
+        for link in self.links:
+            link.remove_frame_tap(tap)
+
     def start_receiving(self) -> None:
         """Start the receive thread of every bus (idempotent)."""
         for link in self.links:
@@ -147,3 +152,8 @@ class MultiBusNetwork(Network):
         return tuple(LinkHealth(name, link._frames, link._receive_errors, link._callback_errors,
                                 link._protocol_errors, link._error_frames, link._last_error, link.receiver_ok(),
                                 link.receiver_died) for name, link in zip(self.names, self.links, strict=True))
+
+    def error_counts(self) -> dict[str, tuple[int, int, int]]:
+        """Per bus name, (error frames, receive errors, callback errors) now (`drivers.canopen.health.link_counts`)."""
+        return {name: (link._error_frames, link._receive_errors, link._callback_errors)
+                for name, link in zip(self.names, self.links, strict=True)}

@@ -25,11 +25,10 @@ Typical loop (the HIL controller)::
             legs.send_setpoints(next_readings_mm)        # set-points in sensor-reading mm
             legs.check_health(max_heartbeat_age_s=0.35)  # HeartbeatLost / NodeFault
 
-The cyclic PDOs use the thin codecs of `drivers.canopen.protocol` and `.drive_layout` straight over python-can: ~1.3 µs per received
-TPDO including the freshness bookkeeping, against ~8.5 µs through canopen's PDO maps (benchmarks/bench_can.py,
-`pdo_decode`); the cost that matters is the serial adapter (see drivers/can/slcan.py). Errors in callbacks are
-logged with `logger.exception` and counted; `check_health()` raises BusError for any new error frame, receive
-failure or handler failure since the previous check, and when the receive thread is not running.
+The cyclic PDOs use the thin codecs of `drivers.canopen.protocol` and `.drive_layout` straight over python-can (~1.3 µs
+per received TPDO, ~8.5 µs through canopen's PDO maps: benchmarks/bench_can.py); the loop sends a cycle's SYNC and
+set-points in one batch (`send_cycle`). Errors in callbacks are logged and counted; `check_health()` raises BusError
+for any new error frame, receive or handler failure since the previous check, or a receive thread not running.
 """
 
 from __future__ import annotations
@@ -57,6 +56,7 @@ from drivers.canopen.health import (
     NodeHealth,
     link_counts,
     nmt_state,
+    nodes_well,
     raise_for,
 )
 from drivers.canopen.nmt import NodeManager
@@ -132,15 +132,16 @@ class LegNetwork(MultiBusNetwork):
         self._startup: list[tuple[str, int, bytes, int]] | None = []
 
         def keep(direction: str, can_id: int, data: bytes, t_ns: int) -> None:
-            frames = self._startup
-            if frames is not None and len(frames) < max_frames:
+            if (frames := self._startup) is not None and len(frames) < max_frames:
                 frames.append((direction, can_id, data, t_ns))
 
+        self._startup_tap = keep  # removed when the frames are taken
         self.add_frame_tap(keep)
 
     def take_startup_frames(self) -> list[tuple[str, int, bytes, int]]:
         """The frames kept since `record_startup` (direction, CAN id, data, ns); keeping stops."""
         frames, self._startup = getattr(self, "_startup", None) or [], None
+        self.remove_frame_tap(getattr(self, "_startup_tap", None))  # type: ignore[arg-type]  # None: none added
         return frames
 
     def start(self) -> LegNetwork:
@@ -164,8 +165,16 @@ class LegNetwork(MultiBusNetwork):
 
     def send_sync(self) -> int:
         """Send a SYNC; returns its `time.monotonic_ns()` (pass it to `wait_fresh`)."""
+        return self.send_cycle()
+
+    def send_cycle(self, readings_mm: ArrayLike | None = None) -> int:
+        """A cycle's frames in one batch (one write per bus): the SYNC, then the six set-points in sensor-reading
+        mm if given (as `send_setpoints`); returns the SYNC's `time.monotonic_ns()`."""
+        setpoints = [] if readings_mm is None else self.drives.setpoint_frames(readings_mm)  # type: ignore[arg-type]
         now = time.monotonic_ns()
-        self.send_message(cp.SYNC_ID, b"")
+        self.send_messages([(cp.SYNC_ID, b""), *setpoints])
+        if readings_mm is not None:
+            self.encoders.note_setpoints(readings_mm)
         return now
 
     def latest_readings(self, max_age_s: float | None = None) -> LegReadings:
@@ -379,6 +388,10 @@ class LegNetwork(MultiBusNetwork):
     def check_health(self, max_heartbeat_age_s: float = 0.35) -> None:
         """Raise BusError (error frames, receive or handler failures since the last check, receive thread not
         running), else HeartbeatLost or NodeFault for the first node that lost its heartbeat or reports a fault."""
+        if self.receiver_ok() and self.error_counts() == self._checked and nodes_well(
+                self.management.heartbeats()[0].values(), self.emcy.snapshot()[1].values(), self.drives.states(),
+                max_heartbeat_age_s):
+            return  # the loop's case: no snapshot built (`health()` takes ~0.2 ms for twelve nodes)
         health = self.health()
         try:
             raise_for(health, self._checked, max_heartbeat_age_s, self.receiver_died)

@@ -21,7 +21,7 @@ from drivers.can.slcan import FastSlcanBus
 from drivers.canopen import LegNetwork
 from drivers.canopen import protocol as cp
 from drivers.canopen.cia408 import DeviceState
-from drivers.errors import NodeFault, StaleReadingError
+from drivers.errors import BusError, HeartbeatLost, NodeFault, StaleReadingError
 from sim_backend.network import SimNetwork
 
 
@@ -103,6 +103,30 @@ def test_problems_list_exactly_what_check_health_raises(net: LegNetwork) -> None
         net.check_health(math.inf)
     assert err.value.node_id == 0x12 and problems == [str(err.value), "drive of leg 5 (node 0x15): EMCY 0x8611 "
                                                       "register 0x21; fix the cause, then reset_faults()"]
+
+
+def test_check_health_with_every_node_heard_raises_nothing_and_still_raises_each_fault(net: LegNetwork) -> None:
+    def beat() -> None:
+        for nid in (*cp.ENCODER_NODE_IDS, *cp.DRIVE_NODE_IDS):
+            net.notify(cp.HEARTBEAT_BASE + nid, bytes([cp.NMTState.OPERATIONAL]), 0.0)
+
+    beat()
+    net.check_health(0.35)  # every node heard, nothing wrong: the check without a snapshot
+    time.sleep(0.02)
+    with pytest.raises(HeartbeatLost, match=r"no heartbeat for 0\.0\d+ s \(allowed 0\.01 s\)"):
+        net.check_health(0.01)
+    beat()
+    net.subscribe(0x123, lambda *_: print(1 / 0))  # a handler that fails
+    net.notify(0x123, b"", 0.0)
+    with pytest.raises(BusError, match=r"^1 frame handlers failed since the last check"):
+        net.check_health(0.35)
+    net.check_health(0.35)  # counted once
+    net.notify(cp.drive_status_id(1), (0x0003).to_bytes(2, "little") + (1000).to_bytes(4, "little"), 0.0)
+    with pytest.raises(NodeFault, match=r"^drive of leg 2 \(node 0x12\) is in FAULT_HOLD"):
+        net.check_health(0.35)
+    net.notify(cp.EMCY_BASE + 0x03, cp.encode_emcy(cp.Emcy(0x7305, 0x81)), 0.0)  # a node before it
+    with pytest.raises(NodeFault, match=r"^encoder of leg 3 \(node 0x03\): EMCY 0x7305"):
+        net.check_health(0.35)
 
 
 def test_host_and_simulator_share_one_network_shim(caplog: pytest.LogCaptureFixture) -> None:
@@ -274,8 +298,12 @@ def _read_all(master: int, size: int, timeout_s: float = 1.0, until: bytes = b""
     return data
 
 
-def test_setpoints_over_fast_slcan_are_one_write_of_what_stock_slcan_sends(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("send", ["send_setpoints", "send_cycle"])
+def test_setpoints_over_fast_slcan_are_one_write_of_what_stock_slcan_sends(monkeypatch: pytest.MonkeyPatch,
+                                                                          send: str) -> None:
+    """Six set-points alone, or a cycle's SYNC and its six set-points (`send_cycle`, what the loop sends)."""
     setpoints = [500.0, 512.5, 640.0, 700.25, 333.0, 1000.0]
+    sync = send == "send_cycle"
     wire, writes = {}, {}
     real_write = os.write
     for cls in (FastSlcanBus, can.interfaces.slcan.slcanBus):
@@ -294,16 +322,17 @@ def test_setpoints_over_fast_slcan_are_one_write_of_what_stock_slcan_sends(monke
                 return real_write(fd, data)
 
             monkeypatch.setattr(os, "write", counted_write)
-            LegNetwork(bus, use_canopen_nodes=False).send_setpoints(setpoints)
+            getattr(LegNetwork(bus, use_canopen_nodes=False), send)(setpoints)
             monkeypatch.setattr(os, "write", real_write)
-            wire[cls] = _read_all(master, 6 * 22)
+            wire[cls] = _read_all(master, 6 * 18 + 6 * sync)  # "t2116" + 12 hex digits + CR a set-point
             writes[cls] = len(calls)
         os.close(master)
         os.close(slave)
     assert wire[FastSlcanBus] == wire[can.interfaces.slcan.slcanBus]
     lines = wire[FastSlcanBus].split(b"\r")[:-1]
-    assert [int(line[1:4], 16) for line in lines] == [cp.RPDO1_BASE + node for node in cp.DRIVE_NODE_IDS]
-    assert writes[FastSlcanBus] == 1 and writes[can.interfaces.slcan.slcanBus] == 6
+    assert lines[:sync] == [b"t0800"] * sync  # the SYNC first: COB-ID 0x080, no data (CiA 301)
+    assert [int(line[1:4], 16) for line in lines[sync:]] == [cp.RPDO1_BASE + node for node in cp.DRIVE_NODE_IDS]
+    assert writes[FastSlcanBus] == 1 and writes[can.interfaces.slcan.slcanBus] == 6 + sync
 
 
 def test_remote_frames_go_out_as_stock_slcan_writes_them_and_a_frame_too_long_is_refused() -> None:
