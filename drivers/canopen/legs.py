@@ -19,8 +19,9 @@ Typical loop (the HIL controller)::
         legs.start_nodes(); legs.wait_nmt_state(NMTState.OPERATIONAL, 1.0)
         legs.configure_drive_watchdog(300); legs.start_heartbeat(0.1)   # drives fault if the host falls silent
         legs.enable()                                    # CiA 408: INIT -> DISABLED -> HOLD -> ACTIVE, checked
+        beat = legs.take_heartbeat()                     # from now on the loop sends it with its SYNC
         while running:
-            t = legs.send_sync()                         # time.monotonic_ns() of the SYNC
+            t = legs.send_sync([beat[:2]] if due else ())  # time.monotonic_ns() of the SYNC
             r = legs.wait_fresh(t, timeout_s=0.0015)     # all six readings sampled on that SYNC, or StaleReadingError
             legs.send_setpoints(next_readings_mm)        # set-points in sensor-reading mm
             legs.check_health(max_heartbeat_age_s=0.35)  # HeartbeatLost / NodeFault
@@ -162,10 +163,13 @@ class LegNetwork(MultiBusNetwork):
 
     # --- cyclic exchange --------------------------------------------------------------------------------
 
-    def send_sync(self) -> int:
-        """Send a SYNC; returns its `time.monotonic_ns()` (pass it to `wait_fresh`)."""
+    def send_sync(self, extra: Sequence[tuple[int, bytes]] = ()) -> int:
+        """Send a SYNC, then `extra` (the loop's heartbeat) in one batch; the SYNC's monotonic ns (for `wait_fresh`)."""
         now = time.monotonic_ns()
-        self.send_message(cp.SYNC_ID, b"")
+        if extra:
+            self.send_messages([(cp.SYNC_ID, b""), *extra])
+        else:
+            self.send_message(cp.SYNC_ID, b"")
         return now
 
     def latest_readings(self, max_age_s: float | None = None) -> LegReadings:
@@ -260,11 +264,13 @@ class LegNetwork(MultiBusNetwork):
         self.drives.wait_state(state, timeout_s, legs)
 
     def watchdog_tripped(self) -> list[int]:
-        """Legs (1-based) whose drive faulted because the controller's heartbeat stopped (EMCY 0x8130)."""
-        last, _, _ = self.emcy.snapshot()
+        """Legs (1-based) whose drive faulted as the controller's heartbeat stopped: EMCY 0x8130 active or in a fault
+        state (the status TPDO may lag the EMCY: the SYNC stalled with the heartbeat)."""
+        last, active, _ = self.emcy.snapshot()
         states = self.drives.states()
         return [leg for leg, (nid, state) in enumerate(zip(self.drive_ids, states, strict=True), 1)
-                if state is not None and state.fault and getattr(last[nid], "code", None) == cp.EMCY_HEARTBEAT_CONSUMER]
+                if (active[nid] or (state is not None and state.fault))
+                and getattr(last[nid], "code", None) == cp.EMCY_HEARTBEAT_CONSUMER]
 
     # --- NMT, SDO, heartbeats, watchdog -------------------------------------------------------------------
 
@@ -338,6 +344,14 @@ class LegNetwork(MultiBusNetwork):
     def stop_heartbeat(self) -> None:
         """Stop the controller heartbeat: drives with a watchdog go to HOLD after its timeout."""
         self.management.stop_heartbeat()
+
+    def take_heartbeat(self) -> tuple[int, bytes, float] | None:
+        """The control loop sends the heartbeat from now on, with its SYNC: (CAN id, data, period s), or None."""
+        return self.management.take_heartbeat()
+
+    def give_back_heartbeat(self) -> None:
+        """The control loop has ended: the heartbeat thread beats again (if the loop had taken it)."""
+        self.management.give_back_heartbeat()
 
     def check_devices(self, strokes_mm: Sequence[tuple[float, float]] | None = None) -> None:
         """The start-up check (drivers.canopen.startup): configure each node's TPDO by SDO where allowed, read everything

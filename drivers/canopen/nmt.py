@@ -3,9 +3,11 @@
 NMT commands and SDO go through the canopen library (`NmtMaster`, one `RemoteNode` per node with the object
 dictionaries of drivers/canopen/eds/), on the `BusNetwork` as their network object. Heartbeats of the nodes give
 their NMT state and age. The controller's heartbeat (`start_heartbeat`) is sent by a thread of this process
-through the network's send lock: it stops when the process hangs or dies, which is what the drives' watchdog
-(0x1016, `configure_drive_watchdog`) must see. Not `bus.send_periodic`: on socketcan that is the kernel's
-BCM, which beats on for a hung process, and python-can's thread would bypass the send lock of a serial adapter.
+through the network's send lock while no control loop runs (the start-up, the end); the loop takes it over
+(`take_heartbeat`: the thread stops, the loop's cycle sends the frame with its SYNC) and hands it back when it
+ends (`give_back_heartbeat`), so a stalled loop falls silent, which is what the drives' watchdog (0x1016,
+`configure_drive_watchdog`) must see. Not `bus.send_periodic`: on socketcan that is the kernel's BCM, which
+beats on for a hung process, and python-can's thread would bypass the send lock of a serial adapter.
 """
 
 from __future__ import annotations
@@ -51,6 +53,8 @@ class NodeManager:
                 self.nodes[nid] = node
         self._beat: threading.Thread | None = None
         self._beat_stop = threading.Event()
+        self._beat_args: tuple[float, int] | None = None  # (period s, node id) of the heartbeat that is on
+        self._beat_by_loop = False  # the control loop sends it (take_heartbeat)
         self.heartbeat_failures = 0
 
     def close(self) -> None:
@@ -183,17 +187,37 @@ class NodeManager:
             raise ValueError(f"heartbeat period must be 1 ms .. 65.535 s, got {period_s} s")
         if self._beat is not None and self._beat.is_alive():
             return
+        self._beat_args, self._beat_by_loop = (period_s, node_id), False
         self._beat_stop.clear()
         self._beat = threading.Thread(target=self._beat_loop, args=(period_s, node_id),
                                       name="can-heartbeat", daemon=True)
         self._beat.start()
 
     def stop_heartbeat(self) -> None:
-        """Stop the controller heartbeat (the drives' watchdog then fires); idempotent."""
+        """Stop the controller heartbeat, the thread's or the loop's (the drives' watchdog then fires); idempotent."""
+        self._end_beat_thread()
+        self._beat_args, self._beat_by_loop = None, False
+
+    def _end_beat_thread(self) -> None:
         self._beat_stop.set()
         if self._beat is not None:
             self._beat.join(timeout=5.0)
             self._beat = None
+
+    def take_heartbeat(self) -> tuple[int, bytes, float] | None:
+        """The control loop sends the heartbeat from now on: the thread stops; (CAN id, data, period s) of the
+        frame to send, or None when no heartbeat is on (nothing to send)."""
+        if self._beat_args is None:
+            return None
+        self._end_beat_thread()
+        self._beat_by_loop = True
+        period_s, node_id = self._beat_args
+        return cp.HEARTBEAT_BASE + node_id, bytes([cp.NMTState.OPERATIONAL]), period_s
+
+    def give_back_heartbeat(self) -> None:
+        """The control loop has ended: the thread beats again (its first beat at once) if the loop had it."""
+        if self._beat_by_loop and self._beat_args is not None:
+            self.start_heartbeat(*self._beat_args)
 
     def _beat_loop(self, period_s: float, node_id: int) -> None:
         can_id, data = cp.HEARTBEAT_BASE + node_id, bytes([cp.NMTState.OPERATIONAL])

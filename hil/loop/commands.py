@@ -71,6 +71,11 @@ class StateMachine:
         self._follower: StreamFollower | None = None  # a stream to follow (hil.loop.streaming), once attached
         self._following = False  # whether it gives the set-points now (state MOVING)
         self.follow_step: FollowStep | None = None  # what the last cycle of following did
+        self._beat: tuple[tuple[int, bytes], ...] | None = None  # the controller heartbeat, once the cycle took it
+        self._beat_period_ns = -1  # its period; -1: not taken yet, 0: there is none
+        self._next_beat_ns = 0
+        self._recovery: threading.Thread | None = None  # drives being enabled again after their watchdog fired
+        self._recovery_error: Exception | None = None
 
     # --- what the commands and the waits read ------------------------------------------------------------
 
@@ -141,7 +146,7 @@ class StateMachine:
             self._commanded = self._measured.copy()
             self._move = None
             self._setpoints = None
-            self._resync_cycle = None
+            self._resync_cycle = self._recovery = None
             self.supervisor.enabled()
             if not self._set_state(State.ENABLED, "holding the measured pose", only_from=(State.IDLE,)):
                 raise ControllerError(f"enable() interrupted: the controller went to {self._state.value} "
@@ -221,7 +226,7 @@ class StateMachine:
             self._move = None
             self._following = False
             self._setpoints = None
-            self._resync_cycle = None
+            self._resync_cycle = self._recovery = None  # a recovery under way ends in HOLD (hil.loop.cycle)
             if self._measured is not None:
                 self._commanded = self._measured.copy()
             self._stop_reason = reason

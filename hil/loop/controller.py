@@ -50,10 +50,12 @@ class Controller:
         return self
 
     def close(self) -> None:
-        """Stop the loop thread (after a controlled stop if the platform is under control)."""
+        """Stop the loop thread (after a controlled stop if the platform is under control); the controller
+        heartbeat goes back to the leg network's thread."""
         if self.state in UNDER_CONTROL:
             self.stop("controller closed", fault=False)
-        self.loop.stop()
+        if self.loop.stop():  # a loop that hangs on keeps the heartbeat: it stays silent, the drives' watchdog fires
+            self.core.release()
 
     def __enter__(self) -> Controller:
         return self.start()

@@ -11,6 +11,7 @@ clock), the commands from any.
 from __future__ import annotations
 
 import math
+import threading
 import time
 
 import numpy as np
@@ -153,7 +154,7 @@ class CycleController(StateMachine):
                 self.stop(reason)
         else:
             self.supervisor.fresh()
-        self._last_sync_ns = self.legs.send_sync()
+        self._last_sync_ns = self.legs.send_sync(self._heartbeat(now_ns))
         self._recent_syncs.append(self._last_sync_ns)
         if self._state in UNDER_CONTROL:
             self._command(now_ns)
@@ -183,6 +184,28 @@ class CycleController(StateMachine):
         self._supervise(readings, previous, sync_deadline_ns)
         self.recorder.readings(previous_sync_ns, readings, snapshot.age_s, pose)
 
+    def _heartbeat(self, now_ns: int) -> tuple[tuple[int, bytes], ...]:
+        """The controller heartbeat when it is due by the cycle's clock, to go with the SYNC: the loop takes it
+        over from the leg network's thread on its first cycle, so that it falls silent when the loop stalls
+        (the drives' watchdog, 0x1016); after a stall one beat, no burst. `release` hands it back."""
+        if self._beat_period_ns < 0:
+            taken = self.legs.take_heartbeat()
+            self._beat = None if taken is None else ((taken[0], taken[1]),)
+            self._beat_period_ns = 0 if taken is None else round(taken[2] * 1e9)
+            self._next_beat_ns = now_ns  # the first beat now: the thread's last was at most a period ago
+        if self._beat is None or now_ns < self._next_beat_ns:
+            return ()
+        self._next_beat_ns += self._beat_period_ns
+        if self._next_beat_ns <= now_ns:
+            self._next_beat_ns = now_ns + self._beat_period_ns
+        return self._beat
+
+    def release(self) -> None:
+        """The loop has ended: the controller heartbeat goes back to the leg network's thread."""
+        if self._beat_period_ns >= 0:
+            self._beat, self._beat_period_ns, self._next_beat_ns = None, -1, 0
+            self.legs.give_back_heartbeat()
+
     def _check_health(self, heartbeat_s: float, now_ns: int) -> None:
         """Node health; heartbeats late while no node is heard are the link's or the host's, not a node's loss."""
         reason: str | None = None
@@ -198,7 +221,7 @@ class CycleController(StateMachine):
                 self.supervisor.heartbeats_fresh()
         except DriverError as error:
             reason = str(error)
-            if self._resync_cycle is not None and self.legs.watchdog_tripped():
+            if self._resync_cycle is not None and (self._recovery is not None or self.legs.watchdog_tripped()):
                 reason = None  # drives that their own watchdog stopped during the stall: the re-sync resets them
         if reason is not None and self._state != State.IDLE:
             self.stop(f"node fault: {reason}")
@@ -209,7 +232,7 @@ class CycleController(StateMachine):
 
         A brake (a stall of the readings alone) is finished first: re-planned from rest mid-brake, the path rate
         would jump to 0. Drives that their own watchdog stopped (a fault with EMCY 0x8130: valves fail-safe,
-        legs locked where they were) are reset and enabled again first, at the measured readings.
+        legs locked where they were) are reset and enabled again first, at the measured readings (`_recover`).
         """
         with self.lock:
             move = self._move
@@ -217,15 +240,12 @@ class CycleController(StateMachine):
                 self._resync_cycle = self._cycle  # still braking: the wait for the legs starts at its stop
                 return
         held, since = self._setpoints, self._resync_cycle or 0
-        tripped = self.legs.watchdog_tripped()
-        converged = bool(tripped) or held is None or float(np.abs(held - readings).max()) <= self.config.settle_error_mm
+        tripped = self._recovery is not None or bool(self.legs.watchdog_tripped())
+        if tripped and not self._recover(readings):
+            return
+        converged = tripped or held is None or float(np.abs(held - readings).max()) <= self.config.settle_error_mm
         if not converged and self._cycle - since < RESYNC_TIMEOUT_S * self.config.rate_hz:
             return
-        if tripped:
-            self.recorder.event(f"the drives of legs {tripped} stopped on their watchdog during the stall; "
-                                "resetting and enabling them again at the measured pose", fmt.LOG_WARNING)
-            self.legs.reset_faults()
-            self.legs.enable()
         with self.lock:
             self._resync_cycle = None
             if converged:  # the legs are where the readings say: the guard's reference for the next set-point
@@ -245,6 +265,39 @@ class CycleController(StateMachine):
                 return
         self.stop(reason)
 
+    def _recover(self, readings: Readings) -> bool:
+        """Drives that their watchdog stopped: reset and enabled again at the measured readings (hold set-points
+        by SDO, each step's status word checked: LegNetwork.reset_faults and enable) on a thread of their own, as
+        the profile's steps take SDO round trips that would stall the loop. Meanwhile the loop sends them no
+        set-point and holds the measured readings as its own. True once they are ACTIVE again."""
+        recovery = self._recovery
+        if recovery is None:
+            tripped = self.legs.watchdog_tripped()
+            self.recorder.event(f"the drives of legs {tripped} stopped on their watchdog during the stall; "
+                                "resetting and enabling them again at the measured pose", fmt.LOG_WARNING)
+            with self.lock:
+                self._setpoints = readings.copy()  # legs locked where they are: the tracking reference
+            self._recovery_error = None
+            self._recovery = threading.Thread(target=self._reenable, name="stewart-drive-recovery", daemon=True)
+            self._recovery.start()
+            return False
+        if recovery.is_alive():
+            return False
+        self._recovery, error = None, self._recovery_error
+        if error is not None:
+            self.stop(f"the drives could not be enabled again after their watchdog fired: {error}")
+            return False
+        return True
+
+    def _reenable(self) -> None:
+        try:
+            self.legs.reset_faults()
+            self.legs.enable()
+            if self._state not in UNDER_CONTROL:  # stopped meanwhile: the enable must not outlast the stop's HOLD
+                self.legs.hold()
+        except Exception as error:  # the loop's next cycle stops with it
+            self._recovery_error = error
+
     def _command(self, deadline_ns: int) -> None:
         """Set-point of this cycle's deadline from the trajectory, through IK and the guards, to the drives."""
         braking = isinstance(self._move, BrakingMove)  # a brake is followed to its stop, and held there
@@ -252,7 +305,7 @@ class CycleController(StateMachine):
             held = self._setpoints  # read once: a command on another thread may clear it meanwhile
             if self._following and self._follower is not None:  # at rest at the held pose, then following again
                 self._follower.halt(self._commanded, deadline_ns)
-            if held is not None:
+            if held is not None and self._recovery is None:  # the recovery's steps carry their own set-points
                 self.legs.send_setpoints(held)
                 self._setpoint_deadline_ns = deadline_ns
                 self.recorder.setpoints(deadline_ns, held, self._commanded)
@@ -299,7 +352,7 @@ class CycleController(StateMachine):
     def _supervise(self, readings: Readings, previous: Readings | None, sync_deadline_ns: int) -> None:
         """Tracking-error bound and settle detection; `previous` is the reading VELOCITY_WINDOW cycles ago."""
         setpoints = self._setpoints
-        if setpoints is None or self._state not in UNDER_CONTROL:
+        if setpoints is None or self._state not in UNDER_CONTROL or self._recovery is not None:
             return
         worst, reason = self.supervisor.tracking(setpoints, readings)
         if reason is not None:

@@ -55,15 +55,18 @@ class ControlLoop:
         self._thread = threading.Thread(target=self._run, name="stewart-loop", daemon=True)
         self._thread.start()
 
-    def stop(self, timeout_s: float = 5.0) -> None:
-        """Stop the thread after its current cycle and restore the settings (idempotent)."""
+    def stop(self, timeout_s: float = 5.0) -> bool:
+        """Stop the thread after its current cycle and restore the settings (idempotent); False if it hangs on."""
         self._stop.set()
+        ended = True
         if self._thread is not None:
             self._thread.join(timeout=timeout_s)
             if self._thread.is_alive():
                 logger.error("the control loop thread did not stop within %.1f s", timeout_s)
+                ended = False
             self._thread = None
             self._settings.restore()
+        return ended
 
     def _run(self) -> None:
         timer = CycleTimer(self.rate_hz, self.spin_us)

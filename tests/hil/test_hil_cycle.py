@@ -101,9 +101,9 @@ def cycle_rig() -> Iterator[tuple[VirtualRig, LegNetwork]]:
         rig.close()
 
 
-def enabled(legs: LegNetwork, config: ControllerConfig | None = None) -> Stepper:
+def enabled(legs: LegNetwork, config: ControllerConfig | None = None, log: Any = None) -> Stepper:
     """A CycleController (default thresholds unless `config`) stepped to ENABLED at the measured pose."""
-    core = CycleController(legs, GEOMETRY, None, config or ControllerConfig())
+    core = CycleController(legs, GEOMETRY, log, config or ControllerConfig())
     core.prepare()
     stepper = Stepper(core, legs)
     stepper.step(3)  # IDLE: SYNC, readings, FK
