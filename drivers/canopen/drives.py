@@ -1,7 +1,8 @@
 """`DriveBank`: the six CiA 408 drives on the host: control words and set-points, states, the state setter.
 
 Each cycle one batch of RPDOs (`BusNetwork.send_messages`): per drive the control word it is meant to hold
-and the set-point, in the layout of its device file (drivers.canopen.drive_layout). The state of each drive
+and the set-point, in the layout of its device file (drivers.canopen.drive_layout); while the loop commands
+nothing, the same again as last sent (`send_held`). The state of each drive
 is what the status word 0x6041 of its last status TPDO said. `set_state` is the profile's state setter, in
 the shape of canopen's `BaseNode402`: the masks per state and the control word per transition are
 drivers.canopen.cia408's tables; it steps INIT -> DISABLED -> HOLD -> ACTIVE (or down), one control word
@@ -42,6 +43,8 @@ class DriveBank:
         self._status_ns = [NEVER] * cp.LEGS
         self.control_words = [c408.CONTROL_WORDS[State.INIT]] * cp.LEGS
         self._last_mm: list[float | None] = [None] * cp.LEGS  # the last set-point sent
+        self._sent = [False] * cp.LEGS  # a control word was sent to it (this session commands it)
+        self._control_lock = threading.Lock()  # a state change and the idle loop's RPDOs one after the other
         self._leg = {c.tpdo.cob_id: i for i, c in enumerate(self.codecs)}
         # the hot path for drives with one RPDO carrying both (the shipped and most vendors'): per leg its
         # COB-ID, pack, slots, a reused value list and the scale; others go through DriveCodec.encode
@@ -99,15 +102,36 @@ class DriveBank:
         from its TPDO or over SDO)."""
         chosen = list(legs or range(1, cp.LEGS + 1))
         frames: list[tuple[int, bytes]] = []
-        for leg in chosen:
-            self.control_words[leg - 1] = control_word
-            frames += self.codecs[leg - 1].encode(control_word, self._setpoint_for(leg, fallback_mm))
-        if fallback_mm is not None:  # what the drives were told to follow, should this word be ACTIVE
+        with self._control_lock:
             for leg in chosen:
-                value = float(fallback_mm[leg - 1])
-                if value == value:
-                    self._last_mm[leg - 1] = value
-        self._network.send_messages(frames)
+                self.control_words[leg - 1] = control_word
+                frames += self.codecs[leg - 1].encode(control_word, self._setpoint_for(leg, fallback_mm))
+            if fallback_mm is not None:  # what the drives were told to follow, should this word be ACTIVE
+                for leg in chosen:
+                    value = float(fallback_mm[leg - 1])
+                    if value == value:
+                        self._last_mm[leg - 1] = value
+            for leg in chosen:
+                self._sent[leg - 1] = True
+            self._network.send_messages(frames)
+
+    def send_held(self) -> None:
+        """The RPDOs again, as they were last sent: each drive's control word and its last set-point (else its
+        actual from the TPDO), for the loop while it commands nothing (a drive may fault when its RPDOs stop,
+        cia408.md). Only drives that this session has sent a control word; none while a state change is being
+        sent (its own frames go out then); never an SDO read."""
+        if not self._control_lock.acquire(blocking=False):
+            return
+        try:
+            frames: list[tuple[int, bytes]] = []
+            for leg, (codec, word) in enumerate(zip(self.codecs, self.control_words, strict=True)):
+                value = self._last_mm[leg] if self._last_mm[leg] is not None else self._actual_mm[leg]
+                if self._sent[leg] and value is not None and value == value:
+                    frames += codec.encode(word, value)
+            if frames:
+                self._network.send_messages(frames)
+        finally:
+            self._control_lock.release()
 
     def _setpoint_for(self, leg: int, fallback_mm: Sequence[float] | None) -> float:
         for value in (None if fallback_mm is None else float(fallback_mm[leg - 1]), self._last_mm[leg - 1],

@@ -166,10 +166,7 @@ class LegNetwork(MultiBusNetwork):
     def send_sync(self, extra: Sequence[tuple[int, bytes]] = ()) -> int:
         """Send a SYNC, then `extra` (the loop's heartbeat) in one batch; the SYNC's monotonic ns (for `wait_fresh`)."""
         now = time.monotonic_ns()
-        if extra:
-            self.send_messages([(cp.SYNC_ID, b""), *extra])
-        else:
-            self.send_message(cp.SYNC_ID, b"")
+        self.send_messages([(cp.SYNC_ID, b""), *extra])
         return now
 
     def latest_readings(self, max_age_s: float | None = None) -> LegReadings:
@@ -194,6 +191,10 @@ class LegNetwork(MultiBusNetwork):
     def _readings_now(self) -> list[float]:
         """The latest encoder readings (mm; nan where none yet): the set-point a state change carries."""
         return [float(v) for v in self.encoders.latest().readings_mm]
+
+    def send_held(self) -> None:
+        """The drives' RPDOs again as last sent, while the loop commands nothing (DriveBank.send_held)."""
+        self.drives.send_held()
 
     def send_control(self, control_word: int, legs: Sequence[int] | None = None) -> None:
         """Send a control word (0x6040) to the drives of `legs` (1-based; default all six) in their RPDOs, with
@@ -264,8 +265,7 @@ class LegNetwork(MultiBusNetwork):
         self.drives.wait_state(state, timeout_s, legs)
 
     def watchdog_tripped(self) -> list[int]:
-        """Legs (1-based) whose drive faulted as the controller's heartbeat stopped: EMCY 0x8130 active or in a fault
-        state (the status TPDO may lag the EMCY: the SYNC stalled with the heartbeat)."""
+        """Legs (1-based) whose drive faulted as the controller's heartbeat stopped (EMCY 0x8130 active, or a fault)."""
         last, active, _ = self.emcy.snapshot()
         states = self.drives.states()
         return [leg for leg, (nid, state) in enumerate(zip(self.drive_ids, states, strict=True), 1)
@@ -346,11 +346,11 @@ class LegNetwork(MultiBusNetwork):
         self.management.stop_heartbeat()
 
     def take_heartbeat(self) -> tuple[int, bytes, float] | None:
-        """The control loop sends the heartbeat from now on, with its SYNC: (CAN id, data, period s), or None."""
+        """The loop sends the heartbeat, with its SYNC, from now on: (CAN id, data, period s) or None."""
         return self.management.take_heartbeat()
 
     def give_back_heartbeat(self) -> None:
-        """The control loop has ended: the heartbeat thread beats again (if the loop had taken it)."""
+        """The loop has ended: the heartbeat thread beats again (if the loop had taken it)."""
         self.management.give_back_heartbeat()
 
     def check_devices(self, strokes_mm: Sequence[tuple[float, float]] | None = None) -> None:

@@ -1,8 +1,10 @@
-"""The controller proper: `update(now_ns)` runs one cycle; it owns no thread and never sleeps.
+"""The controller proper: `update(now_ns)` runs one cycle; it never sleeps nor waits on an SDO answer (the one
+thread it starts brings drives back after their watchdog fired, `_recover`).
 
 Each cycle, pipelined on the SYNC: take the six readings sampled on the previous cycle's SYNC (waiting at
-most `readings_wait_fraction` of a period for late ones) → SYNC → set-point at `now_ns` (the trajectory, or
-the streamed pose while following: hil.loop.streaming) → IK → guarded leg set-points → FK (warm start) →
+most `readings_wait_fraction` of a period for late ones) → SYNC, with the controller heartbeat when due →
+set-point at `now_ns` (the trajectory, or the streamed pose while following: hil.loop.streaming; commanding
+nothing, the drives' RPDOs as last sent) → IK → guarded leg set-points → FK (warm start) →
 measured pose → supervision, settle detection → recorder; and the follower's feedback, once one is attached.
 The states and commands are hil.loop.commands; `update` comes from one thread (hil.loop.realtime_loop, or a test with its own
 clock), the commands from any.
@@ -16,6 +18,7 @@ import time
 
 import numpy as np
 
+from drivers.canopen.cia408 import DeviceState
 from drivers.errors import DriverError, HeartbeatLost, StaleReadingError
 from hil.log import format as fmt
 from hil.loop.commands import VELOCITY_WINDOW, StateMachine, logger
@@ -32,6 +35,7 @@ from kinematics import (
 )
 
 RESYNC_TIMEOUT_S = 0.25  # after a stall or a brake's stop, at most this long to reach the held set-point
+RECOVERED_REPORT_S = 1.0  # drives enabled again after their watchdog fired: their status TPDO says ACTIVE within
 
 
 class CycleController(StateMachine):
@@ -158,6 +162,8 @@ class CycleController(StateMachine):
         self._recent_syncs.append(self._last_sync_ns)
         if self._state in UNDER_CONTROL:
             self._command(now_ns)
+        elif self._state != State.STOPPING:  # commanding nothing: the drives' RPDOs go on as last sent
+            self.legs.send_held()
         heartbeat_s = self.supervisor.heartbeat_limit(self._cycle)
         if heartbeat_s is not None and self._state != State.FAULT:
             self._check_health(heartbeat_s, now_ns)
@@ -269,7 +275,7 @@ class CycleController(StateMachine):
         """Drives that their watchdog stopped: reset and enabled again at the measured readings (hold set-points
         by SDO, each step's status word checked: LegNetwork.reset_faults and enable) on a thread of their own, as
         the profile's steps take SDO round trips that would stall the loop. Meanwhile the loop sends them no
-        set-point and holds the measured readings as its own. True once they are ACTIVE again."""
+        set-point and holds the measured readings as its own. True once their status TPDOs say ACTIVE again."""
         recovery = self._recovery
         if recovery is None:
             tripped = self.legs.watchdog_tripped()
@@ -293,6 +299,7 @@ class CycleController(StateMachine):
         try:
             self.legs.reset_faults()
             self.legs.enable()
+            self.legs.wait_drive_state(DeviceState.ACTIVE, RECOVERED_REPORT_S)  # no stale fault left for the health
             if self._state not in UNDER_CONTROL:  # stopped meanwhile: the enable must not outlast the stop's HOLD
                 self.legs.hold()
         except Exception as error:  # the loop's next cycle stops with it

@@ -150,14 +150,16 @@ def test_a_cia408_campaign_at_400_hz_drives_vendor_axes_in_their_own_layout(tmp_
     for nid in range(0x11, 0x17):
         assert {(nid, 0x6042, 0), (nid, 0x6043, 0), (nid, 0x1800, 2), (nid, 0x1016, 1)} <= written
     # the RPDO in that EDS's layout: dummy INT16, control word, 0x6600:1 INT32 in µm
+    ids = [f["id"] for f in tx if 0x211 <= f["id"] <= 0x216]
     rpdos = [bytes.fromhex(f["data"]) for f in tx if 0x211 <= f["id"] <= 0x216]
     assert rpdos and all(len(d) == 8 for d in rpdos)
     words = [int.from_bytes(d[2:4], "little") for d in rpdos]
     assert words.count(0x000F) > 0.95 * len(words)  # R|M|H|D in motion; the steps and the HOLD at the end
     logged = {round(v * 1000) for m in log_messages(buffer, fmt.TOPIC_SETPOINTS) for v in m["setpoints_mm"]}
-    in_motion = [int.from_bytes(d[4:8], "little", signed=True) for d, w in zip(rpdos, words, strict=True)
+    in_motion = [(i, int.from_bytes(d[4:8], "little", signed=True)) for i, d, w in zip(ids, rpdos, words, strict=True)
                  if w == 0x000F]
-    assert sum(c in logged for c in in_motion) >= len(in_motion) - 6  # = the logged set-points (the enable's aside)
+    # = the logged set-points; aside, the enable's one per drive (the idle loop repeats it until the loop takes over)
+    assert len({(i, c) for i, c in in_motion if c not in logged}) <= 6
     status = [(f["id"], int.from_bytes(bytes.fromhex(f["data"])[:2], "little") & 0x0F) for f in rx
               if 0x191 <= f["id"] <= 0x196]
     assert sum(s == 0b1111 for _, s in status) > 0.8 * len(status)  # ACTIVE in motion

@@ -87,6 +87,19 @@ def test_a_nodes_frames_go_on_its_bus_and_sync_nmt_heartbeat_on_both(
         assert {can_id & 0x7F for can_id in ids - broadcast} <= nodes
 
 
+def test_the_loops_heartbeat_goes_behind_its_sync_on_both_buses(
+        two: tuple[LegNetwork, DyingVirtualBus, dict[str, can.BusABC]]) -> None:
+    legs, _, witness = two
+    legs.start_heartbeat(1.0)
+    can_id, data, period = legs.take_heartbeat() or (0, b"", 0.0)  # the thread stops: the loop beats now
+    assert (can_id, data, period) == (0x77F, b"\x05", 1.0) and legs.management._beat is None
+    for bus in witness.values():
+        drain(bus)  # the thread's first beat
+    legs.send_sync([(can_id, data)])
+    for bus in witness.values():  # CiA 301: SYNC 0x080 without data, then heartbeat 0x77F = 0x05 (operational)
+        assert [(m.arbitration_id, bytes(m.data)) for m in drain(bus)] == [(0x080, b""), (0x77F, b"\x05")]
+
+
 def test_a_send_that_fails_on_bus_b_names_it_and_bus_a_still_gets_its_frame(
         two: tuple[LegNetwork, DyingVirtualBus, dict[str, can.BusABC]], monkeypatch: pytest.MonkeyPatch) -> None:
     legs, host_b, witness = two

@@ -106,9 +106,11 @@ def enabled(legs: LegNetwork, config: ControllerConfig | None = None, log: Any =
     core = CycleController(legs, GEOMETRY, log, config or ControllerConfig())
     core.prepare()
     stepper = Stepper(core, legs)
+    legs.sync_and_wait(1.0)  # readings to enable at, before the cycle takes the heartbeat (steps wait for none)
+    stepper.syncs += 1
+    legs.enable()
     stepper.step(3)  # IDLE: SYNC, readings, FK
     assert core.state == State.IDLE and core.measured_pose is not None
-    legs.enable()
     core.take_over()
     assert core.state == State.ENABLED
     return stepper

@@ -1,9 +1,10 @@
-"""The controller heartbeat goes out from the loop's cycle: at its period by the cycle's clock, with the SYNC, and
-not at all while the loop stalls; the drives' watchdog then fires and the cycle brings them back off its thread."""
+"""The frames of the loop's cycle itself: the controller heartbeat at its period by the cycle's clock, with the SYNC,
+and none while the loop stalls (the drives' watchdog fires, the cycle recovers them off its thread); the RPDOs in IDLE."""
 
 from __future__ import annotations
 
 import itertools
+import struct
 import threading
 import time
 from typing import Any
@@ -154,3 +155,30 @@ def test_the_heartbeat_goes_back_to_the_thread_when_the_loop_ends(cycle_rig: tup
         assert all(legs.sdo_read(nid, 0x604E) == b"\x00\x00" for nid in legs.drive_ids)
     finally:
         network.disconnect()
+
+
+def test_an_idle_loop_sends_the_drives_rpdos_as_last_sent_and_none_to_drives_it_never_commanded(
+        cycle_rig: tuple[VirtualRig, LegNetwork]) -> None:
+    _rig, legs = cycle_rig
+    core = CycleController(legs, GEOMETRY, None, ControllerConfig())
+    core.prepare()
+    stepper = Stepper(core, legs)
+    sent = SentFrames(legs, stepper)
+    rpdos = {cp.RPDO1_BASE + nid for nid in legs.drive_ids}
+    stepper.step(5)  # IDLE, the drives never commanded by this session: no RPDO
+    assert core.state == State.IDLE and not [f for f in sent.frames if f[1] in rpdos]
+    legs.enable()
+    core.take_over()
+    stepper.step(20)
+    core.stop("operator's stop", fault=False)  # HOLD at the last set-point, state IDLE
+    assert core.state == State.IDLE
+    last = legs.drives.current_setpoints()
+    before = len(sent.frames)
+    stepper.step(10)
+    idle = [f for f in sent.frames[before:] if f[1] in rpdos]
+    assert len(idle) == 10 * 6 and {f[3] for f in idle} == {threading.current_thread().name}  # every cycle
+    # RPDO1 of the shipped drive, by hand: control word 0x6040 = R|H|D (HOLD), then 0x6600:1 INT32 in µm
+    expected = {cp.RPDO1_BASE + nid: struct.pack("<Hi", 0x000B, round(mm * 1000))
+                for nid, mm in zip(legs.drive_ids, last, strict=True)}
+    assert all(f[2] == expected[f[1]] for f in idle)
+    assert legs.drive_states() == [DeviceState.HOLD] * 6
