@@ -140,7 +140,7 @@ def open_legs(endpoints: Endpoints, time_scale: float = 1.0, strokes_mm: Sequenc
             legs.start_nodes()
             legs.wait_nmt_state(cp.NMTState.OPERATIONAL, NMT_WAIT_S * time_scale)
             # The drives hold on their own if this process falls silent (docs/can-protocol.md, "Drive
-            # watchdog"); started here, before the loop takes the drives, like every other thread.
+            # watchdog"); a thread beats from here until the loop's cycle takes the heartbeat over.
             # Beating before the reset: a drive still watching a previous session's heartbeat (same node id)
             # would otherwise trip after the reset, before this session's first beat.
             legs.start_heartbeat(CONTROLLER_HEARTBEAT_S)
