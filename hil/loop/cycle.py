@@ -274,8 +274,8 @@ class CycleController(StateMachine):
     def _recover(self, readings: Readings) -> bool:
         """Drives that their watchdog stopped: reset and enabled again at the measured readings (hold set-points
         by SDO, each step's status word checked: LegNetwork.reset_faults and enable) on a thread of their own, as
-        the profile's steps take SDO round trips that would stall the loop. Meanwhile the loop sends them no
-        set-point and holds the measured readings as its own. True once their status TPDOs say ACTIVE again."""
+        the profile's steps take SDO round trips that would stall the loop. Meanwhile the loop repeats their
+        RPDOs as the recovery last sent them and holds the measured readings as its own reference. True once their status TPDOs say ACTIVE again."""
         recovery = self._recovery
         if recovery is None:
             tripped = self.legs.watchdog_tripped()
@@ -312,7 +312,9 @@ class CycleController(StateMachine):
             held = self._setpoints  # read once: a command on another thread may clear it meanwhile
             if self._following and self._follower is not None:  # at rest at the held pose, then following again
                 self._follower.halt(self._commanded, deadline_ns)
-            if held is not None and self._recovery is None:  # the recovery's steps carry their own set-points
+            if self._recovery is not None:  # the recovery steps the drives: their RPDOs as it last sent them
+                self.legs.send_held()
+            elif held is not None:
                 self.legs.send_setpoints(held)
                 self._setpoint_deadline_ns = deadline_ns
                 self.recorder.setpoints(deadline_ns, held, self._commanded)
