@@ -158,8 +158,10 @@ def test_a_cia408_campaign_at_400_hz_drives_vendor_axes_in_their_own_layout(tmp_
     logged = {round(v * 1000) for m in log_messages(buffer, fmt.TOPIC_SETPOINTS) for v in m["setpoints_mm"]}
     in_motion = [(i, int.from_bytes(d[4:8], "little", signed=True)) for i, d, w in zip(ids, rpdos, words, strict=True)
                  if w == 0x000F]
-    # = the logged set-points; aside, the enable's one per drive (the idle loop repeats it until the loop takes over)
-    assert len({(i, c) for i, c in in_motion if c not in logged}) <= 6
+    # = the logged set-points; aside, the enable's one per drive (the idle loop repeats it until the loop takes over),
+    # and the measured readings of each recovery after the drives' watchdog fired in a stall (a loaded machine)
+    recoveries = sum("stopped on their watchdog" in m["message"] for m in log_messages(buffer, fmt.TOPIC_EVENTS))
+    assert len({(i, c) for i, c in in_motion if c not in logged}) <= 6 * (1 + recoveries)
     status = [(f["id"], int.from_bytes(bytes.fromhex(f["data"])[:2], "little") & 0x0F) for f in rx
               if 0x191 <= f["id"] <= 0x196]
     assert sum(s == 0b1111 for _, s in status) > 0.8 * len(status)  # ACTIVE in motion
