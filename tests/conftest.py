@@ -46,6 +46,7 @@ SLOW_TESTS = (
     "tests/drivers/test_devices_campaign.py::",
     "tests/reliability/test_reliability_faults.py::",
     "tests/reliability/test_reliability_loop_frames.py::test_the_cycle_sends_the_heartbeat_at_its_period_and_a_stalled",
+    "tests/reliability/test_reliability_loop_frames.py::test_the_heartbeat_goes_back_to_the_thread_when_the_loop_ends",
     "tests/reliability/test_reliability_limits.py::test_random_targets_through_the_controller",
     "tests/hil/test_hil_cli.py::test_help_of_every_hil_command",
     "tests/calibration/test_calibration_cli.py::test_help",
