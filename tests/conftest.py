@@ -44,6 +44,8 @@ SLOW_TESTS = (
     "tests/hil/test_hil_live.py::",
     "tests/drivers/test_devices_campaign.py::",
     "tests/reliability/test_reliability_faults.py::",
+    "tests/reliability/test_reliability_loop_frames.py::test_the_cycle_sends_the_heartbeat_at_its_period_and_a_stalled",
+    "tests/reliability/test_reliability_loop_frames.py::test_the_heartbeat_goes_back_to_the_thread_when_the_loop_ends",
     "tests/reliability/test_reliability_limits.py::test_random_targets_through_the_controller",
     "tests/kinematics/test_kinematics_cli.py::",
     "tests/drivers/test_devices_layouts.py::test_stewart_sim_impersonates",

@@ -1,7 +1,8 @@
 """`DriveBank`: the six CiA 408 drives on the host: control words and set-points, states, the state setter.
 
 Each cycle one batch of RPDOs (`BusNetwork.send_messages`): per drive the control word it is meant to hold
-and the set-point, in the layout of its device file (drivers.canopen.drive_layout). The state of each drive
+and the set-point, in the layout of its device file (drivers.canopen.drive_layout); while the loop commands
+nothing, the same again as last sent (`send_held`). The state of each drive
 is what the status word 0x6041 of its last status TPDO said. `set_state` is the profile's state setter, in
 the shape of canopen's `BaseNode402`: the masks per state and the control word per transition are
 drivers.canopen.cia408's tables; it steps INIT -> DISABLED -> HOLD -> ACTIVE (or down), one control word
@@ -10,6 +11,7 @@ at a time, and reads the status word back over SDO (canopen's client) after each
 
 from __future__ import annotations
 
+import logging
 import struct
 import threading
 import time
@@ -23,6 +25,7 @@ from drivers.canopen.encoders import NEVER
 from drivers.errors import NodeFault, NodeStateError, ProtocolError
 
 State = c408.DeviceState
+logger = logging.getLogger(__name__)
 POLL_S = 0.002  # between two status-word reads while a step is awaited
 INF = float("inf")
 
@@ -42,6 +45,8 @@ class DriveBank:
         self._status_ns = [NEVER] * cp.LEGS
         self.control_words = [c408.CONTROL_WORDS[State.INIT]] * cp.LEGS
         self._last_mm: list[float | None] = [None] * cp.LEGS  # the last set-point sent
+        self._sent = [False] * cp.LEGS  # a control word was sent to it (this session commands it)
+        self._control_lock = threading.Lock()  # a state change and the idle loop's RPDOs one after the other
         self._leg = {c.tpdo.cob_id: i for i, c in enumerate(self.codecs)}
         # the hot path for drives with one RPDO carrying both (the shipped and most vendors'): per leg its
         # COB-ID, pack, slots, a reused value list and the scale; others go through DriveCodec.encode
@@ -104,15 +109,36 @@ class DriveBank:
         from its TPDO or over SDO)."""
         chosen = list(legs or range(1, cp.LEGS + 1))
         frames: list[tuple[int, bytes]] = []
-        for leg in chosen:
-            self.control_words[leg - 1] = control_word
-            frames += self.codecs[leg - 1].encode(control_word, self._setpoint_for(leg, fallback_mm))
-        if fallback_mm is not None:  # what the drives were told to follow, should this word be ACTIVE
+        with self._control_lock:
             for leg in chosen:
-                value = float(fallback_mm[leg - 1])
-                if value == value:
-                    self._last_mm[leg - 1] = value
-        self._network.send_messages(frames)
+                self.control_words[leg - 1] = control_word
+                frames += self.codecs[leg - 1].encode(control_word, self._setpoint_for(leg, fallback_mm))
+            if fallback_mm is not None:  # what the drives were told to follow, should this word be ACTIVE
+                for leg in chosen:
+                    value = float(fallback_mm[leg - 1])
+                    if value == value:
+                        self._last_mm[leg - 1] = value
+            for leg in chosen:
+                self._sent[leg - 1] = True
+            self._network.send_messages(frames)
+
+    def send_held(self) -> None:
+        """The RPDOs again, as they were last sent: each drive's control word and its last set-point (else its
+        actual from the TPDO), for the loop while it commands nothing (a drive may fault when its RPDOs stop,
+        cia408.md). Only drives that this session has sent a control word; none while a state change is being
+        sent (its own frames go out then); never an SDO read."""
+        if not self._control_lock.acquire(blocking=False):
+            return
+        try:
+            frames: list[tuple[int, bytes]] = []
+            for leg, (codec, word) in enumerate(zip(self.codecs, self.control_words, strict=True)):
+                value = self._last_mm[leg] if self._last_mm[leg] is not None else self._actual_mm[leg]
+                if self._sent[leg] and value is not None and value == value:
+                    frames += codec.encode(word, value)
+            if frames:
+                self._network.send_messages(frames)
+        finally:
+            self._control_lock.release()
 
     def _setpoint_for(self, leg: int, fallback_mm: Sequence[float] | None) -> float:
         for value in (None if fallback_mm is None else float(fallback_mm[leg - 1]), self._last_mm[leg - 1],
@@ -245,6 +271,23 @@ class DriveBank:
             if state in c408.RESET_TO:
                 for control in c408.fault_reset_words(state):
                     self.send_control(control, [leg], fallback_mm)
+
+    def reset_watchdog_faults(self) -> list[int]:
+        """At start-up: reset the drives whose fault is a lost heartbeat (0x604E = 0x8130, the previous master
+        fell silent), read over SDO; returns their legs (1-based). Other faults stay: enabling names them."""
+        legs, read = [], self._sdo_read
+        for leg, nid in enumerate(self.drive_ids, 1):
+            if read is None:  # a bank without SDO (a test's) reads nothing
+                break
+            state = c408.state_of(int.from_bytes(read(nid, c408.OD_STATUS_WORD, 0)[:2], "little"))
+            code = int.from_bytes(read(nid, c408.OD_ERROR_CODE, 0)[:2], "little")
+            if state is not None and state.fault and code == cp.EMCY_HEARTBEAT_CONSUMER:
+                legs.append(leg)
+        if legs:
+            logger.warning("drives of legs %s faulted on a lost heartbeat before this session (0x604E = 0x%04X): "
+                           "reset", legs, cp.EMCY_HEARTBEAT_CONSUMER)
+            self.reset_faults(legs)
+        return legs
 
     def wait_state(self, state: State, timeout_s: float, legs: Sequence[int] | None = None) -> None:
         """Wait until the status TPDOs of `legs` (1-based, default all) report `state`; NodeFault for a fault

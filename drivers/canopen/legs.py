@@ -19,8 +19,9 @@ Typical loop (the HIL controller)::
         legs.start_nodes(); legs.wait_nmt_state(NMTState.OPERATIONAL, 1.0)
         legs.configure_drive_watchdog(300); legs.start_heartbeat(0.1)   # drives fault if the host falls silent
         legs.enable()                                    # CiA 408: INIT -> DISABLED -> HOLD -> ACTIVE, checked
+        beat = legs.take_heartbeat()                     # from now on the loop sends it with its SYNC
         while running:
-            t = legs.send_sync()                         # time.monotonic_ns() of the SYNC
+            t = legs.send_sync([beat[:2]] if due else ())  # time.monotonic_ns() of the SYNC
             r = legs.wait_fresh(t, timeout_s=0.0015)     # all six readings sampled on that SYNC, or StaleReadingError
             legs.send_setpoints(next_readings_mm)        # set-points in sensor-reading mm
             legs.check_health(max_heartbeat_age_s=0.35)  # HeartbeatLost / NodeFault
@@ -163,16 +164,15 @@ class LegNetwork(MultiBusNetwork):
 
     # --- cyclic exchange --------------------------------------------------------------------------------
 
-    def send_sync(self) -> int:
-        """Send a SYNC; returns its `time.monotonic_ns()` (pass it to `wait_fresh`)."""
-        return self.send_cycle()
+    def send_sync(self, extra: Sequence[tuple[int, bytes]] = ()) -> int:
+        """Send a SYNC, then `extra` (the loop's heartbeat) in one batch; the SYNC's monotonic ns (for `wait_fresh`)."""
+        return self.send_cycle(extra=extra)
 
-    def send_cycle(self, readings_mm: ArrayLike | None = None) -> int:
-        """A cycle's frames in one batch (one write per bus): the SYNC, then the six set-points in sensor-reading
-        mm if given (as `send_setpoints`); returns the SYNC's `time.monotonic_ns()`."""
+    def send_cycle(self, readings_mm: ArrayLike | None = None, extra: Sequence[tuple[int, bytes]] = ()) -> int:
+        """One batch (a write per bus): SYNC, `extra`, the set-points if given (mm); the SYNC's monotonic ns."""
         setpoints = [] if readings_mm is None else self.drives.setpoint_frames(readings_mm)  # type: ignore[arg-type]
         now = time.monotonic_ns()
-        self.send_messages([(cp.SYNC_ID, b""), *setpoints])
+        self.send_messages([(cp.SYNC_ID, b""), *extra, *setpoints])
         if readings_mm is not None:
             self.encoders.note_setpoints(readings_mm)
         return now
@@ -186,8 +186,7 @@ class LegNetwork(MultiBusNetwork):
         return self.encoders.wait_fresh(since_ns, timeout_s)
 
     def sync_and_wait(self, timeout_s: float = 0.002) -> LegReadings:
-        """SYNC, then the six readings it triggered (see `wait_fresh`)."""
-        return self.encoders.wait_fresh(self.send_sync(), timeout_s)
+        return self.encoders.wait_fresh(self.send_sync(), timeout_s)  # SYNC, then the readings it triggered
 
     def send_setpoints(self, readings_mm: ArrayLike) -> None:
         """Send six position set-points in sensor-reading mm (drives follow them only when ACTIVE)."""
@@ -199,6 +198,10 @@ class LegNetwork(MultiBusNetwork):
     def _readings_now(self) -> list[float]:
         """The latest encoder readings (mm; nan where none yet): the set-point a state change carries."""
         return [float(v) for v in self.encoders.latest().readings_mm]
+
+    def send_held(self) -> None:
+        """The drives' RPDOs again as last sent, while the loop commands nothing (DriveBank.send_held)."""
+        self.drives.send_held()
 
     def send_control(self, control_word: int, legs: Sequence[int] | None = None) -> None:
         """Send a control word (0x6040) to the drives of `legs` (1-based; default all six) in their RPDOs, with
@@ -243,19 +246,8 @@ class LegNetwork(MultiBusNetwork):
         self.drives.send_control(c408.CONTROL_WORDS[c408.DeviceState.DISABLED])
 
     def reset_watchdog_faults(self) -> list[int]:
-        """At start-up: reset the drives whose fault is a lost heartbeat (0x604E = 0x8130, the previous master
-        fell silent), read over SDO; returns their legs (1-based). Other faults stay: enable() names them."""
-        legs = []
-        for leg, nid in enumerate(self.drive_ids, 1):
-            state = c408.state_of(int.from_bytes(self.sdo_read(nid, c408.OD_STATUS_WORD)[:2], "little"))
-            code = int.from_bytes(self.sdo_read(nid, c408.OD_ERROR_CODE)[:2], "little")
-            if state is not None and state.fault and code == cp.EMCY_HEARTBEAT_CONSUMER:
-                legs.append(leg)
-        if legs:
-            logger.warning("drives of legs %s faulted on a lost heartbeat before this session (0x604E = 0x%04X): "
-                           "reset", legs, cp.EMCY_HEARTBEAT_CONSUMER)
-            self.drives.reset_faults(legs)
-        return legs
+        """At start-up: reset the drives faulted on a lost heartbeat (DriveBank.reset_watchdog_faults); their legs."""
+        return self.drives.reset_watchdog_faults()
 
     def drive_states(self) -> list[c408.DeviceState | None]:
         """The last reported state of each of the six drives (None before its first status TPDO)."""
@@ -269,11 +261,12 @@ class LegNetwork(MultiBusNetwork):
         self.drives.wait_state(state, timeout_s, legs)
 
     def watchdog_tripped(self) -> list[int]:
-        """Legs (1-based) whose drive faulted because the controller's heartbeat stopped (EMCY 0x8130)."""
-        last, _, _ = self.emcy.snapshot()
+        """Legs (1-based) whose drive faulted as the controller's heartbeat stopped (EMCY 0x8130 active, or a fault)."""
+        last, active, _ = self.emcy.snapshot()
         states = self.drives.states()
         return [leg for leg, (nid, state) in enumerate(zip(self.drive_ids, states, strict=True), 1)
-                if state is not None and state.fault and getattr(last[nid], "code", None) == cp.EMCY_HEARTBEAT_CONSUMER]
+                if (active[nid] or (state is not None and state.fault))
+                and getattr(last[nid], "code", None) == cp.EMCY_HEARTBEAT_CONSUMER]
 
     # --- NMT, SDO, heartbeats, watchdog -------------------------------------------------------------------
 
@@ -347,6 +340,14 @@ class LegNetwork(MultiBusNetwork):
     def stop_heartbeat(self) -> None:
         """Stop the controller heartbeat: drives with a watchdog go to HOLD after its timeout."""
         self.management.stop_heartbeat()
+
+    def take_heartbeat(self) -> tuple[int, bytes, float] | None:
+        """The loop sends the heartbeat, with its SYNC, from now on: (CAN id, data, period s) or None."""
+        return self.management.take_heartbeat()
+
+    def give_back_heartbeat(self) -> None:
+        """The loop has ended: the heartbeat thread beats again (if the loop had taken it)."""
+        self.management.give_back_heartbeat()
 
     def check_devices(self, strokes_mm: Sequence[tuple[float, float]] | None = None) -> None:
         """The start-up check (drivers.canopen.startup): configure each node's TPDO by SDO where allowed, read everything

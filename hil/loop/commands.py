@@ -65,6 +65,7 @@ class StateMachine:
         self._cycle = 0
         self._last_sync_ns = 0
         self._sync_due = False  # this cycle's SYNC not sent yet (hil.loop.cycle)
+        self._sync_extra: tuple[tuple[int, bytes], ...] = ()  # frames that go out behind it (the heartbeat)
         self._recent_syncs: deque[int] = deque(maxlen=max(1, self.config.stale_cycles))  # SYNC times, newest last
         self._last_deadline_ns = 0
         self._resync_cycle: int | None = None  # after a host stall: hold (or brake), then re-plan (hil.loop.cycle)
@@ -72,6 +73,11 @@ class StateMachine:
         self._follower: StreamFollower | None = None  # a stream to follow (hil.loop.streaming), once attached
         self._following = False  # whether it gives the set-points now (state MOVING)
         self.follow_step: FollowStep | None = None  # what the last cycle of following did
+        self._beat: tuple[tuple[int, bytes], ...] | None = None  # the controller heartbeat, once the cycle took it
+        self._beat_period_ns = -1  # its period; -1: not taken yet, 0: there is none
+        self._next_beat_ns = 0
+        self._recovery: threading.Thread | None = None  # drives being enabled again after their watchdog fired
+        self._recovery_error: Exception | None = None
 
     # --- what the commands and the waits read ------------------------------------------------------------
 
@@ -142,7 +148,7 @@ class StateMachine:
             self._commanded = self._measured.copy()
             self._move = None
             self._setpoints = None
-            self._resync_cycle = None
+            self._resync_cycle = self._recovery = None
             self.supervisor.enabled()
             if not self._set_state(State.ENABLED, "holding the measured pose", only_from=(State.IDLE,)):
                 raise ControllerError(f"enable() interrupted: the controller went to {self._state.value} "
@@ -222,7 +228,7 @@ class StateMachine:
             self._move = None
             self._following = False
             self._setpoints = None
-            self._resync_cycle = None
+            self._resync_cycle = self._recovery = None  # a recovery under way ends in HOLD (hil.loop.cycle)
             if self._measured is not None:
                 self._commanded = self._measured.copy()
             self._stop_reason = reason
@@ -257,3 +263,25 @@ class StateMachine:
         self.legs.disable()
         if self._state != State.FAULT:
             self._set_state(State.IDLE, "disabled")
+
+    def _heartbeat(self, now_ns: int) -> tuple[tuple[int, bytes], ...]:
+        """The controller heartbeat when it is due by the cycle's clock, to go with the SYNC: the loop takes it
+        over from the leg network's thread on its first cycle, so that it falls silent when the loop stalls
+        (the drives' watchdog, 0x1016); after a stall one beat, no burst. `release` hands it back."""
+        if self._beat_period_ns < 0:
+            taken = self.legs.take_heartbeat()
+            self._beat = None if taken is None else ((taken[0], taken[1]),)
+            self._beat_period_ns = 0 if taken is None else round(taken[2] * 1e9)
+            self._next_beat_ns = now_ns  # the first beat now: the thread's last was at most a period ago
+        if self._beat is None or now_ns < self._next_beat_ns:
+            return ()
+        self._next_beat_ns += self._beat_period_ns
+        if self._next_beat_ns <= now_ns:
+            self._next_beat_ns = now_ns + self._beat_period_ns
+        return self._beat
+
+    def release(self) -> None:
+        """The loop has ended: the controller heartbeat goes back to the leg network's thread."""
+        if self._beat_period_ns >= 0:
+            self._beat, self._beat_period_ns, self._next_beat_ns = None, -1, 0
+            self.legs.give_back_heartbeat()

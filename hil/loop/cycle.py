@@ -1,8 +1,10 @@
-"""The controller proper: `update(now_ns)` runs one cycle; it owns no thread and never sleeps.
+"""The controller proper: `update(now_ns)` runs one cycle; it never sleeps nor waits on an SDO answer (the one
+thread it starts brings drives back after their watchdog fired, `_recover`).
 
 Each cycle, pipelined on the SYNC: take the six readings sampled on the previous cycle's SYNC (waiting at
-most `readings_wait_fraction` of a period for late ones) → SYNC → set-point at `now_ns` (the trajectory, or
-the streamed pose while following: hil.loop.streaming) → IK → guarded leg set-points → FK (warm start) →
+most `readings_wait_fraction` of a period for late ones) → SYNC, with the controller heartbeat when due →
+set-point at `now_ns` (the trajectory, or the streamed pose while following: hil.loop.streaming; commanding
+nothing, the drives' RPDOs as last sent) → IK → guarded leg set-points → FK (warm start) →
 measured pose → supervision, settle detection → recorder; and the follower's feedback, once one is attached.
 The states and commands are hil.loop.commands; `update` comes from one thread (hil.loop.realtime_loop, or a test with its own
 clock), the commands from any.
@@ -12,10 +14,12 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 import time
 
 import numpy as np
 
+from drivers.canopen.cia408 import DeviceState
 from drivers.errors import DriverError, HeartbeatLost, StaleReadingError
 from hil.log import format as fmt
 from hil.loop.commands import VELOCITY_WINDOW, StateMachine, logger
@@ -32,6 +36,7 @@ from kinematics import (
 )
 
 RESYNC_TIMEOUT_S = 0.25  # after a stall or a brake's stop, at most this long to reach the held set-point
+RECOVERED_REPORT_S = 1.0  # drives enabled again after their watchdog fired: their status TPDO says ACTIVE within
 
 
 class CycleController(StateMachine):
@@ -156,10 +161,13 @@ class CycleController(StateMachine):
                 self.stop(reason)
         else:
             self.supervisor.fresh()
-        self._sync_due = True
-        if self._state in UNDER_CONTROL:
+        self._sync_due, self._sync_extra = True, self._heartbeat(now_ns)
+        under_control = self._state in UNDER_CONTROL
+        if under_control:
             self._command(now_ns)
         self._sync()  # no set-points this cycle: the SYNC alone
+        if not under_control and self._state != State.STOPPING:  # commanding nothing: the RPDOs go on as last sent
+            self.legs.send_held()
         heartbeat_s = self.supervisor.heartbeat_limit(self._cycle)
         if heartbeat_s is not None and self._state != State.FAULT:
             self._check_health(heartbeat_s, now_ns)
@@ -204,7 +212,7 @@ class CycleController(StateMachine):
                 self.supervisor.heartbeats_fresh()
         except DriverError as error:
             reason = str(error)
-            if self._resync_cycle is not None and self.legs.watchdog_tripped():
+            if self._resync_cycle is not None and (self._recovery is not None or self.legs.watchdog_tripped()):
                 reason = None  # drives that their own watchdog stopped during the stall: the re-sync resets them
         if reason is not None and self._state != State.IDLE:
             self.stop(f"node fault: {reason}")
@@ -215,7 +223,7 @@ class CycleController(StateMachine):
 
         A brake (a stall of the readings alone) is finished first: re-planned from rest mid-brake, the path rate
         would jump to 0. Drives that their own watchdog stopped (a fault with EMCY 0x8130: valves fail-safe,
-        legs locked where they were) are reset and enabled again first, at the measured readings.
+        legs locked where they were) are reset and enabled again first, at the measured readings (`_recover`).
         """
         with self.lock:
             move = self._move
@@ -223,15 +231,12 @@ class CycleController(StateMachine):
                 self._resync_cycle = self._cycle  # still braking: the wait for the legs starts at its stop
                 return
         held, since = self._setpoints, self._resync_cycle or 0
-        tripped = self.legs.watchdog_tripped()
-        converged = bool(tripped) or held is None or float(np.abs(held - readings).max()) <= self.config.settle_error_mm
+        tripped = self._recovery is not None or bool(self.legs.watchdog_tripped())
+        if tripped and not self._recover(readings):
+            return
+        converged = tripped or held is None or float(np.abs(held - readings).max()) <= self.config.settle_error_mm
         if not converged and self._cycle - since < RESYNC_TIMEOUT_S * self.config.rate_hz:
             return
-        if tripped:
-            self.recorder.event(f"the drives of legs {tripped} stopped on their watchdog during the stall; "
-                                "resetting and enabling them again at the measured pose", fmt.LOG_WARNING)
-            self.legs.reset_faults()
-            self.legs.enable()
         with self.lock:
             self._resync_cycle = None
             if converged:  # the legs are where the readings say: the guard's reference for the next set-point
@@ -257,7 +262,7 @@ class CycleController(StateMachine):
         if self._sync_due:
             self._sync_due = False
             try:
-                sync_ns = self.legs.send_cycle(setpoints)
+                sync_ns = self.legs.send_cycle(setpoints, self._sync_extra)
             except ValueError:  # set-points refused before any frame was made: the SYNC goes out alone
                 self._sync_due = True
                 self._sync()
@@ -267,6 +272,41 @@ class CycleController(StateMachine):
         elif setpoints is not None:
             self.legs.send_setpoints(setpoints)
 
+    def _recover(self, readings: Readings) -> bool:
+        """Drives that their watchdog stopped: reset and enabled again at the measured readings (hold set-points
+        by SDO, each step's status word checked: LegNetwork.reset_faults and enable) on a thread of their own, as
+        the profile's steps take SDO round trips that would stall the loop. Meanwhile the loop repeats their
+        RPDOs as the recovery last sent them and holds the measured readings as its own reference. True once
+        their status TPDOs say ACTIVE again."""
+        recovery = self._recovery
+        if recovery is None:
+            tripped = self.legs.watchdog_tripped()
+            self.recorder.event(f"the drives of legs {tripped} stopped on their watchdog during the stall; "
+                                "resetting and enabling them again at the measured pose", fmt.LOG_WARNING)
+            with self.lock:
+                self._setpoints = readings.copy()  # legs locked where they are: the tracking reference
+            self._recovery_error = None
+            self._recovery = threading.Thread(target=self._reenable, name="stewart-drive-recovery", daemon=True)
+            self._recovery.start()
+            return False
+        if recovery.is_alive():
+            return False
+        self._recovery, error = None, self._recovery_error
+        if error is not None:
+            self.stop(f"the drives could not be enabled again after their watchdog fired: {error}")
+            return False
+        return True
+
+    def _reenable(self) -> None:
+        try:
+            self.legs.reset_faults()
+            self.legs.enable()
+            self.legs.wait_drive_state(DeviceState.ACTIVE, RECOVERED_REPORT_S)  # no stale fault left for the health
+            if self._state not in UNDER_CONTROL:  # stopped meanwhile: the enable must not outlast the stop's HOLD
+                self.legs.hold()
+        except Exception as error:  # the loop's next cycle stops with it
+            self._recovery_error = error
+
     def _command(self, deadline_ns: int) -> None:
         """Set-point of this cycle's deadline from the trajectory, through IK and the guards, to the drives."""
         braking = isinstance(self._move, BrakingMove)  # a brake is followed to its stop, and held there
@@ -274,7 +314,10 @@ class CycleController(StateMachine):
             held = self._setpoints  # read once: a command on another thread may clear it meanwhile
             if self._following and self._follower is not None:  # at rest at the held pose, then following again
                 self._follower.halt(self._commanded, deadline_ns)
-            if held is not None:
+            if self._recovery is not None:  # the recovery steps the drives: their RPDOs as it last sent them
+                self._sync()
+                self.legs.send_held()
+            elif held is not None:
                 self._sync(held)
                 self._setpoint_deadline_ns = deadline_ns
                 self.recorder.setpoints(deadline_ns, held, self._commanded)
@@ -323,7 +366,7 @@ class CycleController(StateMachine):
     def _supervise(self, readings: Readings, previous: Readings | None, sync_deadline_ns: int) -> None:
         """Tracking-error bound and settle detection; `previous` is the reading VELOCITY_WINDOW cycles ago."""
         setpoints = self._setpoints
-        if setpoints is None or self._state not in UNDER_CONTROL:
+        if setpoints is None or self._state not in UNDER_CONTROL or self._recovery is not None:
             return
         worst, reason = self.supervisor.tracking(setpoints, readings)
         if reason is not None:

@@ -103,14 +103,16 @@ def cycle_rig() -> Iterator[tuple[VirtualRig, LegNetwork]]:
         rig.close()
 
 
-def enabled(legs: LegNetwork, config: ControllerConfig | None = None) -> Stepper:
+def enabled(legs: LegNetwork, config: ControllerConfig | None = None, log: Any = None) -> Stepper:
     """A CycleController (default thresholds unless `config`) stepped to ENABLED at the measured pose."""
-    core = CycleController(legs, GEOMETRY, None, config or ControllerConfig())
+    core = CycleController(legs, GEOMETRY, log, config or ControllerConfig())
     core.prepare()
     stepper = Stepper(core, legs)
+    legs.sync_and_wait(1.0)  # readings to enable at, before the cycle takes the heartbeat (steps wait for none)
+    stepper.syncs += 1
+    legs.enable()
     stepper.step(3)  # IDLE: SYNC, readings, FK
     assert core.state == State.IDLE and core.measured_pose is not None
-    legs.enable()
     core.take_over()
     assert core.state == State.ENABLED
     return stepper
