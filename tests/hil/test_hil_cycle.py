@@ -38,13 +38,12 @@ class Stepper:
         self.setpoints: list[tuple[int, np.ndarray]] = []  # (cycle time, set-points) of every set-point sent
 
         def recording(send: Any) -> Any:  # records the set-points it sends (send_cycle: with the cycle's SYNC)
-            def record(values: Any = None) -> Any:
+            def record(values: Any = None, *args: Any, **kwargs: Any) -> Any:
                 self.setpoints += [] if values is None else [(self.now_ns, np.array(values, dtype=np.float64))]
-                return send(values)
+                return send(values, *args, **kwargs)
             return record
 
-        legs.send_setpoints = recording(legs.send_setpoints)  # type: ignore[method-assign]
-        legs.send_cycle = recording(legs.send_cycle)  # type: ignore[method-assign]
+        legs.send_setpoints, legs.send_cycle = recording(legs.send_setpoints), recording(legs.send_cycle)  # type: ignore[method-assign]
 
     def answers_arrived(self, timeout_s: float = 2.0) -> bool:
         """Wait until every leg that should answer the last SYNC has answered (an event, not a pause)."""
