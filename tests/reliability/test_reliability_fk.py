@@ -24,6 +24,7 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 from drivers.canopen import LegNetwork
+from drivers.canopen import cia408 as c408
 from drivers.canopen import protocol as cp
 from hil.loop.controller import Controller, ControllerConfig, State
 from kinematics import (
@@ -147,6 +148,7 @@ def test_near_a_singular_configuration_fk_fails_typed_or_stays_within_what_the_r
 # set-point 0x6600:1 (INT32, µm); status TPDO1 (0x180 + id) = status word + actual. A device answers control
 # words R|D (0x09), R|H|D (0x0B), R|M|H|D (0x0F) with the same status pattern (DISABLED, HOLD, ACTIVE).
 SETPOINT_IDS = {cp.RPDO1_BASE + nid for nid in cp.DRIVE_NODE_IDS}
+HOLD_WORD = c408.CONTROL_WORDS[c408.DeviceState.HOLD]  # D|H|M: the drives hold 0x6614
 
 
 class ScriptedEncoders:
@@ -223,6 +225,8 @@ def test_an_fk_failure_in_the_loop_is_a_controlled_stop_with_no_setpoint_from_a_
         time.sleep(0.02)
         count = len(device.setpoints)
         time.sleep(0.05)
-        assert len(device.setpoints) == count  # nothing after the stop
+        # after the stop the loop repeats each drive's RPDO as last sent (a drive with an RPDO timeout must
+        # not fault on the silence): HOLD's control word, and no new set-point
+        assert len(device.setpoints) > count and set(device.control.values()) == {HOLD_WORD}, device.control
     sent = np.array(device.setpoints)
     assert len(sent) >= 6 and np.abs(sent - np.resize(home, len(sent))).max() < 0.01  # only the hold set-point
