@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from hil.log import format as fmt
 from tests.helpers import REPO_ROOT, samples_logged
@@ -62,7 +63,15 @@ def wait_gone(pid: int, timeout_s: float) -> bool:
     return False
 
 
-def kill_mid_campaign(poses: Path, log: Path, stderr_path: Path, after_samples: int) -> dict[str, float]:
+def _command_of(pid: int) -> str:
+    """The command line of process `pid` (empty once it has gone)."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+    except OSError:
+        return ""
+
+
+def kill_mid_campaign(poses: Path, log: Path, stderr_path: Path, after_samples: int) -> dict[str, Any]:
     """Run the campaign, SIGKILL it once the log shows `after_samples` samples; the loss figures."""
     with open(stderr_path, "w") as stderr:
         process = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--sim", "--poses", str(poses), "-o",
@@ -80,7 +89,11 @@ def kill_mid_campaign(poses: Path, log: Path, stderr_path: Path, after_samples: 
         os.kill(process.pid, signal.SIGKILL)
         process.wait(10)
         assert len(sim) == 2, f"the run has not its simulator and log writer children: {sim}"
-        orphan_gone = all(wait_gone(pid, 30.0) for pid in sim)  # the writer finishes the file first
+        # the writer finishes the file first: what it still holds of the run, at nice 19 (in CI on a slow
+        # stretch of this machine that took over 30 s once); the wait ends as soon as both are gone
+        names = {pid: _command_of(pid) for pid in sim}
+        outlived = [names[pid] for pid in sim if not wait_gone(pid, 120.0)]
+        orphan_gone = not outlived
     finally:
         if process.poll() is None:
             process.kill()
@@ -95,7 +108,7 @@ def kill_mid_campaign(poses: Path, log: Path, stderr_path: Path, after_samples: 
         with contextlib.suppress(ProcessLookupError):  # it may end meanwhile
             os.kill(pid, signal.SIGTERM)
     return {"taken": taken, "recovered": recovered, "samples_lost": taken - recovered,
-            "seconds_lost": (killed_ns - last_ns) / 1e9, "orphan_gone": float(orphan_gone)}
+            "seconds_lost": (killed_ns - last_ns) / 1e9, "orphan_gone": float(orphan_gone), "outlived": outlived}
 
 
 def test_sigkill_mid_campaign_then_resume_gives_every_pose_exactly_once(tmp_path: Path) -> None:
@@ -103,7 +116,7 @@ def test_sigkill_mid_campaign_then_resume_gives_every_pose_exactly_once(tmp_path
     log = tmp_path / "run.mcap"
     figures = kill_mid_campaign(poses, log, tmp_path / "run.err", after_samples=3)
     assert figures["recovered"] >= 3 and figures["samples_lost"] <= 1, figures
-    assert figures["orphan_gone"], "the embedded simulator or the log writer outlived its SIGKILLed parent"
+    assert figures["orphan_gone"], f"outlived its SIGKILLed parent by 120 s: {figures['outlived']}"
     result = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--sim", "--resume", str(log), "--poses",
                              str(poses), "--no-progress", *OPTIONS], capture_output=True, text=True, timeout=240,
                             cwd=REPO_ROOT)
