@@ -116,10 +116,15 @@ def stop_on_signals(stop: threading.Event, on_stop: Callable[[str], None]) -> It
         yield
         return
 
+    fired: list[int] = []
+
     def handler(signum: int, _frame: object) -> None:
-        name = signal.Signals(signum).name
+        if fired:  # a repeat, or a second signal inside this handler: the stop is under way (and `stop.set()`
+            return  # takes a lock that the interrupted handler may hold: a deadlock, seen in the sim's)
+        fired.append(signum)
         stop.set()
-        threading.Thread(target=on_stop, args=(f"{name} received",), name="stewart-signal-stop").start()
+        threading.Thread(target=on_stop, args=(f"{signal.Signals(signum).name} received",),
+                         name="stewart-signal-stop").start()
 
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:

@@ -14,6 +14,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from types import FrameType
 from typing import Any
 
@@ -115,10 +116,11 @@ def run_sim(args: argparse.Namespace) -> int:
                        geometry_path=args.geometry, truth_path=args.truth, plant=plant,
                        slcan_ports=args.slcan_ports, rig_path=args.rig, encoder_device=args.devices,
                        cmm=args.cmm, probe=probe, bus_timing=args.bus_timing)
-    done = threading.Event()
+    done = threading.Event()  # set by the control channel's thread
+    signalled: list[int] = []  # by the handler: no lock there, as a signal may come while one is handled
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
-        done.set()
+        signalled.append(signum)
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
@@ -146,7 +148,9 @@ def run_sim(args: argparse.Namespace) -> int:
         print(json.dumps(sim.endpoints()), flush=True)
         if args.control_stdin:
             threading.Thread(target=_serve_control, args=(sim, done), name="sim-control", daemon=True).start()
-        done.wait(args.duration)
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        while not signalled and not done.wait(0.1) and (deadline is None or time.monotonic() < deadline):
+            pass
     finally:
         if sim.wires:
             for stats in sim.bus_timing()["buses"]:
