@@ -67,6 +67,10 @@ def two_bus_rig() -> Iterator[tuple[InProcessRig, LegNetwork, dict[str, can.BusA
         assert endpoints.can_channel == "two-bus-rig-a,two-bus-rig-b"
         with open_legs(endpoints) as (_bus, legs):
             legs.reset_faults()
+            # stepped by hand, the cycle's clock lags the wall clock on a slow machine, its heartbeat comes late
+            # by the wall's and the drives' watchdog rightly trips (a drive of bus a faulted once in CI): not what
+            # these tests are about (the loop's heartbeat: tests/reliability/test_reliability_loop_frames.py)
+            legs.configure_drive_watchdog(0)
             yield rig, legs, witness
     finally:
         for bus in witness.values():
