@@ -2,8 +2,9 @@
 
 A socketcan test is one parametrised with `rig=socketcan` or marked `socketcan`. Where this host has vcan0
 they run here. Where it has not but the guest tools are installed, the session boots ONE guest before the
-first test, runs exactly the selected socketcan tests there, and each of them reports the guest's outcome
-here (a guest that did not boot is an error that says why). Without either they skip with the fix.
+first test, runs exactly the selected socketcan tests there while the host's tests run (qemu at the lowest
+CPU priority), and each of them reports the guest's outcome here (a guest that did not boot is an error that
+says why). Without either they skip with the fix.
 Inside the guest (`STEWART_VCAN_GUEST=1`) they run directly on vcan0 and their reports go to a JSON file.
 `STEWART_SOCKETCAN_GUEST=0` turns the guest off. Python in the emulated guest runs 11-29x slower than on
 the host: the tests take their loop rate, motion speed and bounds in seconds from its measured timing
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -37,16 +39,18 @@ def is_socketcan(item: pytest.Item) -> bool:
 def _mode() -> tuple[str, str]:
     """("here" | "guest" | "skip", why)."""
     if guest_timing.inside_guest():
-        return "here", "inside the guest, on its vcan0"
-    if vcan_guest.host_has_vcan():
-        return "here", "this host's vcan0"
+        return "here", "inside the guest, on its vcan0 and vcan1"
+    missing = vcan_guest.missing_vcan()
+    if not missing:
+        return "here", f"this host's {' and '.join(vcan_guest.CHANNELS)}"
+    lacks = f"this host has no {' or '.join(missing)}"
     if os.environ.get(vcan_guest.ENV_DISABLE) == "0":
-        return "skip", (f"no vcan0 on this host and the guest is off ({vcan_guest.ENV_DISABLE}=0); "
+        return "skip", (f"{lacks} and the guest is off ({vcan_guest.ENV_DISABLE}=0); "
                         f"fix: {vcan_guest.INSTALL_HINT}")
     tools = vcan_guest.find_tools()
     if tools.ok:
-        return "guest", f"a qemu guest with kernel {tools.version} (this host has no vcan0)"
-    return "skip", (f"no vcan0 on this host, and no guest: missing {'; '.join(tools.missing)}. "
+        return "guest", f"a qemu guest with kernel {tools.version} ({lacks})"
+    return "skip", (f"{lacks}, and no guest: missing {'; '.join(tools.missing)}. "
                     f"Fix: {vcan_guest.INSTALL_HINT}")
 
 
@@ -85,30 +89,65 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 @pytest.hookimpl(wrapper=True, tryfirst=True)
 def pytest_runtestloop(session: pytest.Session) -> Any:
-    """Boot the guest once, before the first test, for all the selected socketcan tests."""
+    """Boot the guest once, before the first test, for all the selected socketcan tests. It runs beside the
+    host's tests, at the lowest CPU priority (GUEST_NICE): they take little CPU (the campaigns wait on moving
+    legs in real time), and the guest's tests take their bounds from the timing factor they measure."""
     state = session.config.stash[STATE_KEY]
     if state["items"] and not session.config.option.collectonly:
-        _run_guest(session.config, state)
-    return (yield)
+        _start_guest(session.config, state)
+    try:
+        return (yield)
+    finally:
+        _end_guest(state)
 
 
-def _run_guest(config: pytest.Config, state: dict[str, Any]) -> None:
+GUEST_NICE = 19
+
+
+def _start_guest(config: pytest.Config, state: dict[str, Any]) -> None:
     reporter = config.pluginmanager.get_plugin("terminalreporter")
     nodeids = [item.nodeid for item in state["items"]]
     if reporter is not None:
-        reporter.write_line(f"socketcan: {len(nodeids)} tests in {state['why']} ...")
+        reporter.write_line(f"socketcan: {len(nodeids)} tests in {state['why']}, beside the host's tests ...")
+    # a generous bound on the whole guest: boot, numba compiles for its CPU, ~1 min per test under TCG
+    timeout_s = min(4 * 3600.0, 600.0 + 180.0 * len(nodeids))
+    host_workload = guest_timing.workload_seconds()  # here, before the host's tests load this machine
+    background = vcan_guest.Background(nice=GUEST_NICE)
     start = time.monotonic()
-    try:
-        # a generous bound on the whole guest: boot, numba compiles for its CPU, ~1 min per test under TCG
-        timeout_s = min(4 * 3600.0, 600.0 + 180.0 * len(nodeids))
-        run = vcan_guest.run_pytest_in_guest(["--rootdir", str(config.rootpath), *nodeids], timeout_s=timeout_s)
-    except vcan_guest.GuestError as exc:
-        state["error"] = str(exc)
-    else:
-        state["run"] = run
-    state["wall_s"] = time.monotonic() - start
+
+    def run() -> None:
+        try:
+            state["run"] = vcan_guest.run_pytest_in_guest(["--rootdir", str(config.rootpath), *nodeids],
+                                                          timeout_s=timeout_s, host_workload=host_workload,
+                                                          background=background)
+        except Exception as exc:  # reported on every socketcan test, never lost in the thread
+            state["error"] = f"{type(exc).__name__}: {exc}" if not isinstance(exc, vcan_guest.GuestError) else str(exc)
+        state["wall_s"] = time.monotonic() - start
+
+    state["background"] = background
+    state["thread"] = threading.Thread(target=run, name="socketcan-guest", daemon=True)
+    state["thread"].start()
+
+
+def _await_guest(item: pytest.Item, state: dict[str, Any]) -> None:
+    """Wait for the guest's tests (once), then say how it went."""
+    thread = state.get("thread")
+    if thread is None:
+        return
+    thread.join()
+    state["thread"] = None
+    reporter = item.config.pluginmanager.get_plugin("terminalreporter")
     if reporter is not None:
+        reporter.write_line("")
         reporter.write_line(_summary(state))
+
+
+def _end_guest(state: dict[str, Any]) -> None:
+    """At the session's end: a guest still running (the session stopped early) is powered off."""
+    thread = state.get("thread")
+    if thread is not None and thread.is_alive():
+        state["background"].cancelled.set()
+        thread.join(timeout=30.0)
 
 
 def _summary(state: dict[str, Any]) -> str:
@@ -126,6 +165,7 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> 
     state = item.config.stash[STATE_KEY]
     if item.config.stash[MODE_KEY] != "guest" or not is_socketcan(item) or item not in state["items"]:
         return None  # not sent to the guest (a real-time-only test): pytest's own protocol skips it
+    _await_guest(item, state)
     item.ihook.pytest_runtest_logstart(nodeid=item.nodeid, location=item.location)
     for report in _reports_for(item, state):
         item.ihook.pytest_runtest_logreport(report=report)

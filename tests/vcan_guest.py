@@ -26,6 +26,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,22 +61,39 @@ class GuestError(RuntimeError):
     """The guest could not be built or booted, or did not finish; says why."""
 
 
+@dataclass
+class Background:
+    """How a guest runs beside other work: at this niceness (qemu yields the CPUs to the host's processes), and
+    powered off early once `cancelled` is set."""
+
+    nice: int = 0
+    cancelled: threading.Event = field(default_factory=threading.Event)
+
+    def nice_prefix(self) -> list[str]:
+        """`nice -n N` before qemu's argv (its vCPU threads inherit it), or nothing."""
+        program = shutil.which("nice")
+        return [program, "-n", str(self.nice)] if self.nice and program else []
+
+
 def cache_dir() -> Path:
     """Where the initramfs, the KVM verdict and the last runs live (`$XDG_CACHE_HOME/stewart-hil/guest`)."""
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "stewart-hil" / "guest"
 
 
-def host_has_vcan(channels: tuple[str, ...] = CHANNELS) -> bool:
-    """Whether a socketcan bus opens on each of `channels` here."""
+def missing_vcan(channels: tuple[str, ...] = CHANNELS) -> list[str]:
+    """The channels of `channels` that no socketcan bus opens on here (all of them off Linux)."""
     try:
         import can
-
-        for channel in channels:
+    except ImportError:
+        return list(channels)
+    missing = []
+    for channel in channels:
+        try:
             can.Bus(interface="socketcan", channel=channel).shutdown()
-    except Exception:  # python-can raises CanError subclasses, OSError, or ImportError off Linux
-        return False
-    return True
+        except Exception:  # python-can raises CanError subclasses, OSError, or ImportError off Linux
+            missing.append(channel)
+    return missing
 
 
 @dataclass
@@ -217,10 +235,12 @@ def _new_run_folder() -> Path:
 
 
 def run_in_guest(command: list[str], env: dict[str, str] | None = None, cwd: Path = REPO_ROOT,
-                 timeout_s: float = 1200.0, memory_mb: int = 3072, cpus: int = 2) -> GuestRun:
+                 timeout_s: float = 1200.0, memory_mb: int = 3072, cpus: int = 2,
+                 background: Background | None = None) -> GuestRun:
     """Boot the guest, run `command` (argv) in `cwd` with `env` on top of a minimal one, power off.
 
-    Raises GuestError when the tools are missing, the guest does not boot or the command runs out of time.
+    Raises GuestError when the tools are missing, the guest does not boot, the command runs out of time or
+    `background` is cancelled.
     """
     tools = find_tools()
     if not tools.ok:
@@ -240,20 +260,20 @@ def run_in_guest(command: list[str], env: dict[str, str] | None = None, cwd: Pat
     errors = []
     for accel in _accelerators():
         try:
-            return _boot(tools, initrd, folder, accel, timeout_s, memory_mb, cpus)
+            return _boot(tools, initrd, folder, accel, timeout_s, memory_mb, cpus, background or Background())
         except GuestError as exc:
             errors.append(f"{accel}: {exc}")
     raise GuestError("; ".join(errors) + f" (files in {folder})")
 
 
 def _boot(tools: GuestTools, initrd: Path, folder: Path, accel: str, timeout_s: float, memory_mb: int,
-          cpus: int) -> GuestRun:
+          cpus: int, background: Background) -> GuestRun:
     assert tools.qemu is not None and tools.kernel is not None
     (folder / "status").unlink(missing_ok=True)
     cmdline = ("root=hostroot rootfstype=9p rootflags=trans=virtio,version=9p2000.L,msize=512000,cache=loose rw "
                f"init={folder / 'init.sh'} console=ttyS0 quiet loglevel=1 panic=-1")
     cpu = ["-accel", "kvm", "-cpu", "host"] if accel == "kvm" else ["-accel", "tcg,thread=multi", "-cpu", TCG_CPU]
-    argv = [tools.qemu, *cpu, "-m", str(memory_mb), "-smp", str(cpus), "-kernel", str(tools.kernel),
+    argv = [*background.nice_prefix(), tools.qemu, *cpu, "-m", str(memory_mb), "-smp", str(cpus), "-kernel", str(tools.kernel),
             "-initrd", str(initrd), "-append", cmdline,
             "-fsdev", "local,id=root9p,path=/,security_model=passthrough,multidevs=remap",
             "-device", "virtio-9p-pci,fsdev=root9p,mount_tag=hostroot",
@@ -277,7 +297,8 @@ def _boot(tools: GuestTools, initrd: Path, folder: Path, accel: str, timeout_s: 
                         raise GuestError(f"no boot under KVM within {KVM_PROBE_S:.0f} s (nested virtualisation?)")
                 if elapsed > timeout_s:
                     raise GuestError(f"the guest did not finish within {timeout_s:.0f} s")
-                time.sleep(0.2)
+                if background.cancelled.wait(0.2):
+                    raise GuestError("cancelled: the test session ended before the guest's tests did")
         finally:
             if proc.poll() is None:
                 proc.kill()
@@ -305,10 +326,15 @@ class PytestRun:
     tests_s: float
 
 
-def run_pytest_in_guest(args: list[str], timeout_s: float = 1500.0) -> PytestRun:
-    """Run `python -m pytest ARGS` in the guest on this checkout; the guest plugin writes a JSON report."""
+def run_pytest_in_guest(args: list[str], timeout_s: float = 1500.0, host_workload: float | None = None,
+                        background: Background | None = None) -> PytestRun:
+    """Run `python -m pytest ARGS` in the guest on this checkout; the guest plugin writes a JSON report.
+
+    `host_workload` is `workload_seconds()` of this host unloaded (measured here when not given): the guest's
+    timing factor is its own time for the workload over this."""
+    if host_workload is None:
+        host_workload = workload_seconds()
     warm_guest_kernels(cache_dir())
-    host_workload = workload_seconds()
     report_path = None
     folder_env: dict[str, str] = {}
     report_dir = cache_dir() / "reports"
@@ -328,7 +354,7 @@ def run_pytest_in_guest(args: list[str], timeout_s: float = 1500.0) -> PytestRun
     argv = [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-p", "no:hypothesispytest", "-p", "no:benchmark",
             "-p", "tests.socketcan_plugin", "-rA", *args]
     try:
-        guest = run_in_guest(argv, folder_env, timeout_s=timeout_s)
+        guest = run_in_guest(argv, folder_env, timeout_s=timeout_s, background=background)
         try:
             data = json.loads(report_path.read_text() or "{}")
         except (OSError, json.JSONDecodeError) as exc:

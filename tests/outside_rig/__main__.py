@@ -10,7 +10,7 @@ import os
 import signal
 import socket
 import sys
-import threading
+import time
 from pathlib import Path
 
 import can
@@ -58,9 +58,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"warning: no real-time scheduling for the outside rig: {error}", file=sys.stderr)
     truth = hidden_truth(load_geometry(args.geometry), args.seed)
     options = {"port": args.can_port} if args.can_interface == "udp_multicast" else {}
-    stop = threading.Event()
+    signalled: list[int] = []  # no lock in the handler: a second signal may come while one is handled
     for signum in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(signum, lambda *_: stop.set())
+        signal.signal(signum, lambda signum, _frame: signalled.append(signum))
     with can.Bus(interface=args.can_interface, channel=args.can_channel, **options) as bus:
         _enlarge_receive_buffer(bus)
         rig = OutsideRig(bus, read_rig_file(Path(args.rig)), truth, args.seed,
@@ -69,8 +69,8 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps({"can_interface": args.can_interface, "can_channel": args.can_channel,
                               "can_port": args.can_port, "cmm": f"ipp://127.0.0.1:{rig.cmm.port}",
                               "cmm_frame_guess": cmm_frame_guess(), "seed": args.seed}), flush=True)
-            while not stop.wait(0.5):
-                pass
+            while not signalled:
+                time.sleep(0.1)
         finally:
             rig.stop()
     return 0
