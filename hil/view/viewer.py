@@ -48,17 +48,22 @@ def _serve(host: str, port: int, inbox: Any, ready: Any) -> None:
     except Exception as error:  # the SDK raises its own RuntimeError subclasses
         ready.send(("error", str(error)))
         return
+
+    def new_channel(topic: str) -> Any:
+        name = fmt.TOPIC_SCHEMAS.get(topic, "")
+        schema = foxglove.Schema(name=name, encoding="jsonschema", data=fmt.encode(fmt.SCHEMAS[name])) \
+            if name else None
+        return foxglove.Channel(topic, schema=schema, message_encoding="json", context=context)
+
+    # Every topic advertised before a viewer can connect: a channel made while a viewer was subscribing to the
+    # ones before it could miss that viewer (seen under load: the scene's subscription answered by a status).
+    channels: dict[str, Any] = {topic: new_channel(topic) for topic in fmt.TOPIC_SCHEMAS}
     ready.send(("port", int(server.port)))
-    channels: dict[str, Any] = {}
     while (item := inbox.get()) is not None:
         topic, payload, log_time_ns = item
         channel = channels.get(topic)
         if channel is None:
-            name = fmt.TOPIC_SCHEMAS.get(topic, "")
-            schema = foxglove.Schema(name=name, encoding="jsonschema", data=fmt.encode(fmt.SCHEMAS[name])) \
-                if name else None
-            channel = channels[topic] = foxglove.Channel(topic, schema=schema, message_encoding="json",
-                                                         context=context)
+            channel = channels[topic] = new_channel(topic)
         try:
             channel.log(fmt.encode(payload), log_time=log_time_ns)
         except Exception:  # a viewer problem must never end the live view

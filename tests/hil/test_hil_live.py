@@ -22,6 +22,7 @@ from tests.hil.test_hil_scene import validate_foxglove
 
 SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk's server speaks (the successor of foxglove.websocket.v1)
 WANTED = (fmt.TOPIC_POSE, fmt.TOPIC_SCENE)
+STATUS = "(status)"  # the key of the server's status messages in what `watch` returns
 
 
 async def watch(url: str, seconds: float, wanted: tuple[str, ...] | None = WANTED,
@@ -41,6 +42,8 @@ async def watch(url: str, seconds: float, wanted: tuple[str, ...] | None = WANTE
                 break
             if isinstance(message, str):
                 op = json.loads(message)
+                if op["op"] == "status":  # the server's word on a subscription that failed, say
+                    received.setdefault(STATUS, []).append(op)
                 if op["op"] == "advertise":
                     chosen = [c for c in op["channels"] if wanted is None or c["topic"] in wanted]
                     new = [{"id": len(subscriptions) + k, "channelId": c["id"]} for k, c in enumerate(chosen)]
@@ -80,7 +83,7 @@ def test_a_viewer_receives_the_pose_and_the_scene_while_the_campaign_runs(tmp_pa
             process.wait()
     assert process.returncode == 0, err
     assert len(received[fmt.TOPIC_POSE]) >= 20 and len(received[fmt.TOPIC_SCENE]) >= 20, \
-        {k: len(v) for k, v in received.items()}
+        ({k: len(v) for k, v in received.items()}, received.get(STATUS))
     for topic, schema in ((fmt.TOPIC_POSE, "foxglove.PoseInFrame"), (fmt.TOPIC_SCENE, "foxglove.SceneUpdate")):
         validate_foxglove(schema, received[topic][-1])
     contents = fmt.read_log(log)

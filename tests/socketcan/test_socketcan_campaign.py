@@ -349,7 +349,9 @@ def test_a_campaign_on_af_can_witnessed_by_candump_through_a_foreign_flood_until
                    f"({missed / len(during):.2%}; before the flood {missed_before / max(1, len(before)):.2%})")
     else:
         faults = [(t, r) for t, s, r in states if s == "FAULT" and t >= flood_ns]
-        assert faults and "STOPPING" in [s for _, s, _ in states], states[-4:]
+        assert faults and "STOPPING" in [s for _, s, _ in states], (
+            f"the campaign ended during the flood without a controlled stop (exit {run.returncode}); states "
+            f"{states[-4:]}; its stderr: {ended[-2000:]}\nthe sim's stderr: {sim_stderr_so_far(sim['proc'])[-1500:]}")
         verdict = f"stopped cleanly (STOPPING -> FAULT): {faults[0][1][:100]}"
         since = call_sim_process(sim["proc"], "cmm_measurements")
         run = start_run(sim, plan, tmp_path / "emcy.mcap", rate)
