@@ -163,7 +163,7 @@ def run_session(endpoints: Endpoints, geometry: Geometry, poses: Poses, pose_ids
         fmt.META_CAMPAIGN: {"poses_csv": poses_csv_text(poses, pose_ids), "count": str(len(poses))},
     }
     stop = threading.Event()
-    with ProcessLogWriter(output, metadata=metadata) as writer:  # the writing off this process's lock
+    with ProcessLogWriter(output, metadata=metadata, time_scale=time_scale) as writer:  # off this process's lock
         log = LogFanout(writer, live)
         if previous is not None:
             carried = carry_over(previous, writer)

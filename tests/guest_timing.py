@@ -82,3 +82,23 @@ def workload_seconds(repeats: int = 3) -> float:
             acc += (i % 7) * 0.5 - table.get((i * 31) & 1023, 0.0) * 1e-6
         best = min(best, time.perf_counter() - start)
     return best
+
+
+def busy_cores(interval_s: float = 0.5) -> float | None:
+    """How many CPUs this machine's processes kept busy over `interval_s` (user, nice, system, irq; not the
+    hypervisor's steal), from /proc/stat; None where there is none. Called while this process sleeps, it is the
+    load of the others."""
+
+    def sample() -> tuple[int, int]:
+        with open("/proc/stat") as stat:
+            fields = [int(v) for v in stat.readline().split()[1:9]]  # user nice system idle iowait irq softirq steal
+        return fields[0] + fields[1] + fields[2] + fields[5] + fields[6], sum(fields)
+
+    try:
+        busy0, total0 = sample()
+        time.sleep(interval_s)
+        busy1, total1 = sample()
+    except (OSError, ValueError, IndexError):
+        return None
+    cpus = os.cpu_count() or 1
+    return cpus * (busy1 - busy0) / max(1, total1 - total0)

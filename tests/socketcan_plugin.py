@@ -6,7 +6,7 @@ first test, runs exactly the selected socketcan tests there while the host's tes
 CPU priority), and each of them reports the guest's outcome here (a guest that did not boot is an error that
 says why). Without either they skip with the fix.
 Inside the guest (`STEWART_VCAN_GUEST=1`) they run directly on vcan0 and their reports go to a JSON file.
-`STEWART_SOCKETCAN_GUEST=0` turns the guest off. Python in the emulated guest runs 11-29x slower than on
+`STEWART_SOCKETCAN_GUEST=0` turns the guest off; `=first` runs it alone, before the host's tests. Python in the emulated guest runs 11-29x slower than on
 the host: the tests take their loop rate, motion speed and bounds in seconds from its measured timing
 factor (tests.guest_timing.scaled_config, scaled_s).
 """
@@ -94,7 +94,10 @@ def pytest_runtestloop(session: pytest.Session) -> Any:
     legs in real time), and the guest's tests take their bounds from the timing factor they measure."""
     state = session.config.stash[STATE_KEY]
     if state["items"] and not session.config.option.collectonly:
-        _start_guest(session.config, state)
+        first = _guest_first()
+        _start_guest(session.config, state, first)
+        if first:
+            _await_guest(session.config, state)
     try:
         return (yield)
     finally:
@@ -102,17 +105,31 @@ def pytest_runtestloop(session: pytest.Session) -> Any:
 
 
 GUEST_NICE = 19
+# Other processes keeping more CPUs than this busy would starve a guest at nice 19 (seen: one busy loop beside the
+# suite, vcan0 up after 59-89 s instead of 15 s, and the guest's campaign timed out): then it runs first, alone.
+BUSY_CORES_FIRST = 0.5
 
 
-def _start_guest(config: pytest.Config, state: dict[str, Any]) -> None:
+def _guest_first() -> str:
+    """Why the guest runs alone before the host's tests, or "" when it runs beside them."""
+    if os.environ.get(vcan_guest.ENV_DISABLE) == "first":
+        return f"{vcan_guest.ENV_DISABLE}=first"
+    busy = guest_timing.busy_cores()
+    if busy is not None and busy > BUSY_CORES_FIRST:
+        return f"{busy:.1f} CPUs busy with other work"
+    return ""
+
+
+def _start_guest(config: pytest.Config, state: dict[str, Any], first: str) -> None:
     reporter = config.pluginmanager.get_plugin("terminalreporter")
     nodeids = [item.nodeid for item in state["items"]]
     if reporter is not None:
-        reporter.write_line(f"socketcan: {len(nodeids)} tests in {state['why']}, beside the host's tests ...")
+        when = f"before the host's tests ({first})" if first else "beside the host's tests"
+        reporter.write_line(f"socketcan: {len(nodeids)} tests in {state['why']}, {when} ...")
     # a generous bound on the whole guest: boot, numba compiles for its CPU, ~1 min per test under TCG
     timeout_s = min(4 * 3600.0, 600.0 + 180.0 * len(nodeids))
     host_workload = guest_timing.workload_seconds()  # here, before the host's tests load this machine
-    background = vcan_guest.Background(nice=GUEST_NICE)
+    background = vcan_guest.Background(nice=0 if first else GUEST_NICE)
     start = time.monotonic()
 
     def run() -> None:
@@ -129,14 +146,14 @@ def _start_guest(config: pytest.Config, state: dict[str, Any]) -> None:
     state["thread"].start()
 
 
-def _await_guest(item: pytest.Item, state: dict[str, Any]) -> None:
+def _await_guest(config: pytest.Config, state: dict[str, Any]) -> None:
     """Wait for the guest's tests (once), then say how it went."""
     thread = state.get("thread")
     if thread is None:
         return
     thread.join()
     state["thread"] = None
-    reporter = item.config.pluginmanager.get_plugin("terminalreporter")
+    reporter = config.pluginmanager.get_plugin("terminalreporter")
     if reporter is not None:
         reporter.write_line("")
         reporter.write_line(_summary(state))
@@ -165,7 +182,7 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> 
     state = item.config.stash[STATE_KEY]
     if item.config.stash[MODE_KEY] != "guest" or not is_socketcan(item) or item not in state["items"]:
         return None  # not sent to the guest (a real-time-only test): pytest's own protocol skips it
-    _await_guest(item, state)
+    _await_guest(item.config, state)
     item.ihook.pytest_runtest_logstart(nodeid=item.nodeid, location=item.location)
     for report in _reports_for(item, state):
         item.ihook.pytest_runtest_logreport(report=report)

@@ -41,7 +41,7 @@ from tests.guest_timing import (
 from tests.helpers import REPO_ROOT, checkout_pythonpath
 
 ENV_REPORT = "STEWART_GUEST_REPORT"  # inside the guest: where the pytest plugin writes the per-test reports
-ENV_DISABLE = "STEWART_SOCKETCAN_GUEST"  # "0": never boot a guest (socketcan tests skip without vcan0)
+ENV_DISABLE = "STEWART_SOCKETCAN_GUEST"  # "0": no guest (they skip without vcan0); "first": before the host's tests
 INSTALL_HINT = ("apt-get install qemu-system-x86 linux-image-amd64 can-utils initramfs-tools "
                 "(a guest kernel with vcan), or on a kernel with vcan: modprobe vcan && "
                 "for c in vcan0 vcan1; do ip link add dev $c type vcan && ip link set up $c; done")

@@ -96,7 +96,8 @@ def run_follow(endpoints: Endpoints, geometry: Geometry, settings: FollowSetting
     stop = threading.Event()
     file_source = FileSource(*settings.trajectory, loop=settings.loop) if settings.trajectory is not None else None
     feedback = FeedbackSender(settings.feedback) if settings.feedback is not None else None
-    with ProcessLogWriter(output, metadata=metadata) as writer, contextlib.ExitStack() as stack:
+    with ProcessLogWriter(output, metadata=metadata, time_scale=time_scale) as writer, \
+            contextlib.ExitStack() as stack:
         log = LogFanout(writer, live)
         limits = config.limits
         stream = (UdpStream(settings.sock, log, lambda pose: refusal(geometry, limits, pose))

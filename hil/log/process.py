@@ -52,11 +52,12 @@ class ProcessLogWriter(QueuedLog):
 
     `written` counts the messages handed to the writer process, and after `finish()` those it wrote;
     `dropped` adds the ones it could not write (e.g. not JSON-encodable) to the ones this side dropped.
+    `time_scale` stretches the wait for its interpreter to start (`stewart run --time-scale`).
     """
 
     def __init__(self, output: str | os.PathLike[str], *, queue_size: int = 200_000, flush_interval_s: float = 0.5,
                  chunk_size: int = 256 * 1024, metadata: Mapping[str, Mapping[str, str]] | None = None,
-                 drain_interval_s: float = 0.01) -> None:
+                 drain_interval_s: float = 0.01, time_scale: float = 1.0) -> None:
         super().__init__(queue_size, drain_interval_s)
         # its own interpreter, not a fork of a process with threads and an open bus, nor a re-run of __main__
         self._process = _start_at_normal_priority([sys.executable, "-m", "hil.log"])  # hil/log/__main__.py
@@ -66,7 +67,7 @@ class ProcessLogWriter(QueuedLog):
                    "metadata": {name: dict(record) for name, record in (metadata or {}).items()}}
         with contextlib.suppress(OSError):  # if it did not start, the reply says so
             self._write_frame(pickle.dumps(options, protocol=pickle.HIGHEST_PROTOCOL))
-        reply = self._reply(START_TIMEOUT_S, "start")
+        reply = self._reply(START_TIMEOUT_S * time_scale, "start")  # a start-up wait: scaled like the others
         if reply["kind"] == "error":
             self._process.wait(5.0)
             raise OSError(reply["message"])
