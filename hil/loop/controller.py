@@ -56,6 +56,7 @@ class Controller:
             self.stop("controller closed", fault=False)
         if self.loop.stop():  # a loop that hangs on keeps the heartbeat: it stays silent, the drives' watchdog fires
             self.core.release()
+            self.core.recorder.frames_after_the_last_cycle()
 
     def __enter__(self) -> Controller:
         return self.start()

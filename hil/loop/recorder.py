@@ -100,12 +100,21 @@ class Recorder:
         log = self.log
         if log is None:
             return
-        for topic, frames in ((fmt.TOPIC_CAN_RX, self._take("rx")), (fmt.TOPIC_CAN_TX, self._take("tx"))):
-            if frames:
-                log.log(topic, {"t_ns": deadline_ns, "frames": fmt.CanFrames(frames)})  # dicts made by the writer
+        self._hand_over_frames(log, deadline_ns)
         log.log(fmt.TOPIC_TIMING, {"t_ns": deadline_ns, "cycle": index, "lateness_ns": lateness_ns,
                                    "work_ns": work_ns, "overruns_in_a_row": overruns_in_a_row})
         log.cycle_ended()
+
+    def frames_after_the_last_cycle(self) -> None:
+        """Once the loop has ended: the frames tapped since its last cycle (the drives' status that a campaign's
+        end waited for, say), so that the log ends with them."""
+        if self.log is not None:
+            self._hand_over_frames(self.log, time.monotonic_ns())
+
+    def _hand_over_frames(self, log: Logger, t_ns: int) -> None:
+        for topic, frames in ((fmt.TOPIC_CAN_RX, self._take("rx")), (fmt.TOPIC_CAN_TX, self._take("tx"))):
+            if frames:
+                log.log(topic, {"t_ns": t_ns, "frames": fmt.CanFrames(frames)})  # dicts made by the writer
 
     def _take(self, direction: str) -> list[Frame]:
         frames = self._rx if direction == "rx" else self._tx

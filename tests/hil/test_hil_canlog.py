@@ -90,3 +90,20 @@ def test_frames_the_recorder_hands_over_as_tuples_are_the_same_bytes_in_the_log(
         assert data == by_hand, name
     assert [(f.arbitration_id, bytes(f.data)) for f in frames_from_log(fmt.read_log(path))] == [
         (i, d) for _, i, d in frames]
+
+
+def test_frames_tapped_after_the_loops_last_cycle_are_logged_when_the_controller_closes(tmp_path: Path) -> None:
+    """The drives' last status TPDO can come between the loop's last cycle and its end (a campaign's end waits
+    for it): the recorder hands those frames over too (CI saw a log end on ACTIVE where the drives were in HOLD)."""
+    from hil.loop.recorder import Recorder
+
+    path = tmp_path / "end.mcap"
+    with LogWriter(path) as log:
+        recorder = Recorder(log)
+        recorder.frame("tx", 0x080, b"", 1_000)
+        recorder.cycle(2_000, 0, 0, 0, 0)
+        recorder.frame("rx", 0x191, bytes.fromhex("0f00"), 3_000)  # after the last cycle: ACTIVE
+        recorder.frame("rx", 0x191, bytes.fromhex("0b00"), 4_000)  # HOLD
+        recorder.frames_after_the_last_cycle()
+    rx = [(f["id"], f["data"]) for m in fmt.read_log(path).topic(fmt.TOPIC_CAN_RX) for f in m.payload["frames"]]
+    assert rx == [(0x191, "0f00"), (0x191, "0b00")]
