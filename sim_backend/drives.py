@@ -9,7 +9,9 @@ bus set-point only with device mode 0x6042 = 1 and control mode 0x6043 = 9 (axis
 models), else it holds. Its PDOs are the ones its node holds at NMT start (the device file's, or what the
 host wrote): RPDOs write their mapped objects (dummy entries skipped), the status TPDO goes out on every n-th
 SYNC (types 1..240), on its event timer (254/255), or never (255 with event timer 0, the default of many
-devices). The master's heartbeat (0x1016:1) stopping is a fault. `Drives` owns no lock and no thread:
+devices). The master's heartbeat (0x1016:1) stopping is a fault; time in which the simulator itself was held
+up (its watchdog checks `SIM_HELD_UP_NS` or more apart: a host pause of both sides) is not silence, as a
+drive's own clock would not have run either. `Drives` owns no lock and no thread:
 `LegNodes` calls it under its lock and flushes what it queued with `emit`.
 """
 
@@ -92,6 +94,9 @@ class SimDrive:
                 and self.value(c408.OD_CONTROL_MODE) == c408.CONTROL_MODE_AXIS_POSITION)
 
 
+SIM_HELD_UP_NS = 50_000_000  # watchdog checks this far apart (ten 5 ms ticks): the simulator was held up
+
+
 class Drives:
     """The drives of one plant; see the module docstring."""
 
@@ -104,6 +109,7 @@ class Drives:
         self.drives: list[SimDrive] = []
         self._consumed: set[int] = set()
         self.hearing: set[int] | None = None  # legs whose drives hear the frames being delivered (None: all)
+        self._checked_ns: int | None = None  # the last watchdog check
 
     def add(self, drv: SimDrive) -> SimDrive:
         """Take a drive (leg 0-based) and its PDOs from its node."""
@@ -236,8 +242,13 @@ class Drives:
                     drv.stall_s = 0.0
 
     def check_watchdog(self, now_ns: int) -> None:
-        """Heartbeat consumers: a drive whose producer is silent for its time faults (fail-safe)."""
+        """Heartbeat consumers: a drive whose producer is silent for its time faults (fail-safe); a gap since
+        the last check of `SIM_HELD_UP_NS` or more was the simulator's own pause and does not count."""
+        held_up = 0 if self._checked_ns is None else now_ns - self._checked_ns
+        self._checked_ns = now_ns
         for drv in self.drives:
+            if held_up >= SIM_HELD_UP_NS and drv.heartbeat_seen_ns is not None:
+                drv.heartbeat_seen_ns = min(drv.heartbeat_seen_ns + held_up, now_ns)
             seen = drv.heartbeat_seen_ns
             if drv.heartbeat_ms and seen is not None and now_ns - seen > drv.heartbeat_ms * 1_000_000:
                 drv.heartbeat_seen_ns = None  # one event per loss; re-armed by the next heartbeat

@@ -108,6 +108,20 @@ def test_the_drive_faults_fail_safe_when_the_heartbeat_stops(sim: tuple[LegNodes
     assert all(d.state == DeviceState.ACTIVE for d in nodes.drives)  # commanded again
 
 
+def test_a_pause_of_the_simulator_itself_is_not_the_masters_silence(sim: tuple[LegNodes, Clock, list[Frame]]) -> None:
+    nodes, clock, _ = sim
+    beat(nodes)
+    nodes.deliver([rpdo(leg, ACTIVE_WORD, nodes.plant.position[leg]) for leg in range(cp.LEGS)])
+    run(nodes, clock, 50, heartbeat_every_ms=None)
+    clock.ns += 1_000 * MS  # no tick for a second: the simulator was held up with the host (GC, a VM's pause)
+    nodes.tick()
+    assert all(d.state == DeviceState.ACTIVE for d in nodes.drives)
+    run(nodes, clock, 45, heartbeat_every_ms=None)  # 50 + 45 ms of silence while it ran: under the 100 ms
+    assert all(d.state == DeviceState.ACTIVE for d in nodes.drives)
+    run(nodes, clock, 15, heartbeat_every_ms=None)  # over it (and the fault reaction): the master's own silence faults
+    assert all(d.state == DeviceState.FAULT_DISABLED and d.error_code == 0x8130 for d in nodes.drives)
+
+
 def test_no_watchdog_before_the_first_heartbeat_nor_after_a_reset(sim: tuple[LegNodes, Clock, list[Frame]]) -> None:
     nodes, clock, _ = sim
     nodes.deliver([rpdo(leg, ACTIVE_WORD, nodes.plant.position[leg]) for leg in range(cp.LEGS)])
