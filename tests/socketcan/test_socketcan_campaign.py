@@ -7,8 +7,9 @@ campaign (its processes start slowly under emulation): the CMM's frame and the f
 more measurements while `cangen` floods the bus with foreign low-priority frames, then `cansend` injects an
 EMCY. Then:
 - the readings that came over AF_CAN give, by FK, the pose the CMM measured (to within the nominal geometry);
-- every frame of /can/rx and /can/tx in the log is in candump's record (same id, data and order), and nothing
-  that candump saw on the bus while the controller ran is missing from the log;
+- every frame of /can/rx and /can/tx in the log is in candump's record (same id, data and order; a sent frame
+  up to two places off, as the kernel's loopback delivers it), and nothing that candump saw on the bus while the
+  controller ran is missing from the log;
 - under the flood the loop keeps its deadlines or stops cleanly, and the test says which;
 - the outside EMCY gives a controlled stop, in the log.
 Runs on vcan0 and vcan1 here or in the guest (tests/socketcan_plugin.py). Under emulation the loop rate is scaled
@@ -46,6 +47,7 @@ POSES = 12  # the plan: the EMCY stops the campaign after its second pose (campa
             # calibrate run on the virtual bus and slcan)
 FLOOD_ID = 0x7E5  # foreign and low-priority: above every id of the leg protocol (heartbeats end at 0x716)
 FLOOD_GAP_MS = 1  # cangen -g: one 8-byte frame per ms = 1000 frames/s
+TX_SLACK = 2  # places a sent frame may be off in candump's record (check_the_witness)
 FLOOD_BITS = 47 + 8 * 8  # classic 11-bit frame, 8 bytes, no stuffing (docs/can-protocol.md)
 EMCY_NODE = 0x03  # encoder of leg 3: EMCY id 0x083
 EMCY_DATA = "0010010000000000"  # code 0x1000 (generic error, little-endian), register 0x01
@@ -179,14 +181,24 @@ def logged_frames(contents: fmt.LogContents, topic: str) -> list[tuple[int, int,
     return [(f["t_ns"], f["id"], f["data"]) for m in contents.topic(topic) for f in m.payload["frames"]]
 
 
-def find_run(record: list[str], run: list[str]) -> int:
-    """Index in `record` where `run` occurs as a contiguous block, or -1."""
-    if not run:
-        return -1
-    for start in range(len(record) - len(run) + 1):
-        if record[start] == run[0] and record[start:start + len(run)] == run:
-            return start
-    return -1
+def find_block(record: list[str], block: list[str], slack: int = 0) -> tuple[int, int]:
+    """Where in `record` `block` occurs as one contiguous run, with each frame at most `slack` places from its
+    own (the same frames, none missing or extra): (start, frames out of place), or (-1, 0)."""
+    n = len(block)
+    for start in range(len(record) - n + 1):
+        window = record[start:start + n]
+        if window == block:
+            return start, 0
+        if slack and sorted(window) == sorted(block):
+            used, moved = [False] * n, 0
+            for i, frame in enumerate(block):  # the leftmost free match within reach: optimal here
+                j = next((j for j in range(max(0, i - slack), min(n, i + slack + 1)) if not used[j] and window[j] == frame), -1)
+                if j < 0:
+                    break
+                used[j], moved = True, moved + (j != i)
+            else:
+                return start, moved
+    return -1, 0
 
 
 def show(capsys: pytest.CaptureFixture[str], text: str) -> None:
@@ -254,26 +266,27 @@ def send_emcy_and_check_the_stop(run: subprocess.Popen[str], log: Path, rate: in
             f"reason: {after[1][2][:80]}")
 
 
-def check_the_witness(contents: fmt.LogContents, bus: list[tuple[int, str]]) -> int:
+def check_the_witness(contents: fmt.LogContents, bus: list[tuple[int, str]]) -> tuple[int, int]:
     """Every logged frame is in candump's record, per CAN id in order, and no frame on the bus while the
     controller logged is missing from the log; the flood's frames (foreign: the log keeps what it received of
-    them) in candump's order. The frames matched."""
+    them) in candump's order. The frames matched, and the sent ones out of place."""
     rx, tx = logged_frames(contents, fmt.TOPIC_CAN_RX), logged_frames(contents, fmt.TOPIC_CAN_TX)
     assert rx and tx
     tx_ids, rx_ids = {i for _, i, _ in tx}, {i for _, i, _ in rx}
     assert not tx_ids & rx_ids, "a CAN id both sent and received by the controller"
-    # per CAN id (one sender each; frames of different threads may be logged in another order than they went
-    # out): the logged frames are one contiguous block of candump's record of that id, so none between the
-    # first and the last logged one is missing from the log
-    matched, first = 0, len(bus)
-    for name, logged, ids in (("rx", rx, rx_ids), ("tx", tx, tx_ids)):
+    # per CAN id: the logged frames are one block of candump's record of that id (none in between missing), the
+    # sent ones up to TX_SLACK places off: af_can's loopback queues a sent frame on its CPU's backlog, and a drive's
+    # RPDO goes out from two threads (the loop's, a command's). 9 adjacent swaps in 20,000 frames sent under one
+    # lock from two threads on the guest's two CPUs, none on one CPU (CI28 failed on one).
+    matched, first, moved = 0, len(bus), 0
+    for name, logged, ids, slack in (("rx", rx, rx_ids, 0), ("tx", tx, tx_ids, TX_SLACK)):
         for can_id in sorted(ids - {FLOOD_ID}):
             on_bus = [k for k, (i, _) in enumerate(bus) if i == can_id]
-            block = [d for _, i, d in logged if i == can_id]
-            at = find_run([bus[k][1] for k in on_bus], block)
+            block, record = [d for _, i, d in logged if i == can_id], [bus[k][1] for k in on_bus]
+            at, out_of_place = find_block(record, block, slack)
             assert at >= 0, f"{name} 0x{can_id:03X}: the logged frames are not one block of candump's record " \
-                            f"({len(block)} logged, {len(on_bus)} on the bus)"
-            matched += len(block)
+                            f"({len(block)} logged, {len(on_bus)} on the bus): {first_difference(block, record)}"
+            matched, moved = matched + len(block), moved + out_of_place
             if len(set(block)) > 1:  # where the log began: an id whose data change (a heartbeat's repeat)
                 first = min(first, on_bus[at])
     flood_on_bus = iter(d for i, d in bus if i == FLOOD_ID)
@@ -281,7 +294,16 @@ def check_the_witness(contents: fmt.LogContents, bus: list[tuple[int, str]]) -> 
     assert flood_logged and all(d in flood_on_bus for d in flood_logged), "flood frames not in candump's order"
     others = [(i, d) for i, d in bus[first:] if i not in rx_ids | tx_ids]
     assert not others, f"frames on the bus that the log lacks: {others[:5]}"
-    return matched + len(flood_logged)
+    return matched + len(flood_logged), moved
+
+
+def first_difference(block: list[str], record: list[str]) -> str:
+    """Where one id's logged frames and candump's record part, from the start where they agree longest."""
+    def agree(start: int) -> int:
+        return next((i for i, d in enumerate(block) if record[start + i:start + i + 1] != [d]), len(block))
+    start = max(range(len(record) or 1), key=agree)
+    i = agree(start)
+    return f"from frame {i} of the log: logged {block[i:i + 4]}, candump {record[start + i:start + i + 4]}"
 
 
 def check_the_readings(log: Path) -> str:
@@ -363,7 +385,7 @@ def test_a_campaign_on_af_can_witnessed_by_candump_through_a_foreign_flood_until
                 run.kill()
                 run.wait()
     readings = check_the_readings(log)
-    matched = check_the_witness(contents, dump.frames())
+    matched, moved = check_the_witness(contents, dump.frames())
     buses = dump.buses_of()  # each leg's frames on its own bus, SYNC on both (configs/rig-two-buses.toml)
     assert [buses.get(0x180 + leg) for leg in range(1, 7)] == [{"vcan0"}] * 3 + [{"vcan1"}] * 3, buses
     assert buses.get(0x080) == {"vcan0", "vcan1"}, buses
@@ -371,7 +393,7 @@ def test_a_campaign_on_af_can_witnessed_by_candump_through_a_foreign_flood_until
     reached = foreign / max(flood_s, 1e-9) * FLOOD_BITS / 1e6  # what cangen got onto the bus, not what it asked
     show(capsys, f"campaign at {rate} Hz (timing factor {timing_factor():.1f}), {campaign_s:.0f} s: {readings} of "
                  f"the CMM's pose; candump {len(dump.frames())} frames, all {matched} logged ones in its record, "
-                 f"each id in order, none on the bus missing from the log")
+                 f"each id in order ({moved} sent frames swapped by the loopback), none on the bus missing from the log")
     show(capsys, f"cangen flood 0x{FLOOD_ID:X}, asked 8 bytes every {FLOOD_GAP_MS} ms = {load:.1%} of 1 Mbit/s, "
                  f"reached {foreign} frames in {flood_s:.0f} s = {reached:.1%}, at {rate} Hz (timing factor "
                  f"{timing_factor():.1f}): the loop {verdict}")
