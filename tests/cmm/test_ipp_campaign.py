@@ -48,7 +48,8 @@ def test_an_ipp_campaign_with_faults_completes_and_calibrates(tmp_path: Path) ->
                              on_sample=after_sample)
         stats = sim.ipp_stats()
         truth = sim.true_geometry
-    assert report.result.taken == list(range(12)) and not report.result.interrupted
+    assert report.result.taken == list(range(12)) and not report.result.interrupted, (report.result.skipped,
+                                                                                      report.result.interrupted)
     assert stats["violations"] == {} and stats["sessions_ended"] == 1 and stats["connections"] == 2
     assert stats["errors"] == {"1006": 2}
     result = identify(NOMINAL, fmt.read_samples(log), "48")

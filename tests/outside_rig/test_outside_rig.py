@@ -28,6 +28,10 @@ from tests.outside_rig.truth import hidden_truth
 
 RIG = REPO_ROOT / "configs" / "rig-cia406-cia408.toml"
 NOMINAL = load_geometry(DEFAULT_GEOMETRY)
+# The rig's canopen nodes answer each SYNC in Python in a process of their own; at 400 Hz on a loaded machine
+# their late answers and the loop's 12.5 ms stall bound spoiled one pose's measurement 11 times in a row (CI28),
+# and the pose was skipped, rightly. The loop at 400 Hz is the vendor CiA 408 campaign's and the benchmarks'.
+RATE_HZ = 200
 SEED = 3  # its truth is 2.0 mm off the nominal geometry in pose (pose_error_rms)
 RIG_PRIORITY = 10  # SCHED_FIFO: the devices answer in their own time, as hardware does, whatever the load
 STARTUP_S = 30.0
@@ -67,7 +71,8 @@ def test_stewart_run_on_the_real_path_calibrates_an_outside_rig(tmp_path: Path) 
         done = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--can-interface", "udp_multicast",
                                "--can-channel", group, "--rig", str(RIG), "--cmm", str(info["cmm"]),
                                f"--cmm-frame={frame}", "--poses", str(poses), "-o", str(log), "--realtime", "0",
-                               "--no-progress"], capture_output=True, text=True, timeout=300, cwd=REPO_ROOT, env=env)
+                               "--rate", str(RATE_HZ), "--no-progress"],
+                              capture_output=True, text=True, timeout=300, cwd=REPO_ROOT, env=env)
     finally:
         rig.send_signal(signal.SIGTERM)
         try:
