@@ -169,6 +169,18 @@ def wait_status(node: canopen.RemoteNode, pattern: int) -> int:
         time.sleep(0.005)
 
 
+def settled_position(node: canopen.RemoteNode, target: int, within: int = 50, hold_s: float = 0.2) -> int:
+    """0x6601:1 read by SDO until it has stayed within `within` counts of `target` for `hold_s` (or LIVE_S): the
+    servo overshoots by ~1.5 % (damping 0.8), so one read inside the band may be on the way through it (CI29)."""
+    deadline, since = time.monotonic() + LIVE_S, None
+    while True:
+        position, now = int(node.sdo[0x6601][1].raw), time.monotonic()
+        since = (since or now) if abs(position - target) <= within else None
+        if (since is not None and now - since >= hold_s) or now > deadline:
+            return position
+        time.sleep(0.01)
+
+
 def test_the_canopen_library_as_outside_master_brings_a_simulated_drive_to_active_and_moves_it(
         master: canopen.Network) -> None:
     node = canopen.RemoteNode(0x13, str(CONFIGS / "cia408-axis.eds"))
@@ -201,10 +213,7 @@ def test_the_canopen_library_as_outside_master_brings_a_simulated_drive_to_activ
         assert wait_status(node, pattern) & 0x0F == pattern, f"control word 0x{word:02X}"
     setpoint[2].raw = actual + 20_000  # 20 mm out
     setpoint.transmit()
-    deadline = time.monotonic() + LIVE_S
-    while abs(int(node.sdo[0x6601][1].raw) - (actual + 20_000)) > 50 and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert abs(int(node.sdo[0x6601][1].raw) - (actual + 20_000)) <= 50  # it moved there
+    assert abs(settled_position(node, actual + 20_000) - (actual + 20_000)) <= 50  # it moved there
     master.sync.transmit()
     node.tpdo[1].wait_for_reception(LIVE_S)  # on SYNC, as configured; silent before
     assert int(node.tpdo[1][0].raw) & 0x0F == 0b1111
