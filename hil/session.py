@@ -133,7 +133,7 @@ def open_legs(endpoints: Endpoints, time_scale: float = 1.0, strokes_mm: Sequenc
             # PDO layouts are configured and checked by SDO before any PDO flows (docs/can-protocol.md,
             # "Bringing your own devices"): a mismatch stops here with one line per object.
             legs.record_startup()  # the start-up's frames go to the log with the first cycle's
-            legs.set_sdo_timeout(SDO_TIMEOUT_S * time_scale)
+            legs.set_sdo_timeout(SDO_TIMEOUT_S * time_scale, time_scale)
             legs.preoperational_nodes()
             legs.wait_nmt_state(cp.NMTState.PRE_OPERATIONAL, NMT_WAIT_S * time_scale)
             legs.check_devices(strokes_mm)

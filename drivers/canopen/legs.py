@@ -114,6 +114,7 @@ class LegNetwork(MultiBusNetwork):
         self.drives = DriveBank(self, self.drive_ids, drive_codecs,
                                 self.management.sdo_read if use_canopen_nodes else None)
         self._checked: dict[str, Counts] = {}  # per bus: error frames, receive errors, callback errors
+        self.wait_scale = 1.0  # the drive steps' and the hold set-points' waits, this many times longer
 
     @property
     def nmt(self) -> canopen.nmt.NmtMaster:
@@ -215,17 +216,15 @@ class LegNetwork(MultiBusNetwork):
         self.drives.set_state(state, timeout_s, legs, self._readings_now())
 
     def enable(self) -> None:
-        """Drives to ACTIVE step by step (through HOLD: the hold set-point first), the set-points at the measured
-        readings (bumpless)."""
-        readings = self._readings_now()
-        self._write_hold_setpoints(readings)
-        self.drives.set_state(c408.DeviceState.ACTIVE, DRIVE_STEP_S, None, readings)
+        """Drives to ACTIVE step by step (through HOLD: the hold set-point first), set-points at the readings."""
+        self._write_hold_setpoints(readings := self._readings_now())
+        self.drives.set_state(c408.DeviceState.ACTIVE, DRIVE_STEP_S * self.wait_scale, None, readings)
 
     def _write_hold_setpoints(self, readings: Sequence[float]) -> None:
         """0x6614:1 of every drive at `readings` (mm; nan: left as it is), by SDO to all drives at once."""
         writes = [(nid, c408.OD_AXIS_HOLD, 1, struct.pack("<i", codec.counts(r)))
                   for nid, codec, r in zip(self.drive_ids, self.drives.codecs, readings, strict=True) if r == r]
-        for line in self.management.download_many(writes, HOLD_SDO_S):
+        for line in self.management.download_many(writes, HOLD_SDO_S * self.wait_scale):
             logger.error("hold set-point not written: %s; that drive holds its previous hold set-point", line)
 
     def hold(self) -> None:
@@ -316,9 +315,10 @@ class LegNetwork(MultiBusNetwork):
         """Read an object over SDO (canopen client); NodeFault if the node does not answer."""
         return self.management.sdo_read(node_id, index, subindex)
 
-    def set_sdo_timeout(self, timeout_s: float) -> None:
-        """How long an SDO request waits for each answer (canopen's default 0.3 s); longer on a slow machine."""
+    def set_sdo_timeout(self, timeout_s: float, wait_scale: float = 1.0) -> None:
+        """Each SDO answer's wait (canopen's default 0.3 s), the drive steps' and hold set-points' `wait_scale`x."""
         self.management.set_sdo_timeout(timeout_s)
+        self.wait_scale = wait_scale
 
     def sdo_write(self, node_id: int, index: int, subindex: int, data: bytes) -> None:
         """Write an object over SDO (canopen client); NodeFault if the node refuses or does not answer."""

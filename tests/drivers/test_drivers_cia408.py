@@ -8,10 +8,12 @@ import struct
 import time
 from collections.abc import Iterator
 
+import can
 import canopen
 import pytest
 
 import kinematics
+from drivers.canopen import LegNetwork
 from drivers.canopen import cia408 as c408
 from drivers.canopen import protocol as cp
 from sim_backend.nodes import Frame, LegNodes
@@ -220,3 +222,22 @@ def test_the_canopen_library_as_outside_master_brings_a_simulated_drive_to_activ
     setpoint[1].raw = 0x0B  # HOLD
     setpoint.transmit()
     assert wait_status(node, 0b1011) & 0x0F == 0b1011
+
+
+def test_a_slow_sessions_controlled_stop_waits_its_time_scale_for_the_hold_setpoints(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """In the guest at timing factor 19 the fixed 0.1 s for the six hold set-points ran out, and a late answer
+    was then taken for the next SDO read's ("Unexpected response 0x60", CI30): the wait scales like the others."""
+    with can.Bus(interface="virtual", channel="hold-wait") as bus, LegNetwork(bus, use_canopen_nodes=False) as legs:
+        waits: list[tuple[int, float]] = []
+
+        def download_many(writes: list[tuple[int, int, int, bytes]], timeout_s: float) -> list[str]:
+            waits.append((len(writes), timeout_s))
+            return []
+
+        monkeypatch.setattr(legs.management, "download_many", download_many)
+        legs.send_setpoints([500.0] * cp.LEGS)
+        legs.hold()
+        legs.set_sdo_timeout(0.3 * 19, 19.0)
+        legs.hold()
+    assert waits == [(cp.LEGS, 0.1), (cp.LEGS, pytest.approx(1.9))]
