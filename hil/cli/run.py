@@ -97,9 +97,9 @@ def add_subparser(subparsers: Any) -> None:
     limits.add_argument("--tracking-error", type=float, default=ControllerConfig.tracking_error_mm,
                         help=f"stop when a leg lags its set-point by more, mm (default {ControllerConfig.tracking_error_mm:g})")
     limits.add_argument("--time-scale", type=float, default=1.0, metavar="F",
-                        help="every time bound (heartbeat timeout, host-stall budget, drive watchdog, start-up, "
-                             "settle and CMM timeouts) F times longer, for a slow host or an emulator; bounds in "
-                             "cycles follow --rate (default 1)")
+                        help="every time bound (heartbeat timeout, host-stall budget, drive watchdog, start-up, drive "
+                             "steps, hold set-points, settle and CMM timeouts) F times longer, for a slow host or an "
+                             "emulator; bounds in cycles follow --rate (default 1)")
     parser.add_argument("--end-drives", choices=("hold", "disabled"), default="hold",
                         help="the drives' state at the end of the campaign: hold (HOLD, hydraulics on, holding the "
                              "last position; default) or disabled (DISABLED, valves fail-safe)")
