@@ -6,9 +6,9 @@ first test, runs exactly the selected socketcan tests there while the host's tes
 CPU priority), and each of them reports the guest's outcome here (a guest that did not boot is an error that
 says why). Without either they skip with the fix.
 Inside the guest (`STEWART_VCAN_GUEST=1`) they run directly on vcan0 and their reports go to a JSON file.
-`STEWART_SOCKETCAN_GUEST=0` turns the guest off; `=first` runs it alone, before the host's tests. Python in the emulated guest runs 11-29x slower than on
-the host: the tests take their loop rate, motion speed and bounds in seconds from its measured timing
-factor (tests.guest_timing.scaled_config, scaled_s).
+`STEWART_SOCKETCAN_GUEST=0` turns the guest off; `=first` runs it alone, before the host's tests. Python in the
+emulated guest runs 11-29x slower than on the host: the tests take their loop rate, motion speed and bounds in
+seconds from its measured timing factor (tests.guest_timing.scaled_config, scaled_s).
 """
 
 from __future__ import annotations

@@ -14,6 +14,7 @@ from hil.log import format as fmt
 from hil.log.can_export import CanExportError, frames_from_log, read_can_log, write_can_log
 from hil.log.process import ProcessLogWriter
 from hil.log.writer import LogWriter
+from hil.loop.recorder import Recorder
 
 READABLE = (".blf", ".asc", ".log", ".csv", ".trc")
 
@@ -95,8 +96,6 @@ def test_frames_the_recorder_hands_over_as_tuples_are_the_same_bytes_in_the_log(
 def test_frames_tapped_after_the_loops_last_cycle_are_logged_when_the_controller_closes(tmp_path: Path) -> None:
     """The drives' last status TPDO can come between the loop's last cycle and its end (a campaign's end waits
     for it): the recorder hands those frames over too (CI saw a log end on ACTIVE where the drives were in HOLD)."""
-    from hil.loop.recorder import Recorder
-
     path = tmp_path / "end.mcap"
     with LogWriter(path) as log:
         recorder = Recorder(log)
